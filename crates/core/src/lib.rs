@@ -1,0 +1,15 @@
+//! π-Drive's pure-geometry core: the unicycle action space, scene types, metrics and the
+//! driving reward. No tensors, no IO beyond JSON stats, no async: it builds and tests in seconds,
+//! and every number a report prints comes from here, so the RL reward, the evaluation tables and
+//! the closed-loop scores agree by construction.
+pub mod geometry;
+pub mod kinematics;
+pub mod linalg;
+pub mod metrics;
+pub mod norm;
+pub mod reward;
+pub mod scene;
+
+pub use geometry::{OrientedBox, Polygon, Polyline, Pose2, Vec2};
+pub use kinematics::{Action, DT_S, HISTORY, HORIZON, InverseConfig, action_to_traj, traj_to_action};
+pub use scene::{AgentKind, AgentTrack, Command, DrivableArea, EgoGeometry, EgoState, SceneContext};
