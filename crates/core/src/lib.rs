@@ -8,8 +8,10 @@ pub mod linalg;
 pub mod metrics;
 pub mod norm;
 pub mod reward;
+pub mod sample;
 pub mod scene;
 
 pub use geometry::{OrientedBox, Polygon, Polyline, Pose2, Vec2};
 pub use kinematics::{Action, DT_S, HISTORY, HORIZON, InverseConfig, action_to_traj, traj_to_action};
+pub use sample::{CameraInfo, Sample};
 pub use scene::{AgentKind, AgentTrack, Command, DrivableArea, EgoGeometry, EgoState, SceneContext};

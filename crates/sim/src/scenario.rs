@@ -1,0 +1,559 @@
+//! Procedural scenarios: a road layout around one manoeuvre, the ego's route with its planned
+//! manoeuvres, and traffic. Everything is drawn from one seed.
+//!
+//! The navigation command is the route planner's intent (SPEC §2): a junction turn on the route
+//! within `COMMAND_RANGE_M` is `turn left/right`, a planned lane change `change lane left/right`,
+//! everything else — bends included — `follow lane`.
+
+use crate::expert::DriverStyle;
+use crate::path::{Path, bezier_connector};
+use crate::render::Lighting;
+use crate::road::{CentrelineBuilder, Junction, Road, RoadNetwork};
+use crate::world::{Behaviour, EgoState, Idm, Vehicle};
+use pidrive_core::geometry::{Pose2, Vec2};
+use pidrive_core::scene::{AgentKind, Command};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use std::f64::consts::FRAC_PI_2;
+use std::sync::Arc;
+
+/// A planned manoeuvre starting within this route distance is what the command says.
+pub const COMMAND_RANGE_M: f64 = 60.0;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ScenarioKind {
+    Cruise,
+    Bend,
+    JunctionLeft,
+    JunctionRight,
+    JunctionStraight,
+    LaneChangeLeft,
+    LaneChangeRight,
+    LeadBrakes,
+    StoppedVehicle,
+}
+
+impl ScenarioKind {
+    pub const ALL: [ScenarioKind; 9] = [
+        ScenarioKind::Cruise,
+        ScenarioKind::Bend,
+        ScenarioKind::JunctionLeft,
+        ScenarioKind::JunctionRight,
+        ScenarioKind::JunctionStraight,
+        ScenarioKind::LaneChangeLeft,
+        ScenarioKind::LaneChangeRight,
+        ScenarioKind::LeadBrakes,
+        ScenarioKind::StoppedVehicle,
+    ];
+    /// Sampling weights of the default mix (sum 1).
+    pub const WEIGHTS: [f64; 9] = [0.07, 0.2, 0.14, 0.14, 0.06, 0.1, 0.1, 0.1, 0.09];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ScenarioKind::Cruise => "cruise",
+            ScenarioKind::Bend => "bend",
+            ScenarioKind::JunctionLeft => "junction_left",
+            ScenarioKind::JunctionRight => "junction_right",
+            ScenarioKind::JunctionStraight => "junction_straight",
+            ScenarioKind::LaneChangeLeft => "lane_change_left",
+            ScenarioKind::LaneChangeRight => "lane_change_right",
+            ScenarioKind::LeadBrakes => "lead_brakes",
+            ScenarioKind::StoppedVehicle => "stopped_vehicle",
+        }
+    }
+
+    pub fn sample(rng: &mut impl Rng) -> Self {
+        let mut u: f64 = rng.random();
+        for (k, w) in Self::ALL.iter().zip(Self::WEIGHTS) {
+            if u < w {
+                return *k;
+            }
+            u -= w;
+        }
+        ScenarioKind::Cruise
+    }
+}
+
+/// A manoeuvre on the route, between route arc lengths.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Manoeuvre {
+    pub command: Command,
+    pub start_m: f64,
+    pub end_m: f64,
+    /// A turn through a junction (the lane reference does not turn with it).
+    pub at_junction: bool,
+}
+
+/// Everything needed to run a scenario.
+#[derive(Clone, Debug)]
+pub struct Scenario {
+    pub kind: ScenarioKind,
+    pub lighting: Lighting,
+    pub network: RoadNetwork,
+    pub route: Arc<Path>,
+    /// The ego's starting lane continued without a manoeuvre, valid from route arc length 0.
+    pub lane_reference: Arc<Path>,
+    pub manoeuvres: Vec<Manoeuvre>,
+    pub vehicles: Vec<Vehicle>,
+    pub ego: EgoState,
+    pub style: DriverStyle,
+    pub speed_limit_mps: f64,
+    pub palette_tint: f32,
+    /// Radius of the sharpest bend or junction connector on the route (m), for the statistics.
+    pub min_route_radius_m: f64,
+}
+
+impl Scenario {
+    /// The command the route planner issues when the ego is at route arc length `s`.
+    pub fn command_at(&self, s_m: f64) -> Command {
+        self.manoeuvres
+            .iter()
+            .find(|m| m.end_m > s_m && m.start_m - s_m < COMMAND_RANGE_M)
+            .map_or(Command::FollowLane, |m| m.command)
+    }
+}
+
+/// Parameters of the layout that the user may want to vary.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ScenarioConfig {
+    /// Time from the scenario's start to t0 (the sampled instant).
+    pub t0_s: f64,
+    pub night_fraction: f64,
+}
+
+impl Default for ScenarioConfig {
+    fn default() -> Self {
+        Self { t0_s: 3.5, night_fraction: 0.35 }
+    }
+}
+
+struct Ids(u32);
+impl Ids {
+    fn next(&mut self) -> u32 {
+        self.0 += 1;
+        self.0
+    }
+}
+
+const CAR_COLOURS: [[f32; 3]; 8] = [
+    [0.8, 0.1, 0.1],
+    [0.1, 0.25, 0.7],
+    [0.9, 0.9, 0.9],
+    [0.08, 0.08, 0.08],
+    [0.55, 0.55, 0.58],
+    [0.2, 0.5, 0.25],
+    [0.85, 0.7, 0.15],
+    [0.35, 0.2, 0.1],
+];
+
+fn make_vehicle(
+    rng: &mut impl Rng,
+    ids: &mut Ids,
+    path: Arc<Path>,
+    s_m: f64,
+    speed_mps: f64,
+    behaviour: Behaviour,
+    speed_limit: f64,
+) -> Vehicle {
+    let truck = rng.random_bool(0.1);
+    let (length, width, height) = if truck {
+        (rng.random_range(6.0..8.5), rng.random_range(2.2..2.5), rng.random_range(2.5..3.2))
+    } else {
+        (rng.random_range(4.1..4.9), rng.random_range(1.72..1.95), rng.random_range(1.4..1.65))
+    };
+    Vehicle {
+        id: ids.next(),
+        kind: AgentKind::Vehicle,
+        length_m: length,
+        width_m: width,
+        height_m: height,
+        colour: CAR_COLOURS[rng.random_range(0..CAR_COLOURS.len())],
+        path,
+        s_m,
+        speed_mps,
+        idm: Idm {
+            desired_speed_mps: speed_limit * rng.random_range(0.8..1.05),
+            time_headway_s: rng.random_range(1.2..2.0),
+            min_gap_m: 2.5,
+            max_accel_mps2: rng.random_range(1.0..2.0),
+            comfortable_decel_mps2: rng.random_range(2.0..3.0),
+        },
+        behaviour,
+    }
+}
+
+/// Arms of a junction relative to the incoming direction: straight, left, right.
+#[derive(Clone, Copy, PartialEq)]
+enum Arm {
+    Straight,
+    Left,
+    Right,
+}
+
+impl Arm {
+    fn angle(self) -> f64 {
+        match self {
+            Arm::Straight => 0.0,
+            Arm::Left => FRAC_PI_2,
+            Arm::Right => -FRAC_PI_2,
+        }
+    }
+}
+
+/// Generates a scenario from a seed.
+pub fn generate(seed: u64, kind: Option<ScenarioKind>, cfg: &ScenarioConfig) -> Scenario {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let kind = kind.unwrap_or_else(|| ScenarioKind::sample(&mut rng));
+    let lighting = if rng.random_bool(cfg.night_fraction) { Lighting::Night } else { Lighting::Day };
+    let junction =
+        matches!(kind, ScenarioKind::JunctionLeft | ScenarioKind::JunctionRight | ScenarioKind::JunctionStraight);
+    let speed_limit =
+        if junction { [11.1, 13.9][rng.random_range(0..2)] } else { [11.1, 13.9, 16.7, 19.4][rng.random_range(0..4)] };
+    let lane_width = rng.random_range(3.2..3.8);
+    let lane_change = matches!(kind, ScenarioKind::LaneChangeLeft | ScenarioKind::LaneChangeRight);
+    let lanes_forward = if lane_change { rng.random_range(2..=3) } else { rng.random_range(1..=3) };
+    let lanes_backward = rng.random_range(1..=2);
+    let shoulder = rng.random_range(0.3..1.0);
+    let v_init = speed_limit * rng.random_range(0.75..1.0);
+    let style = DriverStyle::sample(&mut rng);
+    let mut ids = Ids(0);
+
+    // The ego starts 50 m into the main road; by t0 it has covered about v·t0.
+    let ego_start_s = 50.0;
+    let s_t0 = ego_start_s + v_init * cfg.t0_s;
+    let ego_lane = match kind {
+        ScenarioKind::JunctionRight => lanes_forward - 1,
+        ScenarioKind::JunctionLeft => 0,
+        ScenarioKind::LaneChangeLeft => rng.random_range(1..lanes_forward),
+        ScenarioKind::LaneChangeRight => rng.random_range(0..lanes_forward - 1),
+        _ => rng.random_range(0..lanes_forward),
+    };
+
+    let mut network = RoadNetwork::default();
+    let mut manoeuvres = Vec::new();
+    let mut min_radius = f64::INFINITY;
+    let main_road = |centreline: Path, junction_at_end: bool| Road {
+        id: 0,
+        centreline,
+        lanes_forward,
+        lanes_backward,
+        lane_width_m: lane_width,
+        shoulder_m: shoulder,
+        junction_at_start: false,
+        junction_at_end,
+    };
+
+    let (route, lane_reference): (Path, Path);
+    let mut junction_stops: Vec<(Arc<Path>, f64)> = Vec::new(); // lanes entering the junction: (path, stop arc length)
+    let mut exits: Vec<Arc<Path>> = Vec::new();
+    let mut oncoming: Vec<Arc<Path>> = Vec::new();
+    let mut same_dir: Vec<(usize, Arc<Path>)> = Vec::new();
+
+    if junction {
+        let dist_to_junction = rng.random_range(6.0..38.0);
+        let incoming_len = s_t0 + dist_to_junction;
+        let incoming = CentrelineBuilder::new(Pose2::default()).straight(incoming_len).build();
+        let end = incoming.pose_at(incoming_len);
+        let cross_lanes = rng.random_range(1..=2);
+        let four_way = kind == ScenarioKind::JunctionStraight || rng.random_bool(0.65);
+        let arms: Vec<Arm> =
+            if four_way { vec![Arm::Straight, Arm::Left, Arm::Right] } else { vec![Arm::Left, Arm::Right] };
+        let max_lanes = lanes_forward.max(lanes_backward).max(cross_lanes) as f64;
+        let half = max_lanes * lane_width + shoulder + 1.0;
+        let centre = end.compose(Pose2::new(half, 0.0, 0.0));
+        network.junctions.push(Junction { centre, half_size_m: half });
+        network.roads.push(main_road(incoming, true));
+        let mut arm_roads = Vec::new();
+        for arm in &arms {
+            let start = centre.compose(Pose2::new(0.0, 0.0, arm.angle())).compose(Pose2::new(half, 0.0, 0.0));
+            let (fwd, bwd) =
+                if *arm == Arm::Straight { (lanes_forward, lanes_backward) } else { (cross_lanes, cross_lanes) };
+            let road = Road {
+                id: network.roads.len(),
+                centreline: CentrelineBuilder::new(start).straight(220.0).build(),
+                lanes_forward: fwd,
+                lanes_backward: bwd,
+                lane_width_m: lane_width,
+                shoulder_m: shoulder,
+                junction_at_start: true,
+                junction_at_end: false,
+            };
+            arm_roads.push((*arm, road.id));
+            network.roads.push(road);
+        }
+        let incoming_lane = network.roads[0].lane_path(true, ego_lane);
+        let target_arm = match kind {
+            ScenarioKind::JunctionLeft => Arm::Left,
+            ScenarioKind::JunctionRight => Arm::Right,
+            _ => Arm::Straight,
+        };
+        let road_of = |arm: Arm| arm_roads.iter().find(|(a, _)| *a == arm).map(|(_, id)| *id);
+        let out_road = &network.roads[road_of(target_arm).expect("target arm exists")];
+        let out_lane_index = match kind {
+            ScenarioKind::JunctionRight => out_road.lanes_forward - 1,
+            ScenarioKind::JunctionLeft => 0,
+            _ => ego_lane.min(out_road.lanes_forward - 1),
+        };
+        let out_lane = out_road.lane_path(true, out_lane_index);
+        let conn = bezier_connector(incoming_lane.pose_at(incoming_lane.length_m()), out_lane.pose_at(0.0));
+        if target_arm != Arm::Straight {
+            // Radius of the connector's tightest part, from its curvature.
+            let mut s = 1.0;
+            while s < conn.length_m() - 1.0 {
+                min_radius = min_radius.min(1.0 / conn.curvature_at(s, 1.0).abs().max(1e-6));
+                s += 1.0;
+            }
+        }
+        let conn_start = incoming_lane.length_m();
+        route = Path::concat(&[incoming_lane.clone(), conn.clone(), out_lane]);
+        if target_arm != Arm::Straight {
+            let command = if target_arm == Arm::Left { Command::TurnLeft } else { Command::TurnRight };
+            manoeuvres.push(Manoeuvre {
+                command,
+                start_m: conn_start,
+                end_m: conn_start + conn.length_m(),
+                at_junction: true,
+            });
+        }
+        lane_reference = match road_of(Arm::Straight) {
+            Some(id) => {
+                let straight_road = &network.roads[id];
+                let lane = straight_road.lane_path(true, ego_lane.min(straight_road.lanes_forward - 1));
+                let through = bezier_connector(incoming_lane.pose_at(incoming_lane.length_m()), lane.pose_at(0.0));
+                Path::concat(&[incoming_lane.clone(), through, lane])
+            }
+            None => incoming_lane.clone(),
+        };
+        // Traffic lanes around the junction.
+        for k in 0..lanes_backward {
+            oncoming.push(Arc::new(network.roads[0].lane_path(false, k)));
+        }
+        for k in 0..lanes_forward {
+            let lane = network.roads[0].lane_path(true, k);
+            let stop = lane.length_m() - 2.5;
+            if k != ego_lane {
+                same_dir.push((k, Arc::new(lane.clone())));
+            }
+            junction_stops.push((Arc::new(lane), stop));
+        }
+        for (_, id) in &arm_roads {
+            let road = &network.roads[*id];
+            for k in 0..road.lanes_backward {
+                let lane = road.lane_path(false, k);
+                let stop = lane.length_m() - 2.5;
+                junction_stops.push((Arc::new(lane), stop));
+            }
+            for k in 0..road.lanes_forward {
+                exits.push(Arc::new(road.lane_path(true, k)));
+            }
+        }
+    } else {
+        // Straight, bend or lane change on one long road.
+        let lead_in = s_t0 + rng.random_range(0.0..40.0);
+        let mut builder = CentrelineBuilder::new(Pose2::default()).straight(lead_in);
+        if kind == ScenarioKind::Bend || (kind != ScenarioKind::Cruise && rng.random_bool(0.3)) {
+            // Radii log-uniform in [25, 400] m for bends; gentle ones elsewhere.
+            let radius = if kind == ScenarioKind::Bend {
+                (25f64.ln() + rng.random::<f64>() * (400f64 / 25.0).ln()).exp()
+            } else {
+                rng.random_range(250.0..600.0)
+            };
+            let max_angle = (150.0 / radius).min(1.6);
+            let angle = rng.random_range(0.3f64.min(max_angle * 0.5)..max_angle)
+                * if rng.random_bool(0.5) { 1.0 } else { -1.0 };
+            builder = builder.arc(radius, angle);
+            min_radius = radius;
+        }
+        let centreline = builder.straight(260.0).build();
+        network.roads.push(main_road(centreline, false));
+        let road = &network.roads[0];
+        let own_lane = road.lane_path(true, ego_lane);
+        if lane_change {
+            let target = if kind == ScenarioKind::LaneChangeLeft { ego_lane - 1 } else { ego_lane + 1 };
+            let (d_from, d_to) = (road.lane_offset_m(true, ego_lane), road.lane_offset_m(true, target));
+            let start = s_t0 + rng.random_range(-4.0..25.0);
+            let length = v_init * rng.random_range(3.5..5.5);
+            let c = &road.centreline;
+            let mut pts = Vec::new();
+            let mut s = 0.0;
+            while s <= c.length_m() {
+                let u = ((s - start) / length).clamp(0.0, 1.0);
+                let d = d_from + (d_to - d_from) * u * u * (3.0 - 2.0 * u);
+                let p = c.pose_at(s);
+                pts.push(p.position() + Vec2::from_angle(p.heading).perp().scale(d));
+                s += 1.0;
+            }
+            route = Path::new(pts);
+            let command =
+                if kind == ScenarioKind::LaneChangeLeft { Command::ChangeLaneLeft } else { Command::ChangeLaneRight };
+            let (a, b) = (
+                route.project(c.pose_at(start).position()).s_m,
+                route.project(c.pose_at(start + length).position()).s_m,
+            );
+            manoeuvres.push(Manoeuvre { command, start_m: a, end_m: b, at_junction: false });
+            for k in 0..lanes_forward {
+                if k != ego_lane && k != target {
+                    same_dir.push((k, Arc::new(road.lane_path(true, k))));
+                }
+            }
+        } else {
+            route = own_lane.clone();
+            for k in 0..lanes_forward {
+                if k != ego_lane {
+                    same_dir.push((k, Arc::new(road.lane_path(true, k))));
+                }
+            }
+        }
+        lane_reference = own_lane;
+        for k in 0..lanes_backward {
+            oncoming.push(Arc::new(road.lane_path(false, k)));
+        }
+    }
+
+    let route = Arc::new(route);
+    let lane_reference = Arc::new(lane_reference);
+    let ego_pose = route.pose_at(ego_start_s);
+    let ego = EgoState {
+        pose: ego_pose,
+        speed_mps: v_init,
+        accel_mps2: 0.0,
+        curvature_per_m: route.curvature_at(ego_start_s, 3.0),
+    };
+
+    // Traffic.
+    let mut vehicles = Vec::new();
+    let ego_lane_path = Arc::new(network.roads[0].lane_path(true, ego_lane));
+    match kind {
+        ScenarioKind::LeadBrakes => {
+            let gap = rng.random_range(14.0..35.0);
+            let brake_at = rng.random_range(cfg.t0_s - 1.0..cfg.t0_s + 2.5);
+            let decel = rng.random_range(2.0..5.0);
+            vehicles.push(make_vehicle(
+                &mut rng,
+                &mut ids,
+                route.clone(),
+                ego_start_s + gap + 4.0,
+                v_init,
+                Behaviour::BrakeToStop { start_s: brake_at, decel_mps2: decel },
+                speed_limit,
+            ));
+        }
+        ScenarioKind::StoppedVehicle => {
+            let ahead = s_t0 + rng.random_range(22.0..80.0);
+            vehicles.push(make_vehicle(
+                &mut rng,
+                &mut ids,
+                ego_lane_path.clone(),
+                ahead,
+                0.0,
+                Behaviour::Parked,
+                speed_limit,
+            ));
+        }
+        ScenarioKind::LaneChangeLeft | ScenarioKind::LaneChangeRight if rng.random_bool(0.6) => {
+            // A slower car in the lane the ego leaves, the reason for the change.
+            let ahead = s_t0 + rng.random_range(35.0..70.0);
+            vehicles.push(make_vehicle(
+                &mut rng,
+                &mut ids,
+                ego_lane_path.clone(),
+                ahead,
+                v_init * 0.55,
+                Behaviour::Drive,
+                speed_limit * 0.55,
+            ));
+        }
+        ScenarioKind::Cruise | ScenarioKind::Bend if rng.random_bool(0.5) => {
+            let gap = rng.random_range(25.0..60.0);
+            let speed = v_init * rng.random_range(0.9..1.05);
+            vehicles.push(make_vehicle(
+                &mut rng,
+                &mut ids,
+                route.clone(),
+                ego_start_s + gap,
+                speed,
+                Behaviour::Drive,
+                speed_limit,
+            ));
+        }
+        _ => {}
+    }
+    // Oncoming traffic on the main road.
+    for lane in &oncoming {
+        for _ in 0..rng.random_range(0..=2) {
+            let s = rng.random_range(0.0..(lane.length_m() - 20.0).max(10.0));
+            let speed = speed_limit * rng.random_range(0.8..1.0);
+            vehicles.push(make_vehicle(&mut rng, &mut ids, lane.clone(), s, speed, Behaviour::Drive, speed_limit));
+        }
+    }
+    // Same-direction traffic in other lanes, spaced so it never blocks the ego's own lane.
+    for (_, lane) in &same_dir {
+        let n = rng.random_range(0..=2);
+        let mut s = ego_start_s + rng.random_range(-30.0..40.0);
+        for _ in 0..n {
+            let behaviour =
+                if junction { Behaviour::StopAt { stop_at_m: lane.length_m() - 2.5 } } else { Behaviour::Drive };
+            let speed = v_init * rng.random_range(0.8..1.0);
+            vehicles.push(make_vehicle(&mut rng, &mut ids, lane.clone(), s, speed, behaviour, speed_limit));
+            s += rng.random_range(18.0..45.0);
+        }
+    }
+    // Junction: cross traffic waits at the stop lines, other cars leave along the arms.
+    for (lane, stop) in &junction_stops {
+        if Arc::ptr_eq(lane, &ego_lane_path)
+            || lane.point_slice() == ego_lane_path.point_slice()
+            || rng.random_bool(0.45)
+        {
+            continue;
+        }
+        let queue = rng.random_range(1..=2);
+        for q in 0..queue {
+            let s = stop - 3.0 - q as f64 * rng.random_range(7.0..10.0);
+            vehicles.push(make_vehicle(
+                &mut rng,
+                &mut ids,
+                lane.clone(),
+                s,
+                0.0,
+                Behaviour::StopAt { stop_at_m: *stop },
+                speed_limit,
+            ));
+        }
+    }
+    for lane in &exits {
+        if rng.random_bool(0.5) {
+            let s = rng.random_range(25.0..120.0);
+            vehicles.push(make_vehicle(
+                &mut rng,
+                &mut ids,
+                lane.clone(),
+                s,
+                speed_limit * 0.9,
+                Behaviour::Drive,
+                speed_limit,
+            ));
+        }
+    }
+    // Keep the ego's own starting spot clear.
+    let ego_box = pidrive_core::scene::EgoGeometry::default().footprint(ego_pose);
+    vehicles
+        .retain(|v| v.footprint().centre.dist(ego_box.centre) > 12.0 || v.path.point_slice() != route.point_slice());
+    vehicles.retain(|v| !v.footprint().intersects(&ego_box) && v.footprint().centre.dist(ego_box.centre) > 8.0);
+
+    Scenario {
+        kind,
+        lighting,
+        network,
+        route,
+        lane_reference,
+        manoeuvres,
+        vehicles,
+        ego,
+        style,
+        speed_limit_mps: speed_limit,
+        palette_tint: rng.random_range(-1.0..1.0),
+        min_route_radius_m: min_radius,
+    }
+}
