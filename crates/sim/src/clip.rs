@@ -132,7 +132,7 @@ pub fn synthesize(seed: u64, clip_id: &str, split: &str, cfg: &SynthConfig) -> R
                 r.3.push(v.pose());
             }
             if k == t0_index {
-                let palette = Palette::for_lighting(sc.lighting, sc.palette_tint as f32);
+                let palette = Palette::for_lighting(sc.lighting, sc.palette_tint);
                 image = Some(render(&cfg.camera, &world.network, &world.vehicles, &world.ego, sc.lighting, &palette));
                 command = Some(sc.command_at(report.route_progress_m));
             }

@@ -242,15 +242,17 @@ fn draw_road_markings(canvas: &mut Canvas, road: &Road, range: (f64, f64), night
     }
     // Stop lines across the lanes that enter a junction.
     let len = road.centreline.length_m();
-    if road.junction_at_end && len <= s1 + 1.0 {
-        if let Some(r) = ribbon(road, len - 2.0, len - 1.5, -(road.lanes_forward as f64 * w), 0.0) {
-            canvas.ground(&r, white);
-        }
+    if road.junction_at_end
+        && len <= s1 + 1.0
+        && let Some(r) = ribbon(road, len - 2.0, len - 1.5, -(road.lanes_forward as f64 * w), 0.0)
+    {
+        canvas.ground(&r, white);
     }
-    if road.junction_at_start && s0 <= 2.0 {
-        if let Some(r) = ribbon(road, 1.5, 2.0, 0.0, road.lanes_backward as f64 * w) {
-            canvas.ground(&r, white);
-        }
+    if road.junction_at_start
+        && s0 <= 2.0
+        && let Some(r) = ribbon(road, 1.5, 2.0, 0.0, road.lanes_backward as f64 * w)
+    {
+        canvas.ground(&r, white);
     }
 }
 
@@ -403,8 +405,7 @@ pub fn render(
         if let (Some(shader), Some(r)) =
             (fade, tiny_skia::Rect::from_xywh(0.0, horizon.max(0.0), w, (h - horizon).max(1.0)))
         {
-            let mut p = Paint::default();
-            p.shader = shader;
+            let p = Paint { shader, ..Default::default() };
             canvas.pixmap.fill_rect(r, &p, Transform::identity(), None);
         }
     }

@@ -121,11 +121,15 @@ pub struct ScenarioConfig {
     /// Time from the scenario's start to t0 (the sampled instant).
     pub t0_s: f64,
     pub night_fraction: f64,
+    /// Draw only this kind (hand-built tests, closed-loop benchmark routes).
+    pub force_kind: Option<ScenarioKind>,
+    /// Use this radius for bends instead of drawing one.
+    pub bend_radius_m: Option<f64>,
 }
 
 impl Default for ScenarioConfig {
     fn default() -> Self {
-        Self { t0_s: 3.5, night_fraction: 0.35 }
+        Self { t0_s: 3.5, night_fraction: 0.35, force_kind: None, bend_radius_m: None }
     }
 }
 
@@ -205,7 +209,7 @@ impl Arm {
 /// Generates a scenario from a seed.
 pub fn generate(seed: u64, kind: Option<ScenarioKind>, cfg: &ScenarioConfig) -> Scenario {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let kind = kind.unwrap_or_else(|| ScenarioKind::sample(&mut rng));
+    let kind = kind.or(cfg.force_kind).unwrap_or_else(|| ScenarioKind::sample(&mut rng));
     let lighting = if rng.random_bool(cfg.night_fraction) { Lighting::Night } else { Lighting::Day };
     let junction =
         matches!(kind, ScenarioKind::JunctionLeft | ScenarioKind::JunctionRight | ScenarioKind::JunctionStraight);
@@ -356,11 +360,12 @@ pub fn generate(seed: u64, kind: Option<ScenarioKind>, cfg: &ScenarioConfig) -> 
         if kind == ScenarioKind::Bend || (kind != ScenarioKind::Cruise && rng.random_bool(0.3)) {
             // Radii log-uniform in [25, 400] m for bends; gentle ones elsewhere.
             let radius = if kind == ScenarioKind::Bend {
-                (25f64.ln() + rng.random::<f64>() * (400f64 / 25.0).ln()).exp()
+                let drawn = (25f64.ln() + rng.random::<f64>() * (400f64 / 25.0).ln()).exp();
+                cfg.bend_radius_m.unwrap_or(drawn)
             } else {
                 rng.random_range(250.0..600.0)
             };
-            let max_angle = (150.0 / radius).min(1.6);
+            let max_angle = (150.0 / radius).min(FRAC_PI_2);
             let angle = rng.random_range(0.3f64.min(max_angle * 0.5)..max_angle)
                 * if rng.random_bool(0.5) { 1.0 } else { -1.0 };
             builder = builder.arc(radius, angle);

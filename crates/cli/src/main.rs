@@ -1,0 +1,93 @@
+//! `pidrive`: the command line. Argument parsing and glue only; the work lives in the crates.
+
+mod synth;
+
+use anyhow::{Context, Result, bail};
+use clap::{Parser, Subcommand};
+use std::path::PathBuf;
+
+#[derive(Parser)]
+#[command(
+    name = "pidrive",
+    version,
+    about = "π-Drive: a π0.5 flow-matching VLA as a real-time single-camera driving policy"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Synthesise the embedded default data set: train/val/test Parquet shards.
+    Synth {
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 2000)]
+        train: usize,
+        #[arg(long, default_value_t = 200)]
+        val: usize,
+        #[arg(long, default_value_t = 200)]
+        test: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Camera image width and height in pixels.
+        #[arg(long, default_value_t = 224)]
+        width: u32,
+        #[arg(long, default_value_t = 224)]
+        height: u32,
+        /// Horizontal field of view, degrees.
+        #[arg(long, default_value_t = 70.0)]
+        fov: f64,
+        /// Worker threads (default: all cores).
+        #[arg(long)]
+        threads: Option<usize>,
+        /// Print the data set's statistics (also written to OUT/stats.json).
+        #[arg(long)]
+        stats: bool,
+    },
+    /// Draw a clip's camera frame beside a top-down view of road, agents, history and future.
+    Preview {
+        /// A data set directory written by `pidrive synth`.
+        dir: PathBuf,
+        #[arg(long)]
+        clip: String,
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
+fn main() -> Result<()> {
+    match Cli::parse().command {
+        Command::Synth { out, train, val, test, seed, width, height, fov, threads, stats } => {
+            if width == 0 || height == 0 {
+                bail!("--width and --height must be positive");
+            }
+            let cfg =
+                pidrive_sim::SynthConfig { camera: pidrive_sim::Camera::new(width, height, fov), ..Default::default() };
+            let threads = threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+            let t = std::time::Instant::now();
+            let st = synth::run(&out, &[("train", train), ("val", val), ("test", test)], seed, &cfg, threads, stats)?;
+            let secs = t.elapsed().as_secs_f64();
+            println!(
+                "wrote {} clips to {} in {secs:.1} s ({:.0} clips/s)",
+                st.clips,
+                out.display(),
+                st.clips as f64 / secs
+            );
+        }
+        Command::Preview { dir, clip, out } => {
+            let manifest = pidrive_data::Manifest::load(&dir)?;
+            for split in manifest.splits.keys() {
+                let reader = pidrive_data::SplitReader::open(&dir, split)?;
+                if let Some(sample) = reader.find(&clip)? {
+                    pidrive_viz::preview(&sample, &out).with_context(|| format!("drawing {}", out.display()))?;
+                    println!("wrote {}", out.display());
+                    return Ok(());
+                }
+            }
+            bail!("clip {clip:?} not found in {}", dir.display());
+        }
+    }
+    Ok(())
+}

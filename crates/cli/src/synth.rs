@@ -1,0 +1,228 @@
+//! `pidrive synth`: the synthetic data set, generated in parallel and written in order, and its
+//! statistics (`--stats`).
+
+use anyhow::{Context, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+use pidrive_core::kinematics::DT_S;
+use pidrive_core::metrics::{dynamics, rms};
+use pidrive_core::reward::{MetaActionThresholds, infer_meta_action};
+use pidrive_core::sample::Sample;
+use pidrive_data::{Manifest, SplitWriter};
+use pidrive_sim::{ClipStats, SynthConfig, mix_seed, synthesize};
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::path::Path;
+
+/// The seed of clip `index` of `split`.
+pub fn clip_seed(seed: u64, split: &str, index: usize) -> u64 {
+    let salt = split.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3));
+    mix_seed(mix_seed(seed ^ salt) ^ index as u64)
+}
+
+pub fn clip_id(split: &str, index: usize) -> String {
+    format!("synth-{split}-{index:06}")
+}
+
+/// Generates `count` clips of one split with `threads` workers, in index order.
+pub fn generate_split(
+    split: &str,
+    count: usize,
+    seed: u64,
+    cfg: &SynthConfig,
+    threads: usize,
+    bar: &ProgressBar,
+) -> Result<Vec<(Sample, ClipStats)>> {
+    let threads = threads.max(1);
+    let mut slots: Vec<Option<Result<(Sample, ClipStats), pidrive_sim::SynthError>>> =
+        (0..count).map(|_| None).collect();
+    std::thread::scope(|scope| {
+        let chunks: Vec<_> = slots.chunks_mut(count.div_ceil(threads).max(1)).enumerate().collect();
+        let chunk_len = count.div_ceil(threads).max(1);
+        for (c, chunk) in chunks {
+            let bar = bar.clone();
+            scope.spawn(move || {
+                for (k, slot) in chunk.iter_mut().enumerate() {
+                    let index = c * chunk_len + k;
+                    *slot = Some(synthesize(clip_seed(seed, split, index), &clip_id(split, index), split, cfg));
+                    bar.inc(1);
+                }
+            });
+        }
+    });
+    slots.into_iter().map(|s| s.expect("every slot filled").map_err(anyhow::Error::from)).collect()
+}
+
+/// Distribution summary of one quantity.
+#[derive(Clone, Debug, Serialize)]
+pub struct Summary {
+    pub count: usize,
+    pub mean: f64,
+    pub std: f64,
+    pub p01: f64,
+    pub p50: f64,
+    pub p99: f64,
+    pub min: f64,
+    pub max: f64,
+}
+
+impl Summary {
+    pub fn of(values: &[f64]) -> Option<Self> {
+        if values.is_empty() {
+            return None;
+        }
+        let mut v = values.to_vec();
+        v.sort_by(|a, b| a.total_cmp(b));
+        let q = |p: f64| v[((v.len() - 1) as f64 * p).round() as usize];
+        let mean = v.iter().sum::<f64>() / v.len() as f64;
+        let std = (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / v.len() as f64).sqrt();
+        Some(Self {
+            count: v.len(),
+            mean,
+            std,
+            p01: q(0.01),
+            p50: q(0.5),
+            p99: q(0.99),
+            min: v[0],
+            max: v[v.len() - 1],
+        })
+    }
+}
+
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct SynthStats {
+    pub clips: usize,
+    pub night_fraction: f64,
+    pub commands: BTreeMap<String, usize>,
+    pub scenarios: BTreeMap<String, usize>,
+    /// How often the ground truth's own meta-action (relative to the lane reference) equals the
+    /// command, per command: turn labels should be executed within the horizon.
+    pub command_executed_fraction: BTreeMap<String, f64>,
+    pub scenario_redraws: usize,
+    pub rejected_collision: usize,
+    pub rejected_off_road: usize,
+    pub turn_radius_m: Option<Summary>,
+    pub bend_radius_m: Option<Summary>,
+    pub speed_mps: Option<Summary>,
+    pub accel_mps2: Option<Summary>,
+    pub curvature_per_m: Option<Summary>,
+    pub lon_jerk_rms_mps3: Option<Summary>,
+    pub fit_round_trip_ade_m: Option<Summary>,
+}
+
+pub fn stats(clips: &[(Sample, ClipStats)]) -> SynthStats {
+    let mut s = SynthStats { clips: clips.len(), ..Default::default() };
+    let (mut speed, mut accel, mut kappa, mut jerk) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let (mut fit, mut turn_r, mut bend_r) = (Vec::new(), Vec::new(), Vec::new());
+    let mut executed: BTreeMap<String, (usize, usize)> = BTreeMap::new();
+    let mut nights = 0;
+    for (sample, cs) in clips {
+        *s.commands.entry(cs.command.clone()).or_default() += 1;
+        *s.scenarios.entry(cs.scenario.clone()).or_default() += 1;
+        nights += sample.is_night as usize;
+        s.scenario_redraws += (cs.attempts - 1) as usize;
+        s.rejected_collision += cs.rejected_collision as usize;
+        s.rejected_off_road += cs.rejected_off_road as usize;
+        if cs.min_route_radius_m.is_finite() {
+            if cs.scenario.starts_with("junction") {
+                turn_r.push(cs.min_route_radius_m);
+            } else if cs.scenario == "bend" {
+                bend_r.push(cs.min_route_radius_m);
+            }
+        }
+        let d = dynamics(&sample.future, DT_S);
+        speed.extend_from_slice(&d.lon_speed_mps);
+        accel.extend(sample.actions.iter().map(|a| a[0]));
+        kappa.extend(sample.actions.iter().map(|a| a[1]));
+        jerk.push(rms(&d.lon_jerk_mps3));
+        fit.push(cs.fit_ade_m);
+        let meta =
+            infer_meta_action(&sample.future, sample.scene.lane_reference.as_ref(), &MetaActionThresholds::default());
+        let e = executed.entry(cs.command.clone()).or_default();
+        e.0 += (meta == sample.command) as usize;
+        e.1 += 1;
+    }
+    s.night_fraction = nights as f64 / clips.len().max(1) as f64;
+    s.command_executed_fraction = executed.into_iter().map(|(k, (a, n))| (k, a as f64 / n as f64)).collect();
+    s.turn_radius_m = Summary::of(&turn_r);
+    s.bend_radius_m = Summary::of(&bend_r);
+    s.speed_mps = Summary::of(&speed);
+    s.accel_mps2 = Summary::of(&accel);
+    s.curvature_per_m = Summary::of(&kappa);
+    s.lon_jerk_rms_mps3 = Summary::of(&jerk);
+    s.fit_round_trip_ade_m = Summary::of(&fit);
+    s
+}
+
+pub fn print_stats(s: &SynthStats) {
+    println!("\n## Synthetic data statistics ({} clips)\n", s.clips);
+    println!(
+        "night fraction {:.2}; scenario redraws {} (collision {}, off-road {})",
+        s.night_fraction, s.scenario_redraws, s.rejected_collision, s.rejected_off_road
+    );
+    println!("\n| command | clips | share | GT executes it |\n|---|---:|---:|---:|");
+    for (c, n) in &s.commands {
+        println!(
+            "| {c} | {n} | {:.1}% | {:.1}% |",
+            100.0 * *n as f64 / s.clips as f64,
+            100.0 * s.command_executed_fraction.get(c).copied().unwrap_or(0.0)
+        );
+    }
+    println!("\n| scenario | clips |\n|---|---:|");
+    for (c, n) in &s.scenarios {
+        println!("| {c} | {n} |");
+    }
+    println!("\n| quantity | mean | std | p01 | p50 | p99 |\n|---|---:|---:|---:|---:|---:|");
+    let rows = [
+        ("speed (m/s)", &s.speed_mps),
+        ("accel a (m/s²)", &s.accel_mps2),
+        ("curvature κ (1/m)", &s.curvature_per_m),
+        ("lon. jerk RMS per clip (m/s³)", &s.lon_jerk_rms_mps3),
+        ("junction turn radius (m)", &s.turn_radius_m),
+        ("bend radius (m)", &s.bend_radius_m),
+        ("fit round-trip ADE (m)", &s.fit_round_trip_ade_m),
+    ];
+    for (name, v) in rows {
+        if let Some(v) = v {
+            println!("| {name} | {:.4} | {:.4} | {:.4} | {:.4} | {:.4} |", v.mean, v.std, v.p01, v.p50, v.p99);
+        }
+    }
+    println!("\nPhysicalAI-AV (Alpamayo's released stats): accel σ 0.681 m/s², curvature σ 0.0262 1/m.");
+}
+
+/// Writes a whole data set: every split, the manifest, and `stats.json`.
+pub fn run(
+    out: &Path,
+    counts: &[(&str, usize)],
+    seed: u64,
+    cfg: &SynthConfig,
+    threads: usize,
+    show_stats: bool,
+) -> Result<SynthStats> {
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let total: usize = counts.iter().map(|c| c.1).sum();
+    let bar = ProgressBar::new(total as u64);
+    bar.set_style(
+        ProgressStyle::with_template("synth {bar:40} {pos}/{len} clips  {per_sec}  eta {eta}").expect("template"),
+    );
+    let mut splits = BTreeMap::new();
+    let mut all = Vec::new();
+    for (split, count) in counts {
+        let clips = generate_split(split, *count, seed, cfg, threads, &bar)?;
+        let mut writer = SplitWriter::new(out, split)?;
+        for (sample, _) in &clips {
+            writer.push(sample.clone())?;
+        }
+        splits.insert(split.to_string(), writer.finish()?);
+        all.extend(clips);
+    }
+    bar.finish();
+    let generator = serde_json::json!({ "kind": "pidrive-sim", "seed": seed, "config": cfg, "counts": counts.iter().map(|(s, n)| (s.to_string(), *n)).collect::<BTreeMap<_, _>>() });
+    Manifest { schema_version: pidrive_data::SCHEMA_VERSION, source: "synthetic".into(), generator, splits }
+        .save(out)?;
+    let st = stats(&all);
+    std::fs::write(out.join("stats.json"), serde_json::to_string_pretty(&st)?)?;
+    if show_stats {
+        print_stats(&st);
+    }
+    Ok(st)
+}

@@ -1,0 +1,112 @@
+//! `pidrive synth` / `pidrive preview` end to end, and the shard reader's failure modes.
+
+use pidrive_data::{Manifest, SplitReader};
+use std::path::Path;
+use std::process::Command;
+
+fn pidrive() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_pidrive"))
+}
+
+fn synth(out: &Path, seed: u64) {
+    let status = pidrive()
+        .args(["synth", "--out", out.to_str().unwrap(), "--train", "40", "--val", "8", "--test", "12"])
+        .args(["--seed", &seed.to_string(), "--width", "32", "--height", "32", "--threads", "2"])
+        .status()
+        .unwrap();
+    assert!(status.success());
+}
+
+fn files(dir: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut out = Vec::new();
+    for split in ["train", "val", "test"] {
+        let mut names: Vec<_> = std::fs::read_dir(dir.join(split)).unwrap().map(|e| e.unwrap().path()).collect();
+        names.sort();
+        for p in names {
+            out.push((p.file_name().unwrap().to_string_lossy().into_owned(), std::fs::read(&p).unwrap()));
+        }
+    }
+    out.push(("manifest.json".into(), std::fs::read(dir.join("manifest.json")).unwrap()));
+    out
+}
+
+#[test]
+fn same_seed_gives_byte_identical_shards() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (a, b, c) = (tmp.path().join("a"), tmp.path().join("b"), tmp.path().join("c"));
+    synth(&a, 5);
+    synth(&b, 5);
+    synth(&c, 6);
+    let (fa, fb, fc) = (files(&a), files(&b), files(&c));
+    assert_eq!(fa.len(), 4);
+    assert!(fa == fb, "same seed, different bytes");
+    assert!(fa[0].1 != fc[0].1, "different seeds, same shard");
+
+    // Random access agrees with the streaming iterator; splits are fixed and sized as asked.
+    let manifest = Manifest::load(&a).unwrap();
+    assert_eq!(manifest.splits["test"].rows, 12);
+    let mut reader = SplitReader::open(&a, "train").unwrap();
+    let streamed: Vec<_> = reader.iter().map(|s| s.unwrap()).collect();
+    assert_eq!(streamed.len(), 40);
+    for i in [0, 17, 31, 39, 3] {
+        assert_eq!(reader.get(i).unwrap(), streamed[i]);
+    }
+    assert_eq!(streamed[17].clip_id, "synth-train-000017");
+    assert!(reader.get(40).is_err());
+
+    // Readable from Python with pyarrow/pandas (installed by .ci/run).
+    let script = format!(
+        "import pandas as pd, json\n\
+         df = pd.read_parquet('{}')\n\
+         assert len(df) == 40, len(df)\n\
+         assert all(len(x) == 64 for x in df.future_x) and all(len(x) == 16 for x in df.history_y)\n\
+         assert df.image_png[0][:4] == b'\\x89PNG'\n\
+         scene = json.loads(df.scene_json[0]); assert 'drivable_area' in scene and 'agents' in scene\n\
+         print(df.command.value_counts().to_dict())",
+        a.join("train/shard-00000.parquet").display()
+    );
+    let py = Command::new("python3").args(["-c", &script]).output().expect("python3 runs");
+    assert!(py.status.success(), "pandas could not read the shard: {}", String::from_utf8_lossy(&py.stderr));
+
+    // A preview of a clip.
+    let png = tmp.path().join("preview.png");
+    let status = pidrive()
+        .args(["preview", a.to_str().unwrap(), "--clip", "synth-test-000003", "--out", png.to_str().unwrap()])
+        .status()
+        .unwrap();
+    assert!(status.success());
+    assert_eq!(&std::fs::read(&png).unwrap()[..4], b"\x89PNG");
+}
+
+#[test]
+fn a_truncated_shard_is_a_clear_error_naming_the_file() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("d");
+    synth(&dir, 1);
+    let shard = dir.join("val/shard-00000.parquet");
+    let bytes = std::fs::read(&shard).unwrap();
+    std::fs::write(&shard, &bytes[..bytes.len() / 2]).unwrap();
+    let err = SplitReader::open(&dir, "val").err().expect("truncated shard must not open").to_string();
+    assert!(err.contains("val/shard-00000.parquet") && err.contains("truncated or corrupt"), "{err}");
+}
+
+#[test]
+fn a_corrupt_row_is_a_clear_error_naming_file_and_row() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("d");
+    synth(&dir, 2);
+    let reader = SplitReader::open(&dir, "test").unwrap();
+    let mut samples: Vec<_> = reader.iter().map(|s| s.unwrap()).collect();
+    samples[7].image_png = b"not a png".to_vec();
+    let shard = dir.join("test/shard-00000.parquet");
+    pidrive_data::shard::write_shard(&shard, &samples).unwrap();
+    let mut reader = SplitReader::open(&dir, "test").unwrap();
+    assert!(reader.get(2).is_err(), "row 2 shares row group 0 with the bad row, so the group fails");
+    let err = reader.iter().find_map(|s| s.err()).expect("the stream reports the bad row").to_string();
+    assert!(err.contains("test/shard-00000.parquet") && err.contains("row 7") && err.contains("not a PNG"), "{err}");
+
+    // A shard replaced by one with fewer rows than the manifest records.
+    pidrive_data::shard::write_shard(&shard, &samples[..5]).unwrap();
+    let err = SplitReader::open(&dir, "test").err().unwrap().to_string();
+    assert!(err.contains("has 5 rows but the manifest says 12"), "{err}");
+}

@@ -1,0 +1,95 @@
+//! The synthetic world's must-shows: labels are intent, the expert is safe, output is seeded.
+
+use pidrive_core::reward::{DacMode, dac, ttc};
+use pidrive_core::scene::Command;
+use pidrive_sim::scenario::{ScenarioConfig, generate};
+use pidrive_sim::{ScenarioKind, SynthConfig, synthesize};
+
+fn cfg(kind: Option<ScenarioKind>, bend_radius_m: Option<f64>) -> SynthConfig {
+    let scenario = ScenarioConfig { force_kind: kind, bend_radius_m, ..Default::default() };
+    SynthConfig { camera: pidrive_sim::Camera::new(48, 48, 70.0), scenario, ..Default::default() }
+}
+
+#[test]
+fn a_junction_turn_is_labelled_turn_and_a_bend_of_the_same_curvature_is_follow_lane() {
+    for (kind, command) in
+        [(ScenarioKind::JunctionLeft, Command::TurnLeft), (ScenarioKind::JunctionRight, Command::TurnRight)]
+    {
+        let (turn, turn_stats) = synthesize(11, "turn", "test", &cfg(Some(kind), None)).unwrap();
+        assert_eq!(turn.command, command);
+        // The same radius on an open road, no junction: a bend, whatever its sharpness.
+        let radius = turn_stats.min_route_radius_m.max(8.0);
+        let (bend, bend_stats) = synthesize(11, "bend", "test", &cfg(Some(ScenarioKind::Bend), Some(radius))).unwrap();
+        assert_eq!(bend_stats.scenario, "bend");
+        assert!((bend_stats.min_route_radius_m - radius).abs() < 1e-9, "{} vs {radius}", bend_stats.min_route_radius_m);
+        assert_eq!(bend.command, Command::FollowLane, "bend of radius {radius:.1} m");
+    }
+    // The planner's labels do not look at the future path: a scenario's command comes from its
+    // route manoeuvres alone.
+    let sc = generate(5, Some(ScenarioKind::Bend), &ScenarioConfig::default());
+    assert!(sc.manoeuvres.is_empty());
+    assert_eq!(sc.command_at(0.0), Command::FollowLane);
+}
+
+#[test]
+fn the_expert_never_collides_or_leaves_the_road() {
+    // Checked on the stored data, independently of the simulator's own rejection test.
+    let c = cfg(None, None);
+    let mut redraws = 0;
+    for i in 0..40u64 {
+        let (s, stats) = synthesize(1000 + i, &format!("c{i}"), "test", &c).unwrap();
+        redraws += stats.attempts - 1;
+        let (_, _, collision) = ttc(&s.future, &s.scene, 1.0);
+        assert!(!collision, "clip {i} ({}) collides", s.scenario);
+        assert_eq!(dac(&s.future, &s.scene, DacMode::Waypoints), 1.0, "clip {i} ({}) leaves the road", s.scenario);
+    }
+    // Redraws happen (and are reported by --stats) but must stay rare.
+    assert!(redraws <= 8, "{redraws} redraws in 40 clips");
+}
+
+#[test]
+fn the_same_seed_gives_the_same_clip() {
+    let c = cfg(None, None);
+    let (a, _) = synthesize(77, "x", "train", &c).unwrap();
+    let (b, _) = synthesize(77, "x", "train", &c).unwrap();
+    assert_eq!(a, b);
+    let (other, _) = synthesize(78, "x", "train", &c).unwrap();
+    assert_ne!(a.future, other.future);
+}
+
+#[test]
+fn every_scenario_kind_synthesises() {
+    for kind in ScenarioKind::ALL {
+        let (s, _) = synthesize(3, "k", "train", &cfg(Some(kind), None)).unwrap();
+        assert_eq!(s.history.len(), 16);
+        assert_eq!(s.future.len(), 64);
+        assert_eq!(s.actions.len(), 64);
+        assert_eq!(s.scenario, kind.as_str());
+    }
+}
+
+#[test]
+fn closed_loop_stepping_reports_a_collision_with_a_stopped_car() {
+    use pidrive_sim::world::{EgoMotion, World};
+    let sc = generate(9, Some(ScenarioKind::StoppedVehicle), &ScenarioConfig::default());
+    let mut world = World::new(sc.network.clone(), sc.vehicles.clone(), sc.ego, sc.route.clone());
+    let mut hit = None;
+    let mut last = None;
+    for _ in 0..400 {
+        // Drive straight on at constant speed, ignoring the parked car.
+        let r = world.step(
+            EgoMotion::Control {
+                accel_mps2: 0.0,
+                curvature_per_m: world.route.curvature_at(world.ego_on_route().s_m, 3.0),
+            },
+            0.1,
+        );
+        if r.collision.is_some() {
+            hit = r.collision;
+            break;
+        }
+        last = Some(r);
+    }
+    assert!(hit.is_some(), "never hit the parked car; last report {last:?}");
+    assert!(last.unwrap().route_progress_m > 0.0);
+}

@@ -1,0 +1,206 @@
+//! Pictures: the clip preview (camera frame beside a top-down view). Fonts are read from the
+//! system's DejaVu Sans (Debian `fonts-dejavu-core`), registered once for plotters' `ab_glyph`.
+
+use pidrive_core::geometry::{Pose2, Vec2};
+use pidrive_core::sample::Sample;
+use pidrive_core::scene::DrivableArea;
+use plotters::prelude::*;
+use std::path::Path;
+use std::sync::OnceLock;
+
+#[derive(Debug, thiserror::Error)]
+pub enum VizError {
+    #[error("no font: {0} (HINT: apt-get install fonts-dejavu-core, or set PIDRIVE_FONT to a .ttf file)")]
+    Font(String),
+    #[error("decoding the camera frame: {0}")]
+    Png(String),
+    #[error("drawing {path}: {message}")]
+    Draw { path: String, message: String },
+}
+
+const FONT_CANDIDATES: [&str; 3] = [
+    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/TTF/DejaVuSans.ttf",
+];
+
+/// Registers the sans-serif font once.
+pub fn ensure_font() -> Result<(), VizError> {
+    static FONT: OnceLock<Result<(), String>> = OnceLock::new();
+    FONT.get_or_init(|| {
+        let mut candidates: Vec<String> = std::env::var("PIDRIVE_FONT").into_iter().collect();
+        candidates.extend(FONT_CANDIDATES.iter().map(|s| s.to_string()));
+        for path in &candidates {
+            if let Ok(bytes) = std::fs::read(path) {
+                let leaked: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+                return plotters::style::register_font("sans-serif", FontStyle::Normal, leaked)
+                    .map_err(|_| format!("{path} is not a usable font"));
+            }
+        }
+        Err(format!("none of {candidates:?} exists"))
+    })
+    .clone()
+    .map_err(VizError::Font)
+}
+
+/// Decodes an RGB8 PNG into (width, height, pixels).
+pub fn decode_png(bytes: &[u8]) -> Result<(u32, u32, Vec<u8>), VizError> {
+    let decoder = png::Decoder::new(std::io::Cursor::new(bytes));
+    let mut reader = decoder.read_info().map_err(|e| VizError::Png(e.to_string()))?;
+    let mut buf = vec![0; reader.output_buffer_size()];
+    let info = reader.next_frame(&mut buf).map_err(|e| VizError::Png(e.to_string()))?;
+    buf.truncate(info.buffer_size());
+    let rgb = match info.color_type {
+        png::ColorType::Rgb => buf,
+        png::ColorType::Rgba => buf.chunks_exact(4).flat_map(|p| [p[0], p[1], p[2]]).collect(),
+        other => return Err(VizError::Png(format!("unsupported colour type {other:?}"))),
+    };
+    Ok((info.width, info.height, rgb))
+}
+
+/// Nearest-neighbour upscale to `size × size`.
+fn upscale(w: u32, h: u32, rgb: &[u8], size: u32) -> Vec<u8> {
+    let mut out = Vec::with_capacity((size * size * 3) as usize);
+    for y in 0..size {
+        for x in 0..size {
+            let (sx, sy) = ((x * w / size) as usize, (y * h / size) as usize);
+            let i = (sy * w as usize + sx) * 3;
+            out.extend_from_slice(&rgb[i..i + 3]);
+        }
+    }
+    out
+}
+
+/// Top-down coordinates: lateral to the right of the picture is −y; forward is up.
+fn td(p: Vec2) -> (f64, f64) {
+    (-p.y, p.x)
+}
+
+/// Draws a sample's camera frame beside a top-down view of its scene, history and future.
+pub fn preview(sample: &Sample, out: &Path) -> Result<(), VizError> {
+    ensure_font()?;
+    let draw_err = |e: String| VizError::Draw { path: out.display().to_string(), message: e };
+    let panel = 512u32;
+    let root = BitMapBackend::new(out, (panel * 2, panel + 40)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| draw_err(e.to_string()))?;
+    let title = format!(
+        "{}  ·  command: {}  ·  {}  ·  {}  ·  v0 {:.1} m/s",
+        sample.clip_id,
+        sample.command,
+        sample.scenario,
+        if sample.is_night { "night" } else { "day" },
+        sample.v0_mps
+    );
+    root.draw(&Text::new(title, (10, 10), ("sans-serif", 20).into_font())).map_err(|e| draw_err(e.to_string()))?;
+    let (left, right) = root.margin(40, 0, 0, 0).split_horizontally(panel);
+
+    let (w, h, rgb) = decode_png(&sample.image_png)?;
+    let big = upscale(w, h, &rgb, panel);
+    let element: BitMapElement<_> = BitMapElement::with_owned_buffer((0, 0), (panel, panel), big)
+        .ok_or_else(|| draw_err("camera buffer size".into()))?;
+    left.draw(&element).map_err(|e| draw_err(e.to_string()))?;
+
+    // Extent: the future and history, with margins.
+    let pts: Vec<(f64, f64)> = sample.history.iter().chain(&sample.future).map(|p| td(p.position())).collect();
+    let (mut x0, mut x1, mut y0, mut y1) = (-20.0f64, 20.0f64, -25.0f64, 30.0f64);
+    for (x, y) in &pts {
+        x0 = x0.min(*x - 15.0);
+        x1 = x1.max(*x + 15.0);
+        y0 = y0.min(*y - 15.0);
+        y1 = y1.max(*y + 15.0);
+    }
+    let span = (x1 - x0).max(y1 - y0);
+    let (cx, cy) = ((x0 + x1) / 2.0, (y0 + y1) / 2.0);
+    let mut chart = ChartBuilder::on(&right)
+        .margin(10)
+        .x_label_area_size(30)
+        .y_label_area_size(40)
+        .build_cartesian_2d(cx - span / 2.0..cx + span / 2.0, cy - span / 2.0..cy + span / 2.0)
+        .map_err(|e| draw_err(e.to_string()))?;
+    chart
+        .configure_mesh()
+        .x_desc("← left   lateral (m)   right →")
+        .y_desc("forward (m)")
+        .light_line_style(WHITE)
+        .draw()
+        .map_err(|e| draw_err(e.to_string()))?;
+
+    let road = RGBColor(200, 200, 200);
+    match &sample.scene.drivable_area {
+        DrivableArea::Polygons { polygons } => {
+            for poly in polygons {
+                let p: Vec<(f64, f64)> = poly.points.iter().map(|v| td(*v)).collect();
+                chart
+                    .draw_series(std::iter::once(Polygon::new(p, road.filled())))
+                    .map_err(|e| draw_err(e.to_string()))?;
+            }
+        }
+        DrivableArea::Corridor { centreline, half_width_m, .. } => {
+            let p: Vec<(f64, f64)> = centreline.points.iter().map(|v| td(*v)).collect();
+            let stroke = ((*half_width_m * 2.0) * panel as f64 / span) as u32;
+            chart
+                .draw_series(std::iter::once(PathElement::new(p, road.stroke_width(stroke.max(1)))))
+                .map_err(|e| draw_err(e.to_string()))?;
+        }
+    }
+    if let Some(lane) = &sample.scene.lane_reference {
+        let p: Vec<(f64, f64)> = lane.points.iter().map(|v| td(*v)).collect();
+        chart
+            .draw_series(std::iter::once(PathElement::new(p, RGBColor(150, 150, 150).stroke_width(1))))
+            .map_err(|e| draw_err(e.to_string()))?
+            .label("lane reference");
+    }
+    let route: Vec<(f64, f64)> = sample.scene.route.points.iter().map(|v| td(*v)).collect();
+    chart
+        .draw_series(std::iter::once(PathElement::new(route, RGBColor(120, 120, 220).stroke_width(2))))
+        .map_err(|e| draw_err(e.to_string()))?
+        .label("route")
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RGBColor(120, 120, 220)));
+    let footprint = |pose: Pose2, l: f64, w: f64| -> Vec<(f64, f64)> {
+        let b = pidrive_core::geometry::OrientedBox {
+            centre: pose.position(),
+            heading: pose.heading,
+            length_m: l,
+            width_m: w,
+        };
+        b.corners().iter().map(|c| td(*c)).collect()
+    };
+    for agent in &sample.scene.agents {
+        let trail: Vec<(f64, f64)> = agent.poses.iter().map(|p| td(p.position())).collect();
+        chart
+            .draw_series(std::iter::once(PathElement::new(trail, RGBColor(230, 150, 120).stroke_width(1))))
+            .map_err(|e| draw_err(e.to_string()))?;
+        chart
+            .draw_series(std::iter::once(Polygon::new(
+                footprint(agent.poses[0], agent.length_m, agent.width_m),
+                RGBColor(220, 80, 60).filled(),
+            )))
+            .map_err(|e| draw_err(e.to_string()))?;
+    }
+    let ego = sample.scene.ego.footprint(Pose2::default());
+    let ego_box: Vec<(f64, f64)> = ego.corners().iter().map(|c| td(*c)).collect();
+    chart
+        .draw_series(std::iter::once(Polygon::new(ego_box, RGBColor(40, 40, 40).filled())))
+        .map_err(|e| draw_err(e.to_string()))?;
+    let history: Vec<(f64, f64)> = sample.history.iter().map(|p| td(p.position())).collect();
+    chart
+        .draw_series(std::iter::once(PathElement::new(history, BLUE.stroke_width(3))))
+        .map_err(|e| draw_err(e.to_string()))?
+        .label("history 1.6 s")
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLUE));
+    let mut future: Vec<(f64, f64)> = vec![(0.0, 0.0)];
+    future.extend(sample.future.iter().map(|p| td(p.position())));
+    chart
+        .draw_series(std::iter::once(PathElement::new(future, GREEN.stroke_width(3))))
+        .map_err(|e| draw_err(e.to_string()))?
+        .label("future 6.4 s")
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], GREEN));
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()
+        .map_err(|e| draw_err(e.to_string()))?;
+    root.present().map_err(|e| draw_err(e.to_string()))?;
+    Ok(())
+}
