@@ -5,7 +5,7 @@ use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use pidrive_core::kinematics::DT_S;
 use pidrive_core::metrics::{dynamics, rms};
-use pidrive_core::reward::{MetaActionThresholds, infer_meta_action};
+use pidrive_core::reward::{DacMode, MetaActionThresholds, dac, infer_meta_action, ttc};
 use pidrive_core::sample::Sample;
 use pidrive_data::{Manifest, SplitWriter};
 use pidrive_sim::{ClipStats, SynthConfig, mix_seed, synthesize};
@@ -100,6 +100,10 @@ pub struct SynthStats {
     pub scenario_redraws: usize,
     pub rejected_collision: usize,
     pub rejected_off_road: usize,
+    /// Re-checked on the stored clips with `core`'s reward geometry: expert futures that overlap
+    /// an agent, and that leave the drivable area. Both must be zero.
+    pub stored_collisions: usize,
+    pub stored_off_road: usize,
     pub turn_radius_m: Option<Summary>,
     pub bend_radius_m: Option<Summary>,
     pub speed_mps: Option<Summary>,
@@ -129,6 +133,8 @@ pub fn stats(clips: &[(Sample, ClipStats)]) -> SynthStats {
                 bend_r.push(cs.min_route_radius_m);
             }
         }
+        s.stored_collisions += ttc(&sample.future, &sample.scene, 1.0).2 as usize;
+        s.stored_off_road += (dac(&sample.future, &sample.scene, DacMode::Waypoints) < 1.0) as usize;
         let d = dynamics(&sample.future, DT_S);
         speed.extend_from_slice(&d.lon_speed_mps);
         accel.extend(sample.actions.iter().map(|a| a[0]));
@@ -156,8 +162,14 @@ pub fn stats(clips: &[(Sample, ClipStats)]) -> SynthStats {
 pub fn print_stats(s: &SynthStats) {
     println!("\n## Synthetic data statistics ({} clips)\n", s.clips);
     println!(
-        "night fraction {:.2}; scenario redraws {} (collision {}, off-road {})",
-        s.night_fraction, s.scenario_redraws, s.rejected_collision, s.rejected_off_road
+        "night fraction {:.2}; scenario redraws {} (expert collided {}, left the road {}); \
+         stored clips re-checked: {} collisions, {} off-road",
+        s.night_fraction,
+        s.scenario_redraws,
+        s.rejected_collision,
+        s.rejected_off_road,
+        s.stored_collisions,
+        s.stored_off_road
     );
     println!("\n| command | clips | share | GT executes it |\n|---|---:|---:|---:|");
     for (c, n) in &s.commands {

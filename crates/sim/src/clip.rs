@@ -20,7 +20,8 @@ pub struct SynthConfig {
     pub scenario: ScenarioConfig,
     /// Scenario redraws before a clip is given up on (an error, not a skip).
     pub max_attempts: u32,
-    /// Radius around the ego at t0 of the scene context stored with a sample.
+    /// Radius around the ego at t0 of the scene context stored with a sample: 6.4 s at 25 m/s
+    /// plus a margin, so every future waypoint lies inside the stored drivable area.
     pub context_radius_m: f64,
 }
 
@@ -30,7 +31,7 @@ impl Default for SynthConfig {
             camera: Camera::new(224, 224, 70.0),
             scenario: ScenarioConfig::default(),
             max_attempts: 30,
-            context_radius_m: 130.0,
+            context_radius_m: 170.0,
         }
     }
 }
