@@ -1,2 +1,15 @@
-//! π0.5 on burn. See `config.rs` for the presets; the network itself arrives with issue 4.
+//! π0.5 on burn (SPEC §3): `config` (presets), `vision` (SigLIP), `gemma` (decoder layers),
+//! `pi05` (the joint model: embed_prefix, compute_loss, prefix_cache, denoise_step,
+//! sample_actions), `nn` (blocks), `weights` (LeRobot checkpoint layout), `prompt` (tokenizers).
 pub mod config;
+pub mod gemma;
+pub mod nn;
+pub mod parity;
+pub mod pi05;
+pub mod prompt;
+pub mod vision;
+pub mod weights;
+
+pub use config::{GemmaConfig, Pi05Config, VisionConfig};
+pub use pi05::{Observation, Pi05};
+pub use weights::Weights;

@@ -1,0 +1,207 @@
+//! The π0.5 prompt and its tokenizers.
+//!
+//! openpi `PaligemmaTokenizer.tokenize` with a discrete state: the normalised state is cut into
+//! 256 bins, `np.digitize(state, np.linspace(-1, 1, 257)[:-1]) - 1`, and written into
+//! `Task: <command>, State: <b1> <b2> …;\nAction: `, tokenized with BOS and padded to a fixed
+//! length. Values outside [−1, 1] are clipped first (digitize would give −1 below −1).
+//!
+//! Two tokenizers behind one trait: the real PaliGemma SentencePiece tokenizer from a
+//! user-supplied `tokenizer.json` (the `tokenizers` crate), and a small built-in word-level
+//! vocabulary for the small presets, whose ids never exceed `BuiltinVocab::SIZE`.
+
+use std::path::Path;
+
+pub const STATE_BINS: usize = 256;
+
+/// The bin of a normalised value in [−1, 1], as openpi's `np.digitize(...) − 1`.
+pub fn discretize(x: f64) -> usize {
+    let x = if x.is_nan() { 0.0 } else { x.clamp(-1.0, 1.0) };
+    // bins[i] = −1 + 2i/256 for i in 0..256; digitize returns #{bins ≤ x}.
+    let count = ((x + 1.0) * STATE_BINS as f64 / 2.0).floor() as i64 + 1;
+    (count.clamp(1, STATE_BINS as i64) - 1) as usize
+}
+
+/// `Task: <command>, State: <bins>;\nAction: ` (openpi's text normalisation: trim, `_` and
+/// newlines to spaces).
+pub fn prompt_text(command: &str, normalised_state: &[f64]) -> String {
+    let cleaned = command.trim().replace('_', " ").replace('\n', " ");
+    let bins: Vec<String> = normalised_state.iter().map(|v| discretize(*v).to_string()).collect();
+    format!("Task: {cleaned}, State: {};\nAction: ", bins.join(" "))
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum TokenizerError {
+    #[error("loading tokenizer {path}: {message}")]
+    Load { path: String, message: String },
+    #[error("tokenizing {text:?}: {message}")]
+    Encode { text: String, message: String },
+    #[error("prompt needs {need} tokens but the maximum is {max}; raise max_tokens")]
+    TooLong { need: usize, max: usize },
+}
+
+/// Token ids and a validity mask of a fixed length.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Tokens {
+    pub ids: Vec<u32>,
+    pub mask: Vec<bool>,
+}
+
+pub trait Tokenizer: Send + Sync {
+    /// Ids of `text` with the BOS token first, no padding.
+    fn encode_with_bos(&self, text: &str) -> Result<Vec<u32>, TokenizerError>;
+    fn pad_id(&self) -> u32;
+    fn vocab_size(&self) -> usize;
+
+    /// Encodes and pads to `max_tokens` (openpi pads on the right with mask false).
+    fn encode_padded(&self, text: &str, max_tokens: usize) -> Result<Tokens, TokenizerError> {
+        let mut ids = self.encode_with_bos(text)?;
+        if ids.len() > max_tokens {
+            return Err(TokenizerError::TooLong { need: ids.len(), max: max_tokens });
+        }
+        let mut mask = vec![true; ids.len()];
+        mask.resize(max_tokens, false);
+        ids.resize(max_tokens, self.pad_id());
+        Ok(Tokens { ids, mask })
+    }
+}
+
+/// The built-in vocabulary: specials, the prompt's words and punctuation, and the 256 bins.
+pub struct BuiltinVocab {
+    words: Vec<String>,
+}
+
+impl BuiltinVocab {
+    pub const PAD: u32 = 0;
+    pub const BOS: u32 = 1;
+    pub const UNK: u32 = 2;
+    const WORDS: [&'static str; 18] = [
+        "Task:", "State:", "Action:", ",", ";", "\n", "follow", "lane", "turn", "left", "right", "change", "drive",
+        "stop", "go", "straight", "keep", "the",
+    ];
+    /// 3 specials + 18 words + 256 bins.
+    pub const SIZE: usize = 3 + 18 + STATE_BINS;
+
+    pub fn new() -> Self {
+        let mut words: Vec<String> = ["<pad>", "<bos>", "<unk>"].iter().map(|s| s.to_string()).collect();
+        words.extend(Self::WORDS.iter().map(|s| s.to_string()));
+        words.extend((0..STATE_BINS).map(|b| b.to_string()));
+        Self { words }
+    }
+
+    fn id(&self, word: &str) -> u32 {
+        self.words.iter().position(|w| w == word).map_or(Self::UNK, |i| i as u32)
+    }
+
+    pub fn word(&self, id: u32) -> &str {
+        self.words.get(id as usize).map_or("<unk>", String::as_str)
+    }
+}
+
+impl Default for BuiltinVocab {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl Tokenizer for BuiltinVocab {
+    fn encode_with_bos(&self, text: &str) -> Result<Vec<u32>, TokenizerError> {
+        let mut ids = vec![Self::BOS];
+        // Split on spaces, keeping ',' ';' and '\n' as their own tokens.
+        let spaced = text.replace(',', " , ").replace(';', " ; ").replace('\n', " \n ");
+        for piece in spaced.split(' ').filter(|p| !p.is_empty()) {
+            ids.push(self.id(piece));
+        }
+        Ok(ids)
+    }
+
+    fn pad_id(&self) -> u32 {
+        Self::PAD
+    }
+
+    fn vocab_size(&self) -> usize {
+        Self::SIZE
+    }
+}
+
+/// The real PaliGemma tokenizer (or any HF `tokenizer.json`): BOS id 2, PAD id 0 in PaliGemma.
+pub struct HfTokenizer {
+    inner: tokenizers::Tokenizer,
+    bos_id: u32,
+    pad_id: u32,
+}
+
+impl HfTokenizer {
+    pub fn from_file(path: &Path) -> Result<Self, TokenizerError> {
+        let inner = tokenizers::Tokenizer::from_file(path)
+            .map_err(|e| TokenizerError::Load { path: path.display().to_string(), message: e.to_string() })?;
+        let bos_id = inner.token_to_id("<bos>").unwrap_or(2);
+        let pad_id = inner.token_to_id("<pad>").unwrap_or(0);
+        Ok(Self { inner, bos_id, pad_id })
+    }
+}
+
+impl Tokenizer for HfTokenizer {
+    fn encode_with_bos(&self, text: &str) -> Result<Vec<u32>, TokenizerError> {
+        let enc = self
+            .inner
+            .encode(text, false)
+            .map_err(|e| TokenizerError::Encode { text: text.into(), message: e.to_string() })?;
+        let mut ids = vec![self.bos_id];
+        ids.extend_from_slice(enc.get_ids());
+        Ok(ids)
+    }
+
+    fn pad_id(&self) -> u32 {
+        self.pad_id
+    }
+
+    fn vocab_size(&self) -> usize {
+        self.inner.get_vocab_size(true)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn digitize_matches_numpy() {
+        // np.digitize(x, np.linspace(-1, 1, 257)[:-1]) - 1 for these x (computed by hand:
+        // bin = floor((x + 1) * 128), clipped to [0, 255]).
+        for (x, bin) in [
+            (-1.0, 0),
+            (-0.999, 0),
+            (-0.99, 1),
+            (0.0, 128),
+            (0.5, 192),
+            (0.9921875, 255),
+            (1.0, 255),
+            (3.0, 255),
+            (-7.0, 0),
+        ] {
+            assert_eq!(discretize(x), bin, "x = {x}");
+        }
+    }
+
+    #[test]
+    fn prompt_has_the_openpi_shape() {
+        let p = prompt_text("turn_left", &[0.0, -1.0, 1.0]);
+        assert_eq!(p, "Task: turn left, State: 128 0 255;\nAction: ");
+    }
+
+    #[test]
+    fn builtin_vocab_tokenizes_every_prompt_word_and_pads() {
+        let v = BuiltinVocab::new();
+        let t = v.encode_padded(&prompt_text("change lane right", &[0.1, 0.2, -0.3, 0.9]), 24).unwrap();
+        assert_eq!(t.ids[0], BuiltinVocab::BOS);
+        let n = t.mask.iter().filter(|m| **m).count();
+        assert!(
+            t.ids[..n].iter().all(|id| *id != BuiltinVocab::UNK),
+            "{:?}",
+            t.ids.iter().map(|i| v.word(*i)).collect::<Vec<_>>()
+        );
+        assert!(t.ids[n..].iter().all(|id| *id == BuiltinVocab::PAD));
+        assert!((t.ids.iter().max().copied().unwrap() as usize) < BuiltinVocab::SIZE);
+        assert!(v.encode_padded("Task: drive", 2).is_err());
+    }
+}

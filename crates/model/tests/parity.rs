@@ -1,0 +1,29 @@
+//! Parity with LeRobot 0.4.4's PyTorch PI05 on a committed golden fixture
+//! (scripts/gen_parity_fixture.py: every weight randomised, one masked image, padded tokens).
+
+use burn::prelude::*;
+use pidrive_model::parity::{max_relative_error, run};
+use pidrive_model::weights::read_safetensors;
+use std::path::PathBuf;
+
+fn fixture(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/parity_tiny").join(name)
+}
+
+#[test]
+fn loss_and_sampled_actions_match_lerobot_within_1e_4() {
+    let device = Device::flex();
+    let (loss, sampled) =
+        run(&fixture("config.json"), &fixture("weights.safetensors"), &fixture("inputs.safetensors"), &device).unwrap();
+    let golden = read_safetensors(&fixture("outputs.safetensors")).unwrap();
+    let (loss_shape, loss_ref) = &golden["loss"];
+    let (sample_shape, sample_ref) = &golden["sampled_actions"];
+    assert_eq!(&loss.dims().to_vec(), loss_shape);
+    assert_eq!(&sampled.dims().to_vec(), sample_shape);
+    let loss: Vec<f32> = loss.try_into_vec_as().unwrap();
+    let sampled: Vec<f32> = sampled.try_into_vec_as().unwrap();
+    let (e_loss, e_sample) = (max_relative_error(&loss, loss_ref), max_relative_error(&sampled, sample_ref));
+    println!("parity: loss rel err {e_loss:.2e}, sampled rel err {e_sample:.2e}");
+    assert!(e_loss < 1e-4, "loss relative error {e_loss}");
+    assert!(e_sample < 1e-4, "sampled actions relative error {e_sample}");
+}
