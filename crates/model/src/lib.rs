@@ -2,6 +2,7 @@
 //! `pi05` (the joint model: embed_prefix, compute_loss, prefix_cache, denoise_step,
 //! sample_actions), `nn` (blocks), `weights` (LeRobot checkpoint layout), `prompt` (tokenizers).
 pub mod config;
+pub mod finetune;
 pub mod gemma;
 pub mod nn;
 pub mod parity;

@@ -10,7 +10,6 @@ use crate::config::Pi05Config;
 use crate::pi05::{Observation, Pi05};
 use crate::weights::{Export, Weights, WeightsError, read_safetensors};
 use burn::prelude::*;
-use std::collections::BTreeMap;
 use std::path::Path;
 
 #[derive(Debug, thiserror::Error)]
@@ -23,7 +22,7 @@ pub enum ParityError {
     Inputs(String),
 }
 
-type Map = BTreeMap<String, (Vec<usize>, Vec<f32>)>;
+type Map = crate::weights::TensorMap;
 
 fn get<'a>(map: &'a Map, key: &str) -> Result<&'a (Vec<usize>, Vec<f32>), ParityError> {
     map.get(key).ok_or_else(|| ParityError::Inputs(format!("missing tensor {key:?}")))

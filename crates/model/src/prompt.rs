@@ -24,7 +24,7 @@ pub fn discretize(x: f64) -> usize {
 /// `Task: <command>, State: <bins>;\nAction: ` (openpi's text normalisation: trim, `_` and
 /// newlines to spaces).
 pub fn prompt_text(command: &str, normalised_state: &[f64]) -> String {
-    let cleaned = command.trim().replace('_', " ").replace('\n', " ");
+    let cleaned = command.trim().replace(['_', '\n'], " ");
     let bins: Vec<String> = normalised_state.iter().map(|v| discretize(*v).to_string()).collect();
     format!("Task: {cleaned}, State: {};\nAction: ", bins.join(" "))
 }

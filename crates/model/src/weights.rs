@@ -46,9 +46,17 @@ pub enum Init {
     Ones,
 }
 
+/// Tensors by checkpoint key: shape and values (f32, row-major).
+pub type TensorMap = BTreeMap<String, (Vec<usize>, Vec<f32>)>;
+
 enum Source {
-    File(BTreeMap<String, (Vec<usize>, Vec<f32>)>),
-    Random(RefCell<ChaCha8Rng>),
+    File(TensorMap),
+    /// `all`: ignore the structural init (zero gates, unit norms) and draw every tensor
+    /// ~ U(±1/√fan_in) — for tests, where zero adaRMS gates would hide bugs.
+    Random {
+        rng: Box<RefCell<ChaCha8Rng>>,
+        all: bool,
+    },
 }
 
 pub struct Weights {
@@ -66,7 +74,7 @@ pub fn param_id(key: &str) -> ParamId {
     ParamId::from(h)
 }
 
-pub fn read_safetensors(path: &Path) -> Result<BTreeMap<String, (Vec<usize>, Vec<f32>)>, WeightsError> {
+pub fn read_safetensors(path: &Path) -> Result<TensorMap, WeightsError> {
     let io = |m: String| WeightsError::Io { path: path.display().to_string(), message: m };
     let bytes = std::fs::read(path).map_err(|e| io(e.to_string()))?;
     let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| io(format!("not a safetensors file: {e}")))?;
@@ -125,7 +133,7 @@ impl Weights {
     /// The text embedding is tied to the language-model head: `pi05_base` stores it only as
     /// `…paligemma.lm_head.weight` (LeRobot #2307), other exports as `…embed_tokens.weight`, some
     /// under both. Either is accepted and read as the `lm_head` name.
-    pub fn from_map(mut map: BTreeMap<String, (Vec<usize>, Vec<f32>)>, device: &Device) -> Self {
+    pub fn from_map(mut map: TensorMap, device: &Device) -> Self {
         let (tied, alias) = (crate::pi05::EMBED_KEY, crate::pi05::EMBED_ALIAS_KEY);
         if !map.contains_key(tied)
             && let Some(v) = map.remove(alias)
@@ -142,8 +150,17 @@ impl Weights {
     }
 
     pub fn random(seed: u64, device: &Device) -> Self {
+        Self::random_with(seed, device, false)
+    }
+
+    /// Every tensor random, gates and norms included (tests and benchmarks).
+    pub fn random_all(seed: u64, device: &Device) -> Self {
+        Self::random_with(seed, device, true)
+    }
+
+    fn random_with(seed: u64, device: &Device, all: bool) -> Self {
         Self {
-            source: Source::Random(RefCell::new(ChaCha8Rng::seed_from_u64(seed))),
+            source: Source::Random { rng: Box::new(RefCell::new(ChaCha8Rng::seed_from_u64(seed))), all },
             device: device.clone(),
             used: Default::default(),
             missing: Default::default(),
@@ -175,9 +192,11 @@ impl Weights {
                     Ok(vec![0.0; shape.iter().product()])
                 }
             },
-            Source::Random(rng) => {
+            Source::Random { rng, all } => {
                 let n: usize = shape.iter().product();
                 let mut rng = rng.borrow_mut();
+                let init =
+                    if *all { Init::FanIn(if shape.len() > 1 { shape[shape.len() - 1] } else { 16 }) } else { init };
                 Ok(match init {
                     Init::Zeros => vec![0.0; n],
                     Init::Ones => vec![1.0; n],
@@ -218,7 +237,7 @@ impl Weights {
                 let used = self.used.borrow();
                 map.keys().filter(|k| !used.contains(*k)).cloned().collect()
             }
-            Source::Random(_) => vec![],
+            Source::Random { .. } => vec![],
         }
     }
 }
@@ -280,7 +299,7 @@ impl<'a> Vb<'a> {
 /// Collects tensors for saving, in checkpoint layout.
 #[derive(Default)]
 pub struct Export {
-    pub tensors: BTreeMap<String, (Vec<usize>, Vec<f32>)>,
+    pub tensors: TensorMap,
 }
 
 impl Export {

@@ -1,0 +1,220 @@
+//! The model's must-shows on the `debug` preset with every weight random (zero adaRMS gates
+//! would make the expert an identity and hide prefix bugs).
+
+use burn::module::{Module, ModuleVisitor, Param};
+use burn::prelude::*;
+use burn::tensor::{Distribution, Gradients};
+use pidrive_model::finetune::{Finetune, param_table};
+use pidrive_model::prompt::{BuiltinVocab, Tokenizer, prompt_text};
+use pidrive_model::weights::{Weights, WeightsError, read_safetensors};
+use pidrive_model::{Observation, Pi05, Pi05Config};
+
+fn model(device: &Device) -> Pi05 {
+    Pi05::new(&Pi05Config::debug(), &Weights::random_all(7, device)).unwrap()
+}
+
+/// Two rows: the second has a masked image; both prompts are padded.
+fn observation(cfg: &Pi05Config, device: &Device, seed: u64) -> Observation {
+    device.seed(seed);
+    let s = cfg.vision.image_size;
+    let vocab = BuiltinVocab::new();
+    let rows = [prompt_text("turn left", &[0.1, -0.4, 0.0, 0.7]), prompt_text("follow lane", &[0.9, 0.0, 0.2, -0.3])];
+    let toks: Vec<_> = rows.iter().map(|r| vocab.encode_padded(r, cfg.max_tokens).unwrap()).collect();
+    Observation {
+        images: vec![Tensor::<4>::random([2, 3, s, s], Distribution::Uniform(-1.0, 1.0), device)],
+        image_masks: vec![vec![true, false]],
+        tokens: toks.iter().map(|t| t.ids.clone()).collect(),
+        token_mask: toks.iter().map(|t| t.mask.clone()).collect(),
+    }
+}
+
+fn actions_like(cfg: &Pi05Config, device: &Device) -> Tensor<3> {
+    Tensor::<3>::random([2, cfg.action_horizon, cfg.action_dim], Distribution::Normal(0.0, 1.0), device)
+}
+
+fn max_abs_diff(a: Tensor<3>, b: Tensor<3>) -> f32 {
+    (a - b).abs().max().into_scalar::<f32>()
+}
+
+#[test]
+fn sampling_with_the_prefix_cache_equals_recomputing_the_prefix() {
+    let device = Device::flex();
+    let m = model(&device);
+    let obs = observation(&m.cfg, &device, 1);
+    let noise = actions_like(&m.cfg, &device);
+    let cached = m.sample_actions(&obs, noise.clone(), 4);
+    let recomputed = m.sample_actions_uncached(&obs, noise, 4);
+    let scale = recomputed.clone().abs().max().into_scalar::<f32>();
+    let diff = max_abs_diff(cached, recomputed);
+    assert!(diff <= 1e-5 * scale.max(1.0), "cached vs uncached differ by {diff} (scale {scale})");
+}
+
+#[test]
+fn the_prefix_never_sees_the_actions() {
+    let device = Device::flex();
+    let m = model(&device);
+    let obs = observation(&m.cfg, &device, 2);
+    let x = actions_like(&m.cfg, &device);
+    let bumped = x.clone().slice_assign([0..2, 5..6, 0..2], Tensor::<3>::full([2, 1, 2], 3.0, &device));
+    let (v1, p1) = m.forward_velocity(&obs, x, &[0.3, 0.8]);
+    let (v2, p2) = m.forward_velocity(&obs, bumped, &[0.3, 0.8]);
+    // Valid prefix rows only: a padding row attends to nothing valid and, as in the reference
+    // (additive −2.4e38 mask), averages every key; nothing downstream reads it.
+    let pad = m.embed_prefix(&obs).pad;
+    let valid: Vec<f32> = pad.iter().flatten().map(|v| *v as u32 as f32).collect();
+    let [b, l, _] = p1.dims();
+    let mask = Tensor::<1>::from_data(TensorData::new(valid, [b * l]), &device).reshape([b, l, 1]);
+    assert_eq!(max_abs_diff(p1 * mask.clone(), p2 * mask), 0.0, "valid prefix outputs changed with an action token");
+    assert!(max_abs_diff(v1, v2) > 1e-4, "the actions do not influence the velocity at all");
+}
+
+#[test]
+fn padding_tokens_and_masked_images_change_nothing() {
+    let device = Device::flex();
+    let m = model(&device);
+    let obs = observation(&m.cfg, &device, 3);
+    let x = actions_like(&m.cfg, &device);
+    let (v, _) = m.forward_velocity(&obs, x.clone(), &[0.5, 0.5]);
+    // Different ids under the padding mask.
+    let mut other = obs.clone();
+    for (ids, mask) in other.tokens.iter_mut().zip(&other.token_mask) {
+        for (id, valid) in ids.iter_mut().zip(mask) {
+            if !valid {
+                *id = 7;
+            }
+        }
+    }
+    let (v_pad, _) = m.forward_velocity(&other, x.clone(), &[0.5, 0.5]);
+    assert!(max_abs_diff(v.clone(), v_pad) < 1e-6);
+    // Different pixels in the masked image (row 1).
+    let s = m.cfg.vision.image_size;
+    let mut masked = obs.clone();
+    masked.images[0] =
+        masked.images[0].clone().slice_assign([1..2, 0..3, 0..s, 0..s], Tensor::<4>::ones([1, 3, s, s], &device));
+    let (v_img, _) = m.forward_velocity(&masked, x.clone(), &[0.5, 0.5]);
+    assert!(max_abs_diff(v.clone(), v_img) < 1e-6);
+    // The same change in a visible image does change the output.
+    let mut seen = obs.clone();
+    seen.images[0] =
+        seen.images[0].clone().slice_assign([0..1, 0..3, 0..s, 0..s], Tensor::<4>::ones([1, 3, s, s], &device));
+    let (v_seen, _) = m.forward_velocity(&seen, x, &[0.5, 0.5]);
+    assert!(max_abs_diff(v, v_seen) > 1e-4);
+}
+
+struct GradCheck<'a> {
+    grads: &'a Gradients,
+    path: Vec<String>,
+    with_grad: Vec<String>,
+    zero_grad: Vec<String>,
+    frozen_with_grad: Vec<String>,
+    frozen: usize,
+}
+
+impl ModuleVisitor for GradCheck<'_> {
+    fn enter_module(&mut self, name: &str, _: &str) {
+        self.path.push(name.into());
+    }
+    fn exit_module(&mut self, _: &str, _: &str) {
+        self.path.pop();
+    }
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let t = param.val();
+        let name = self.path.join(".");
+        let grad = t.grad(self.grads);
+        if t.is_require_grad() {
+            match grad {
+                Some(g) if g.clone().abs().max().into_scalar::<f32>() > 0.0 => self.with_grad.push(name),
+                Some(_) => self.zero_grad.push(name),
+                None => self.zero_grad.push(format!("{name} (none)")),
+            }
+        } else {
+            self.frozen += 1;
+            if grad.is_some() {
+                self.frozen_with_grad.push(name);
+            }
+        }
+    }
+}
+
+#[test]
+fn gradients_reach_every_trainable_parameter_and_no_frozen_one() {
+    let device = Device::flex().autodiff();
+    let cfg = Pi05Config::debug();
+    let m = Pi05::new(&cfg, &Weights::random_all(3, &device))
+        .unwrap()
+        .prepare_finetune(&Finetune::Lora { rank: 4, alpha: 8.0 }, 0);
+    println!("{}", param_table(&m.param_groups(), &Finetune::Lora { rank: 4, alpha: 8.0 }));
+    let obs = observation(&cfg, &device, 4);
+    let loss = m.compute_loss(&obs, actions_like(&cfg, &device), actions_like(&cfg, &device), &[0.4, 0.9]).mean();
+    let grads = loss.backward();
+    let mut check = GradCheck {
+        grads: &grads,
+        path: vec![],
+        with_grad: vec![],
+        zero_grad: vec![],
+        frozen_with_grad: vec![],
+        frozen: 0,
+    };
+    m.visit(&mut check);
+    println!("trainable with gradient: {}, frozen: {}", check.with_grad.len(), check.frozen);
+    // LoRA's A gets an exactly zero gradient at init (B = 0 multiplies it). The last backbone
+    // layer's query, output and MLP projections only produce prefix outputs, which the action
+    // loss never reads (only its keys and values reach the expert): their adapters get no
+    // gradient, exactly as in the reference.
+    let last = cfg.paligemma.depth - 1;
+    let dead = |n: &str| {
+        ["q_proj", "o_proj", "gate_proj", "up_proj", "down_proj"]
+            .iter()
+            .any(|p| n.starts_with(&format!("backbone.layers.{last}.{p}.lora")))
+    };
+    let unexpected_zero: Vec<_> = check.zero_grad.iter().filter(|n| !n.contains("lora.a") && !dead(n)).collect();
+    assert!(unexpected_zero.is_empty(), "trainable parameters without gradient: {unexpected_zero:?}");
+    assert!(check.frozen_with_grad.is_empty(), "frozen parameters with gradient: {:?}", check.frozen_with_grad);
+    // debug: 2 layers × 7 adapted projections, less the 5 dead ones of the last layer.
+    assert_eq!(check.with_grad.iter().filter(|n| n.contains("lora.b")).count(), 14 - 5);
+    // The frozen backbone: per layer 7 weights + 2 norms, the final norm, and the embedding.
+    assert_eq!(check.frozen, 2 * 9 + 1 + 1);
+}
+
+#[test]
+fn saved_weights_load_back_to_the_same_model_and_mismatches_are_listed() {
+    let device = Device::flex();
+    let cfg = Pi05Config::debug();
+    let m = model(&device).prepare_finetune(&Finetune::Lora { rank: 2, alpha: 4.0 }, 5);
+    let obs = observation(&cfg, &device, 6);
+    let noise = actions_like(&cfg, &device);
+    let before = m.sample_actions(&obs, noise.clone(), 3);
+    let dir = std::env::temp_dir().join(format!("pidrive-model-test-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("model.safetensors");
+    m.export().save(&path).unwrap();
+    let reloaded = Pi05::new(&cfg, &Weights::from_file(&path, &device).unwrap()).unwrap();
+    assert!(max_abs_diff(before, reloaded.sample_actions(&obs, noise, 3)) < 1e-5);
+
+    // The tied embedding under its untied name loads too (LeRobot #2307).
+    let mut map = read_safetensors(&path).unwrap();
+    let emb = map.remove(pidrive_model::pi05::EMBED_KEY).unwrap();
+    map.insert(pidrive_model::pi05::EMBED_ALIAS_KEY.into(), emb);
+    assert!(Pi05::new(&cfg, &Weights::from_map(map.clone(), &device)).is_ok());
+
+    // A missing and an unexpected key are both named.
+    map.remove("action_out_proj.bias");
+    map.insert("action_out_proj.extra".into(), (vec![1], vec![0.0]));
+    let err = Pi05::new(&cfg, &Weights::from_map(map, &device)).unwrap_err();
+    assert!(matches!(err, WeightsError::Mismatch { .. }));
+    let text = err.to_string();
+    assert!(
+        text.contains("missing (1): action_out_proj.bias") && text.contains("unexpected (1): action_out_proj.extra"),
+        "{text}"
+    );
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+#[test]
+fn parameter_groups_add_up_to_the_config_count() {
+    let device = Device::flex();
+    let cfg = Pi05Config::debug();
+    let groups = model(&device).param_groups();
+    let counted: usize = groups.values().sum();
+    assert_eq!(counted, cfg.param_counts().total(), "{groups:?}");
+}
