@@ -1,5 +1,7 @@
 //! `pidrive`: the command line. Argument parsing and glue only; the work lives in the crates.
 
+mod bench;
+mod model_cmd;
 mod synth;
 
 use anyhow::{Context, Result, bail};
@@ -46,6 +48,16 @@ enum Command {
         #[arg(long)]
         stats: bool,
     },
+    /// Model utilities: parity with the PyTorch reference, parameter counts.
+    Model {
+        #[command(subcommand)]
+        command: model_cmd::ModelCommand,
+    },
+    /// Benchmarks; results are appended to a file under benches/results/.
+    Bench {
+        #[command(subcommand)]
+        command: bench::BenchCommand,
+    },
     /// Draw a clip's camera frame beside a top-down view of road, agents, history and future.
     Preview {
         /// A data set directory written by `pidrive synth`.
@@ -76,6 +88,8 @@ fn main() -> Result<()> {
                 st.clips as f64 / secs
             );
         }
+        Command::Model { command } => model_cmd::run(command)?,
+        Command::Bench { command } => bench::run(command)?,
         Command::Preview { dir, clip, out } => {
             let manifest = pidrive_data::Manifest::load(&dir)?;
             for split in manifest.splits.keys() {

@@ -1,0 +1,103 @@
+//! `pidrive bench …`: timings written as JSON lines (scripts/bench-*.sh turn them into the
+//! dated result files, beside the PyTorch reference measured in the same run).
+
+use anyhow::Result;
+use burn::optim::{AdamWConfig, GradientsParams};
+use burn::prelude::*;
+use burn::tensor::Distribution;
+use clap::Subcommand;
+use pidrive_model::prompt::{BuiltinVocab, Tokenizer, prompt_text};
+use pidrive_model::{Observation, Pi05, Pi05Config, Weights};
+use std::time::Instant;
+
+#[derive(Subcommand)]
+pub enum BenchCommand {
+    /// Training step (forward + backward + AdamW) and full inference (image → 64×2 actions).
+    Model {
+        #[arg(long, default_value = "tiny")]
+        preset: String,
+        /// Training batch size.
+        #[arg(long, default_value_t = 8)]
+        batch: usize,
+        /// Timed repetitions (after one warm-up).
+        #[arg(long, default_value_t = 5)]
+        iters: usize,
+        /// `full`, `lora` or `expert-only`.
+        #[arg(long, default_value = "full")]
+        finetune: String,
+        /// Skip the training step (the full-size model on a 24 GB machine).
+        #[arg(long)]
+        inference_only: bool,
+    },
+}
+
+fn observation(cfg: &Pi05Config, b: usize, device: &Device) -> Observation {
+    let s = cfg.vision.image_size;
+    let vocab = BuiltinVocab::new();
+    let t = vocab.encode_padded(&prompt_text("turn left", &[0.1, -0.2, 0.3, 0.0]), cfg.max_tokens.max(24)).expect("prompt fits");
+    Observation {
+        images: vec![Tensor::<4>::random([b, 3, s, s], Distribution::Uniform(-1.0, 1.0), device); cfg.num_images],
+        image_masks: vec![vec![true; b]; cfg.num_images],
+        tokens: vec![t.ids.iter().map(|i| *i % cfg.vocab_size as u32).collect(); b],
+        token_mask: vec![t.mask; b],
+    }
+}
+
+fn median_ms(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+pub fn run(cmd: BenchCommand) -> Result<()> {
+    match cmd {
+        BenchCommand::Model { preset, batch, iters, finetune, inference_only } => {
+            let cfg = Pi05Config::preset(&preset)?;
+            let mode = crate::model_cmd::parse_finetune(&finetune)?;
+            let mut result = serde_json::json!({ "impl": "pidrive-burn-flex", "preset": preset, "finetune": finetune, "batch": batch, "threads": std::thread::available_parallelism().map_or(1, |n| n.get()) });
+            // Inference: batch 1, the preset's steps, prefix cached.
+            let plain = Device::flex();
+            plain.seed(0);
+            let t = Instant::now();
+            let model = Pi05::new(&cfg, &Weights::random_all(0, &plain))?;
+            result["init_s"] = serde_json::json!(t.elapsed().as_secs_f64());
+            let obs = observation(&cfg, 1, &plain);
+            let noise = Tensor::<3>::random([1, cfg.action_horizon, cfg.action_dim], Distribution::Normal(0.0, 1.0), &plain);
+            let mut times = Vec::new();
+            for i in 0..=iters.max(1) {
+                let t = Instant::now();
+                let out = model.sample_actions(&obs, noise.clone(), cfg.num_steps);
+                let _: Vec<f32> = out.try_into_vec_as()?; // force the work to finish
+                if i > 0 {
+                    times.push(t.elapsed().as_secs_f64() * 1e3);
+                }
+            }
+            result["infer_ms"] = serde_json::json!(median_ms(times));
+            drop(model);
+            if !inference_only {
+                let device = Device::flex().autodiff();
+                device.seed(1);
+                let mut model = Pi05::new(&cfg, &Weights::random_all(0, &device))?.prepare_finetune(&mode, 0);
+                let mut optim = AdamWConfig::new().with_beta_1(0.9).with_beta_2(0.95).with_epsilon(1e-8).with_weight_decay(1e-10).init();
+                let obs = observation(&cfg, batch, &device);
+                let mut times = Vec::new();
+                for i in 0..=iters.max(1) {
+                    let actions = Tensor::<3>::random([batch, cfg.action_horizon, cfg.action_dim], Distribution::Normal(0.0, 1.0), &device);
+                    let noise = Tensor::<3>::random([batch, cfg.action_horizon, cfg.action_dim], Distribution::Normal(0.0, 1.0), &device);
+                    let t = Instant::now();
+                    let loss = model.compute_loss(&obs, actions, noise, &vec![0.5; batch]).mean();
+                    let grads = GradientsParams::from_grads(loss.backward(), &model);
+                    model = optim.step(1e-4, model, grads);
+                    let _: Vec<f32> = model.action_out_proj.weight.val().try_into_vec_as()?;
+                    if i > 0 {
+                        times.push(t.elapsed().as_secs_f64() * 1e3);
+                    }
+                }
+                let ms = median_ms(times);
+                result["train_step_ms"] = serde_json::json!(ms);
+                result["train_samples_per_s"] = serde_json::json!(batch as f64 / (ms / 1e3));
+            }
+            println!("{result}");
+        }
+    }
+    Ok(())
+}
