@@ -186,9 +186,13 @@ pub fn gated_residual(x: Tensor<3>, y: Tensor<3>, gate: Option<Tensor<3>>) -> Te
     }
 }
 
-/// PyTorch's `gelu(approximate="tanh")`.
+/// PyTorch's `gelu(approximate="tanh")`, 0.5·x·(1 + tanh(√(2/π)·(x + 0.044715·x³))), written
+/// as the identical x·σ(2·√(2/π)·(x + 0.044715·x³)) = x / (1 + exp(−2z)): one `exp` instead of
+/// burn's `powf(3)` + `tanh` (scalar libm calls that were 40% of CPU inference time).
 pub fn gelu_tanh<const D: usize>(x: Tensor<D>) -> Tensor<D> {
-    activation::gelu_approximate(x)
+    const TWO_SQRT_2_OVER_PI: f64 = 2.0 * 0.797_884_560_802_865_4;
+    let inner = x.clone() * (x.clone() * x.clone() * 0.044715 + 1.0) * TWO_SQRT_2_OVER_PI;
+    x / (inner.neg().exp() + 1.0)
 }
 
 /// RoPE tables (HF `GemmaRotaryEmbedding`): for integer positions `[B, S]`, `cos` and `sin` of
@@ -240,6 +244,7 @@ pub fn attention(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>, bias: &Tensor<4>, sca
         let grow = |t: Tensor<4>| t.unsqueeze_dim::<5>(2).expand([b, nkv, rep, sk, dh]).reshape([b, nh, sk, dh]);
         (grow(k), grow(v))
     };
+    // burn's fused `module::attention` measured slower here (64 vs 56 ms tiny inference).
     let scores = q.matmul(k.swap_dims(2, 3)).mul_scalar(scale) + bias.clone();
     activation::softmax(scores, 3).matmul(v)
 }

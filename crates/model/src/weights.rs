@@ -289,7 +289,15 @@ impl<'a> Vb<'a> {
     ) -> Result<Param<Tensor<2>>, WeightsError> {
         let key = self.key(name);
         let values = self.weights.take(&key, &[d_out, d_in], init)?;
-        let t = Tensor::<2>::from_data(TensorData::new(values, [d_out, d_in]), &self.weights.device).transpose();
+        // Transposed on the host so the stored tensor is contiguous: a strided view would be
+        // re-packed by every matmul.
+        let mut t_values = vec![0f32; values.len()];
+        for o in 0..d_out {
+            for i in 0..d_in {
+                t_values[i * d_out + o] = values[o * d_in + i];
+            }
+        }
+        let t = Tensor::<2>::from_data(TensorData::new(t_values, [d_in, d_out]), &self.weights.device);
         let mut p = Param::from_tensor(t);
         p.id = param_id(&key);
         Ok(p)
