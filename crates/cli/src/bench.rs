@@ -34,7 +34,9 @@ pub enum BenchCommand {
 fn observation(cfg: &Pi05Config, b: usize, device: &Device) -> Observation {
     let s = cfg.vision.image_size;
     let vocab = BuiltinVocab::new();
-    let t = vocab.encode_padded(&prompt_text("turn left", &[0.1, -0.2, 0.3, 0.0]), cfg.max_tokens.max(24)).expect("prompt fits");
+    let t = vocab
+        .encode_padded(&prompt_text("turn left", &[0.1, -0.2, 0.3, 0.0]), cfg.max_tokens.max(24))
+        .expect("prompt fits");
     Observation {
         images: vec![Tensor::<4>::random([b, 3, s, s], Distribution::Uniform(-1.0, 1.0), device); cfg.num_images],
         image_masks: vec![vec![true; b]; cfg.num_images],
@@ -61,7 +63,8 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
             let model = Pi05::new(&cfg, &Weights::random_all(0, &plain))?;
             result["init_s"] = serde_json::json!(t.elapsed().as_secs_f64());
             let obs = observation(&cfg, 1, &plain);
-            let noise = Tensor::<3>::random([1, cfg.action_horizon, cfg.action_dim], Distribution::Normal(0.0, 1.0), &plain);
+            let noise =
+                Tensor::<3>::random([1, cfg.action_horizon, cfg.action_dim], Distribution::Normal(0.0, 1.0), &plain);
             let mut times = Vec::new();
             for i in 0..=iters.max(1) {
                 let t = Instant::now();
@@ -77,12 +80,25 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
                 let device = Device::flex().autodiff();
                 device.seed(1);
                 let mut model = Pi05::new(&cfg, &Weights::random_all(0, &device))?.prepare_finetune(&mode, 0);
-                let mut optim = AdamWConfig::new().with_beta_1(0.9).with_beta_2(0.95).with_epsilon(1e-8).with_weight_decay(1e-10).init();
+                let mut optim = AdamWConfig::new()
+                    .with_beta_1(0.9)
+                    .with_beta_2(0.95)
+                    .with_epsilon(1e-8)
+                    .with_weight_decay(1e-10)
+                    .init();
                 let obs = observation(&cfg, batch, &device);
                 let mut times = Vec::new();
                 for i in 0..=iters.max(1) {
-                    let actions = Tensor::<3>::random([batch, cfg.action_horizon, cfg.action_dim], Distribution::Normal(0.0, 1.0), &device);
-                    let noise = Tensor::<3>::random([batch, cfg.action_horizon, cfg.action_dim], Distribution::Normal(0.0, 1.0), &device);
+                    let actions = Tensor::<3>::random(
+                        [batch, cfg.action_horizon, cfg.action_dim],
+                        Distribution::Normal(0.0, 1.0),
+                        &device,
+                    );
+                    let noise = Tensor::<3>::random(
+                        [batch, cfg.action_horizon, cfg.action_dim],
+                        Distribution::Normal(0.0, 1.0),
+                        &device,
+                    );
                     let t = Instant::now();
                     let loss = model.compute_loss(&obs, actions, noise, &vec![0.5; batch]).mean();
                     let grads = GradientsParams::from_grads(loss.backward(), &model);

@@ -48,6 +48,13 @@ enum Command {
         #[arg(long)]
         stats: bool,
     },
+    /// Training: behavior cloning (`bc`).
+    Train {
+        #[command(subcommand)]
+        command: TrainCommand,
+    },
+    /// Figure 1 of the paper for a run: train and eval loss, linear and log scale.
+    Plot { run: PathBuf },
     /// Model utilities: parity with the PyTorch reference, parameter counts.
     Model {
         #[command(subcommand)]
@@ -69,6 +76,28 @@ enum Command {
     },
 }
 
+#[derive(Subcommand)]
+enum TrainCommand {
+    /// Behavior cloning with the flow-matching loss (paper §3.1).
+    Bc {
+        /// Model and training preset: debug, tiny, small, pi05.
+        #[arg(long, default_value = "tiny")]
+        preset: String,
+        /// A TOML file of overrides (keys as in the saved config.toml).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// `key=value` overrides, applied last (e.g. `--set steps=500 --set data=\"runs/data\"`).
+        #[arg(long = "set")]
+        sets: Vec<String>,
+        /// The run directory (checkpoints, metrics.jsonl, figures).
+        #[arg(long)]
+        out: PathBuf,
+        /// Continue from the run's latest checkpoint.
+        #[arg(long)]
+        resume: bool,
+    },
+}
+
 fn main() -> Result<()> {
     match Cli::parse().command {
         Command::Synth { out, train, val, test, seed, width, height, fov, threads, stats } => {
@@ -87,6 +116,18 @@ fn main() -> Result<()> {
                 out.display(),
                 st.clips as f64 / secs
             );
+        }
+        Command::Train { command: TrainCommand::Bc { preset, config, sets, out, resume } } => {
+            let cfg =
+                pidrive_train::TrainConfig::resolve(&preset, config.as_deref(), &sets).map_err(anyhow::Error::msg)?;
+            let summary = pidrive_train::bc::train(&cfg, &out, resume, None, true)?;
+            pidrive_viz::plot_losses(&out.join("metrics.jsonl"), &out)?;
+            println!("{}", serde_json::to_string_pretty(&summary)?);
+        }
+        Command::Plot { run } => {
+            for p in pidrive_viz::plot_losses(&run.join("metrics.jsonl"), &run)? {
+                println!("wrote {}", p.display());
+            }
         }
         Command::Model { command } => model_cmd::run(command)?,
         Command::Bench { command } => bench::run(command)?,

@@ -47,12 +47,18 @@ impl Pi05 {
                 self.backbone = self.backbone.no_grad();
                 let device = self.device();
                 let mut rng = ChaCha8Rng::seed_from_u64(seed);
-                for layer in self.backbone.layers.iter_mut() {
-                    for linear in layer.linears_mut() {
+                for (l, layer) in self.backbone.layers.iter_mut().enumerate() {
+                    for (k, linear) in layer.linears_mut().into_iter().enumerate() {
                         let d_in = linear.weight.dims()[0];
                         let bound = 1.0 / (d_in as f64).sqrt();
                         let a: Vec<f32> = (0..d_in * rank).map(|_| rng.random_range(-bound..bound) as f32).collect();
-                        linear.add_lora(*rank, *alpha, a, &device);
+                        linear.add_lora(
+                            &format!("{}.layers.{l}.linear{k}", crate::pi05::BACKBONE_KEY),
+                            *rank,
+                            *alpha,
+                            a,
+                            &device,
+                        );
                     }
                 }
                 self

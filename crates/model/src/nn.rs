@@ -53,12 +53,16 @@ impl Linear {
         y.reshape(out_dims)
     }
 
-    /// Adds a LoRA adapter of rank `r`; `seed` draws A (Kaiming-uniform as PEFT), B is zero.
-    pub fn add_lora(&mut self, rank: usize, alpha: f64, a_init: Vec<f32>, device: &Device) {
+    /// Adds a LoRA adapter of rank `r` with A = `a_init` and B = 0. `key` names the adapted layer
+    /// (its parameter ids derive from it, so optimiser state survives a save and reload).
+    pub fn add_lora(&mut self, key: &str, rank: usize, alpha: f64, a_init: Vec<f32>, device: &Device) {
         let [d_in, d_out] = self.weight.dims();
         let a = Tensor::<2>::from_data(TensorData::new(a_init, [d_in, rank]), device);
         let b = Tensor::<2>::zeros([rank, d_out], device);
-        self.lora = Some(Lora { a: Param::from_tensor(a), b: Param::from_tensor(b), scale: alpha / rank as f64 });
+        let (mut a, mut b) = (Param::from_tensor(a), Param::from_tensor(b));
+        a.id = crate::weights::param_id(&format!("{key}.lora_A"));
+        b.id = crate::weights::param_id(&format!("{key}.lora_B"));
+        self.lora = Some(Lora { a, b, scale: alpha / rank as f64 });
     }
 
     /// The effective weight `[in, out]` with any adapter merged.

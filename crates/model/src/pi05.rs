@@ -144,6 +144,18 @@ impl Pi05 {
         Ok(model)
     }
 
+    /// From a checkpoint map in which keys under `reinit` may be missing (drawn fresh), e.g. the
+    /// 32-dim action projections of `pi05_base` dropped for the 2-dim driving action space.
+    pub fn new_reinit(
+        cfg: &Pi05Config,
+        map: crate::weights::TensorMap,
+        reinit: &[&str],
+        seed: u64,
+        device: &Device,
+    ) -> Result<Self, WeightsError> {
+        Self::new(cfg, &Weights::from_map_reinit(map, device, reinit, seed))
+    }
+
     pub fn build(cfg: &Pi05Config, vb: &Vb) -> Result<Self, WeightsError> {
         let (w, we) = (cfg.paligemma.width, cfg.action_expert.width);
         Ok(Self {

@@ -205,3 +205,34 @@ mod tests {
         assert!(v.encode_padded("Task: drive", 2).is_err());
     }
 }
+
+#[cfg(test)]
+mod hf_tests {
+    use super::*;
+
+    /// A real `tokenizer.json` (word-level, whitespace pre-tokenizer) written by the `tokenizers`
+    /// crate, loaded through the same path as PaliGemma's.
+    #[test]
+    fn loads_a_tokenizer_json_and_encodes_with_bos() {
+        use tokenizers::models::wordlevel::WordLevel;
+        use tokenizers::pre_tokenizers::whitespace::Whitespace;
+        let vocab: std::collections::HashMap<String, u32> =
+            [("<pad>", 0), ("<unk>", 1), ("<bos>", 2), ("Task", 3), (":", 4), ("turn", 5), ("left", 6)]
+                .iter()
+                .map(|(k, v)| (k.to_string(), *v))
+                .collect();
+        let model = WordLevel::builder().vocab(vocab.into_iter().collect()).unk_token("<unk>".into()).build().unwrap();
+        let mut tok = tokenizers::Tokenizer::new(model);
+        tok.with_pre_tokenizer(Some(Whitespace {}));
+        let dir = std::env::temp_dir().join(format!("pidrive-tok-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("tokenizer.json");
+        tok.save(&path, false).unwrap();
+        let hf = HfTokenizer::from_file(&path).unwrap();
+        let t = hf.encode_padded("Task: turn left", 8).unwrap();
+        assert_eq!(t.ids, vec![2, 3, 4, 5, 6, 0, 0, 0]);
+        assert_eq!(t.mask, vec![true, true, true, true, true, false, false, false]);
+        assert!(HfTokenizer::from_file(&dir.join("missing.json")).is_err());
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+}

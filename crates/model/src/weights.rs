@@ -61,6 +61,10 @@ enum Source {
 
 pub struct Weights {
     source: Source,
+    /// Keys under these prefixes that the file lacks are drawn from `fallback` (re-initialised
+    /// layers, e.g. action projections for a new action space).
+    reinit: Vec<String>,
+    fallback: Option<RefCell<ChaCha8Rng>>,
     pub device: Device,
     used: RefCell<BTreeSet<String>>,
     missing: RefCell<Vec<String>>,
@@ -142,6 +146,8 @@ impl Weights {
         }
         Self {
             source: Source::File(map),
+            reinit: vec![],
+            fallback: None,
             device: device.clone(),
             used: Default::default(),
             missing: Default::default(),
@@ -161,6 +167,8 @@ impl Weights {
     fn random_with(seed: u64, device: &Device, all: bool) -> Self {
         Self {
             source: Source::Random { rng: Box::new(RefCell::new(ChaCha8Rng::seed_from_u64(seed))), all },
+            reinit: vec![],
+            fallback: None,
             device: device.clone(),
             used: Default::default(),
             missing: Default::default(),
@@ -187,33 +195,29 @@ impl Weights {
                     self.used.borrow_mut().insert(key.to_string());
                     Ok(values.clone())
                 }
+                None if self.reinit.iter().any(|p| key.starts_with(p.as_str())) => {
+                    let rng = self.fallback.as_ref().expect("reinit has a generator");
+                    Ok(draw(&mut rng.borrow_mut(), shape.iter().product(), init))
+                }
                 None => {
                     self.missing.borrow_mut().push(key.to_string());
                     Ok(vec![0.0; shape.iter().product()])
                 }
             },
             Source::Random { rng, all } => {
-                let n: usize = shape.iter().product();
-                let mut rng = rng.borrow_mut();
                 let init =
                     if *all { Init::FanIn(if shape.len() > 1 { shape[shape.len() - 1] } else { 16 }) } else { init };
-                Ok(match init {
-                    Init::Zeros => vec![0.0; n],
-                    Init::Ones => vec![1.0; n],
-                    Init::FanIn(fan_in) => {
-                        let b = 1.0 / (fan_in.max(1) as f64).sqrt();
-                        (0..n).map(|_| rng.random_range(-b..b) as f32).collect()
-                    }
-                    Init::Normal(std) => (0..n)
-                        .map(|_| {
-                            // Box–Muller.
-                            let (u1, u2): (f64, f64) = (rng.random::<f64>().max(1e-12), rng.random());
-                            (std * (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()) as f32
-                        })
-                        .collect(),
-                })
+                Ok(draw(&mut rng.borrow_mut(), shape.iter().product(), init))
             }
         }
+    }
+
+    /// A file whose keys under `prefixes` may be absent and are then drawn at random (seeded).
+    pub fn from_map_reinit(map: TensorMap, device: &Device, prefixes: &[&str], seed: u64) -> Self {
+        let mut w = Self::from_map(map, device);
+        w.reinit = prefixes.iter().map(|p| p.to_string()).collect();
+        w.fallback = Some(RefCell::new(ChaCha8Rng::seed_from_u64(seed)));
+        w
     }
 
     /// Checks that every checkpoint key was used and nothing was missing.
@@ -239,6 +243,24 @@ impl Weights {
             }
             Source::Random { .. } => vec![],
         }
+    }
+}
+
+fn draw(rng: &mut ChaCha8Rng, n: usize, init: Init) -> Vec<f32> {
+    match init {
+        Init::Zeros => vec![0.0; n],
+        Init::Ones => vec![1.0; n],
+        Init::FanIn(fan_in) => {
+            let b = 1.0 / (fan_in.max(1) as f64).sqrt();
+            (0..n).map(|_| rng.random_range(-b..b) as f32).collect()
+        }
+        Init::Normal(std) => (0..n)
+            .map(|_| {
+                // Box–Muller.
+                let (u1, u2): (f64, f64) = (rng.random::<f64>().max(1e-12), rng.random());
+                (std * (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()) as f32
+            })
+            .collect(),
     }
 }
 

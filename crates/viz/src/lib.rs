@@ -204,3 +204,105 @@ pub fn preview(sample: &Sample, out: &Path) -> Result<(), VizError> {
     root.present().map_err(|e| draw_err(e.to_string()))?;
     Ok(())
 }
+
+/// Figure 1: train and eval flow loss over steps from a run's `metrics.jsonl`, linear and log
+/// scale (`loss_linear.png`, `loss_log.png` in `out`).
+pub fn plot_losses(metrics: &Path, out: &Path) -> Result<Vec<std::path::PathBuf>, VizError> {
+    ensure_font()?;
+    let err = |m: String| VizError::Draw { path: metrics.display().to_string(), message: m };
+    let text = std::fs::read_to_string(metrics).map_err(|e| err(e.to_string()))?;
+    let (mut train, mut eval) = (Vec::new(), Vec::new());
+    for line in text.lines() {
+        let Some((step, key, value)) = parse_metric(line) else { continue };
+        match key {
+            "train/loss" => train.push((step, value)),
+            "eval/loss" => eval.push((step, value)),
+            _ => {}
+        }
+    }
+    if train.is_empty() {
+        return Err(err("no train/loss entries".into()));
+    }
+    // A moving average keeps the train curve readable; the raw points are drawn faintly.
+    let window = (train.len() / 50).max(1);
+    let smooth: Vec<(f64, f64)> = train
+        .iter()
+        .enumerate()
+        .map(|(i, (s, _))| {
+            let lo = i.saturating_sub(window - 1);
+            (*s, train[lo..=i].iter().map(|p| p.1).sum::<f64>() / (i - lo + 1) as f64)
+        })
+        .collect();
+    let max_step = train.iter().chain(&eval).map(|p| p.0).fold(1.0, f64::max);
+    let mut written = Vec::new();
+    for log in [false, true] {
+        let path = out.join(if log { "loss_log.png" } else { "loss_linear.png" });
+        let shown = path.display().to_string();
+        let draw_err = |e: String| VizError::Draw { path: shown.clone(), message: e };
+        let root = BitMapBackend::new(&path, (900, 540)).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| draw_err(e.to_string()))?;
+        let values = train.iter().chain(&eval).map(|p| p.1).filter(|v| v.is_finite() && *v > 0.0);
+        let (lo, hi) = values.fold((f64::INFINITY, 0f64), |(a, b), v| (a.min(v), b.max(v)));
+        let title = format!("BC flow-matching loss ({})", if log { "log scale" } else { "linear scale" });
+        let mut builder = ChartBuilder::on(&root);
+        builder.caption(title, ("sans-serif", 22)).margin(12).x_label_area_size(40).y_label_area_size(60);
+        macro_rules! series {
+            ($chart:expr) => {{
+                let mut chart = $chart;
+                chart.configure_mesh().x_desc("step").y_desc("loss").draw().map_err(|e| draw_err(e.to_string()))?;
+                chart
+                    .draw_series(train.iter().map(|p| Circle::new(*p, 1, RGBColor(120, 160, 230).filled())))
+                    .map_err(|e| draw_err(e.to_string()))?;
+                chart
+                    .draw_series(LineSeries::new(smooth.clone(), BLUE.stroke_width(2)))
+                    .map_err(|e| draw_err(e.to_string()))?
+                    .label("train")
+                    .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLUE));
+                chart
+                    .draw_series(LineSeries::new(eval.clone(), RED.stroke_width(2)))
+                    .map_err(|e| draw_err(e.to_string()))?
+                    .label("eval")
+                    .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RED));
+                chart
+                    .draw_series(eval.iter().map(|p| Circle::new(*p, 3, RED.filled())))
+                    .map_err(|e| draw_err(e.to_string()))?;
+                chart
+                    .configure_series_labels()
+                    .background_style(WHITE.mix(0.8))
+                    .border_style(BLACK)
+                    .draw()
+                    .map_err(|e| draw_err(e.to_string()))?;
+            }};
+        }
+        if log {
+            series!(
+                builder
+                    .build_cartesian_2d(0f64..max_step, (lo * 0.9..hi * 1.1).log_scale())
+                    .map_err(|e| draw_err(e.to_string()))?
+            );
+        } else {
+            series!(builder.build_cartesian_2d(0f64..max_step, 0f64..hi * 1.05).map_err(|e| draw_err(e.to_string()))?);
+        }
+        root.present().map_err(|e| draw_err(e.to_string()))?;
+        drop(root);
+        written.push(path.clone());
+    }
+    Ok(written)
+}
+
+/// `(step, key, value)` of a metrics line with one numeric metric besides `step` that we plot.
+fn parse_metric(line: &str) -> Option<(f64, &'static str, f64)> {
+    for key in ["eval/loss", "train/loss"] {
+        if let Some(pos) = line.find(&format!("\"{key}\":")) {
+            let rest = &line[pos + key.len() + 3..];
+            let end = rest.find([',', '}']).unwrap_or(rest.len());
+            let value: f64 = rest[..end].trim().parse().ok()?;
+            let spos = line.find("\"step\":")?;
+            let srest = &line[spos + 7..];
+            let send = srest.find([',', '}']).unwrap_or(srest.len());
+            let step: f64 = srest[..send].trim().parse().ok()?;
+            return Some((step, key, value));
+        }
+    }
+    None
+}

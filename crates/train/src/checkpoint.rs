@@ -1,0 +1,157 @@
+//! Checkpoints, written atomically, and loading a trained policy.
+//!
+//! ```text
+//! RUN/config.toml  RUN/metrics.jsonl  RUN/norm_stats.json
+//! RUN/checkpoints/step-NNNNNN/   model.safetensors  (LeRobot layout, LoRA merged: for inference/interop)
+//!                                model.bpk, optim.bpk (burn records with stable param ids: exact resume)
+//!                                state.json, config.toml, model_config.json, norm_stats.json
+//! RUN/latest                     text: the newest complete checkpoint's path, relative to RUN
+//! RUN/best/                      the best-by-eval checkpoint (same files)
+//! ```
+//! A checkpoint is written into `checkpoints/.tmp-step-N` and renamed when complete; `latest` is
+//! replaced by rename after that. A process killed at any point leaves `latest` pointing at a
+//! complete checkpoint (the half-written temporary directory is ignored and removed next time).
+
+use crate::config::TrainConfig;
+use crate::data::ModelNorm;
+use anyhow::{Context, Result};
+use burn::module::Module;
+use burn::optim::ModuleOptimizer;
+use pidrive_model::{Pi05, Pi05Config, Weights};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainState {
+    /// Steps completed.
+    pub step: usize,
+    pub best_eval_loss: Option<f64>,
+    pub best_step: Option<usize>,
+}
+
+fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::File::open(&tmp)?.sync_all()?;
+    std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))
+}
+
+pub fn checkpoint_name(step: usize) -> String {
+    format!("step-{step:06}")
+}
+
+/// Writes a complete checkpoint directory atomically and points `RUN/latest` at it.
+pub fn save(
+    run: &Path,
+    model: &Pi05,
+    optim: &ModuleOptimizer,
+    state: &TrainState,
+    cfg: &TrainConfig,
+    norm: &ModelNorm,
+) -> Result<PathBuf> {
+    let dir = run.join("checkpoints");
+    std::fs::create_dir_all(&dir)?;
+    let name = checkpoint_name(state.step);
+    let tmp = dir.join(format!(".tmp-{name}"));
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp)?;
+    }
+    std::fs::create_dir_all(&tmp)?;
+    write_files(&tmp, model, Some(optim), state, cfg, norm)?;
+    let done = dir.join(&name);
+    if done.exists() {
+        std::fs::remove_dir_all(&done)?;
+    }
+    std::fs::rename(&tmp, &done)?;
+    write_atomic(&run.join("latest"), format!("checkpoints/{name}\n").as_bytes())?;
+    Ok(done)
+}
+
+fn write_files(
+    dir: &Path,
+    model: &Pi05,
+    optim: Option<&ModuleOptimizer>,
+    state: &TrainState,
+    cfg: &TrainConfig,
+    norm: &ModelNorm,
+) -> Result<()> {
+    model.export().save(&dir.join("model.safetensors"))?;
+    model.clone().save_file(dir.join("model.bpk")).map_err(|e| anyhow::anyhow!("saving model record: {e:?}"))?;
+    if let Some(o) = optim {
+        o.save(dir.join("optim.bpk")).map_err(|e| anyhow::anyhow!("saving optimiser: {e:?}"))?;
+    }
+    std::fs::write(dir.join("state.json"), serde_json::to_string_pretty(state)?)?;
+    std::fs::write(dir.join("config.toml"), cfg.to_toml())?;
+    std::fs::write(dir.join("model_config.json"), serde_json::to_string_pretty(&model.cfg)?)?;
+    std::fs::write(dir.join("norm_stats.json"), serde_json::to_string_pretty(norm)?)?;
+    // Make the files durable before the directory is renamed into place.
+    for f in ["model.safetensors", "state.json", "config.toml", "model_config.json", "norm_stats.json"] {
+        std::fs::File::open(dir.join(f))?.sync_all()?;
+    }
+    Ok(())
+}
+
+/// Copies a checkpoint to `RUN/best` (atomically, through a temporary directory).
+pub fn mark_best(run: &Path, checkpoint: &Path) -> Result<()> {
+    let tmp = run.join(".tmp-best");
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp)?;
+    }
+    std::fs::create_dir_all(&tmp)?;
+    for entry in std::fs::read_dir(checkpoint)? {
+        let entry = entry?;
+        std::fs::copy(entry.path(), tmp.join(entry.file_name()))?;
+    }
+    let best = run.join("best");
+    if best.exists() {
+        std::fs::remove_dir_all(&best)?;
+    }
+    std::fs::rename(&tmp, &best)?;
+    Ok(())
+}
+
+/// The newest complete checkpoint of a run.
+pub fn latest(run: &Path) -> Result<Option<PathBuf>> {
+    let pointer = run.join("latest");
+    if !pointer.exists() {
+        return Ok(None);
+    }
+    let rel = std::fs::read_to_string(&pointer)?;
+    let dir = run.join(rel.trim());
+    anyhow::ensure!(
+        dir.join("state.json").exists(),
+        "{} points at {}, which is incomplete",
+        pointer.display(),
+        dir.display()
+    );
+    Ok(Some(dir))
+}
+
+/// A checkpoint directory from a path that is either one, or a run (then `best/`, else `latest`).
+pub fn resolve(path: &Path) -> Result<PathBuf> {
+    if path.join("model.safetensors").exists() {
+        return Ok(path.to_path_buf());
+    }
+    if path.join("best/model.safetensors").exists() {
+        return Ok(path.join("best"));
+    }
+    latest(path)?
+        .with_context(|| format!("{} holds no checkpoint (no model.safetensors, best/ or latest)", path.display()))
+}
+
+/// A trained policy for inference: the model on `device`, its config and norm stats.
+pub struct Policy {
+    pub model: Pi05,
+    pub norm: ModelNorm,
+    pub train_config: TrainConfig,
+    pub dir: PathBuf,
+}
+
+pub fn load_policy(path: &Path, device: &burn::prelude::Device) -> Result<Policy> {
+    let dir = resolve(path)?;
+    let cfg: Pi05Config = serde_json::from_str(&std::fs::read_to_string(dir.join("model_config.json"))?)?;
+    let norm: ModelNorm = serde_json::from_str(&std::fs::read_to_string(dir.join("norm_stats.json"))?)?;
+    let train_config: TrainConfig = toml::from_str(&std::fs::read_to_string(dir.join("config.toml"))?)?;
+    let model = Pi05::new(&cfg, &Weights::from_file(&dir.join("model.safetensors"), device)?)?;
+    Ok(Policy { model, norm, train_config, dir })
+}

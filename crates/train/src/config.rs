@@ -1,0 +1,200 @@
+//! The training configuration: preset → TOML file → `--set key=value`, validated once, saved
+//! with every checkpoint (`config.toml`).
+
+use pidrive_model::Pi05Config;
+use pidrive_model::finetune::Finetune;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Model preset (`debug`, `tiny`, `small`, `pi05`).
+    pub preset: String,
+    /// A data set directory written by `pidrive synth` or `pidrive import pai`.
+    pub data: PathBuf,
+    pub seed: u64,
+    pub steps: usize,
+    pub batch_size: usize,
+    /// Peak learning rate after warm-up; cosine decay to `lr * final_lr_fraction` (openpi's
+    /// `CosineDecaySchedule`: warmup 1k, peak 2.5e-5, decay to 2.5e-6 for fine-tuning).
+    pub lr: f64,
+    pub warmup_steps: usize,
+    pub final_lr_fraction: f64,
+    pub weight_decay: f64,
+    pub beta1: f64,
+    pub beta2: f64,
+    pub grad_clip_norm: f64,
+    /// Fraction of samples whose command is replaced by `drive` (paper: 0.3).
+    pub command_dropout: f64,
+    /// `full`, `lora` or `expert_only`.
+    pub finetune: String,
+    pub lora_rank: usize,
+    pub lora_alpha: f64,
+    /// Optional pretrained π0.5 checkpoint in the LeRobot layout (action projections are
+    /// re-initialised for the driving action space).
+    pub init_checkpoint: Option<PathBuf>,
+    pub eval_every: usize,
+    /// Validation batches per evaluation (fixed noise and time draws).
+    pub eval_batches: usize,
+    pub save_every: usize,
+    /// Flow-matching time distribution: t = Beta(α, β)·scale + offset (openpi: 1.5, 1, 0.999, 0.001).
+    pub time_beta_alpha: f64,
+    pub time_beta_beta: f64,
+}
+
+impl TrainConfig {
+    /// Per-preset defaults (the demo's BC config for `tiny`).
+    pub fn preset(name: &str) -> Result<Self, String> {
+        Pi05Config::preset(name).map_err(|e| e.to_string())?;
+        let base = Self {
+            preset: name.into(),
+            data: PathBuf::from("runs/data"),
+            seed: 0,
+            steps: 2000,
+            batch_size: 16,
+            lr: 1e-3,
+            warmup_steps: 100,
+            final_lr_fraction: 0.1,
+            weight_decay: 1e-4,
+            beta1: 0.9,
+            beta2: 0.95,
+            grad_clip_norm: 1.0,
+            command_dropout: 0.3,
+            finetune: "full".into(),
+            lora_rank: 32,
+            lora_alpha: 64.0,
+            init_checkpoint: None,
+            eval_every: 200,
+            eval_batches: 4,
+            save_every: 500,
+            time_beta_alpha: 1.5,
+            time_beta_beta: 1.0,
+        };
+        Ok(match name {
+            "debug" => {
+                Self { steps: 4, batch_size: 2, warmup_steps: 1, eval_every: 2, eval_batches: 1, save_every: 2, ..base }
+            }
+            // The paper's recipe at full size: LoRA on the backbone from pi05_base.
+            "pi05" => {
+                Self { finetune: "lora".into(), lr: 2.5e-5, warmup_steps: 1000, steps: 15_000, batch_size: 32, ..base }
+            }
+            _ => base,
+        })
+    }
+
+    /// Preset, then an optional TOML file, then `key=value` overrides.
+    pub fn resolve(preset: &str, file: Option<&Path>, sets: &[String]) -> Result<Self, String> {
+        let mut value = toml::Value::try_from(Self::preset(preset)?).map_err(|e| e.to_string())?;
+        if let Some(path) = file {
+            let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+            let file_value: toml::Value = toml::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?;
+            merge(&mut value, file_value);
+        }
+        for set in sets {
+            let (k, v) = set.split_once('=').ok_or_else(|| format!("--set {set:?}: expected key=value"))?;
+            let parsed: toml::Value = toml::from_str(&format!("x = {v}"))
+                .map(|t: toml::Table| t["x"].clone())
+                .unwrap_or(toml::Value::String(v.to_string()));
+            let table = value.as_table_mut().expect("config is a table");
+            if !table.contains_key(k) {
+                return Err(format!(
+                    "--set {k}: unknown key (known: {})",
+                    table.keys().cloned().collect::<Vec<_>>().join(", ")
+                ));
+            }
+            table.insert(k.to_string(), parsed);
+        }
+        let cfg: Self = value.try_into().map_err(|e: toml::de::Error| e.to_string())?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        Pi05Config::preset(&self.preset).map_err(|e| e.to_string())?;
+        self.finetune_mode()?;
+        let bad = |m: &str| Err(m.to_string());
+        if self.steps == 0 || self.batch_size == 0 {
+            return bad("steps and batch_size must be positive");
+        }
+        if !(self.lr > 0.0 && self.lr.is_finite()) {
+            return bad("lr must be positive");
+        }
+        if !(0.0..=1.0).contains(&self.command_dropout) || !(0.0..=1.0).contains(&self.final_lr_fraction) {
+            return bad("command_dropout and final_lr_fraction must be in [0, 1]");
+        }
+        if self.eval_every == 0 || self.save_every == 0 {
+            return bad("eval_every and save_every must be positive");
+        }
+        Ok(())
+    }
+
+    pub fn finetune_mode(&self) -> Result<Finetune, String> {
+        match self.finetune.as_str() {
+            "full" => Ok(Finetune::Full),
+            "lora" => Ok(Finetune::Lora { rank: self.lora_rank, alpha: self.lora_alpha }),
+            "expert_only" | "expert-only" => Ok(Finetune::ExpertOnly),
+            other => Err(format!("finetune {other:?}: expected full, lora or expert_only")),
+        }
+    }
+
+    pub fn model_config(&self) -> Pi05Config {
+        Pi05Config::preset(&self.preset).expect("validated")
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).expect("config serialises")
+    }
+
+    /// Learning rate at `step` (0-based): linear warm-up, then cosine to `final_lr_fraction·lr`.
+    pub fn lr_at(&self, step: usize) -> f64 {
+        if step < self.warmup_steps {
+            return self.lr * (step + 1) as f64 / self.warmup_steps as f64;
+        }
+        let span = (self.steps - self.warmup_steps.min(self.steps)).max(1) as f64;
+        let progress = ((step - self.warmup_steps) as f64 / span).min(1.0);
+        let floor = self.lr * self.final_lr_fraction;
+        floor + (self.lr - floor) * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos())
+    }
+}
+
+fn merge(base: &mut toml::Value, over: toml::Value) {
+    if let (Some(b), toml::Value::Table(o)) = (base.as_table_mut(), over) {
+        for (k, v) in o {
+            b.insert(k, v);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn precedence_is_preset_then_file_then_set() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("c.toml");
+        std::fs::write(&file, "steps = 50\nlr = 0.5\n").unwrap();
+        let c = TrainConfig::resolve("tiny", Some(&file), &["lr=0.25".into(), "data=\"/d\"".into()]).unwrap();
+        assert_eq!((c.steps, c.lr, c.data.to_str().unwrap()), (50, 0.25, "/d"));
+        assert!(TrainConfig::resolve("tiny", None, &["nope=1".into()]).unwrap_err().contains("unknown key"));
+        assert!(TrainConfig::resolve("tiny", None, &["lr=-1".into()]).is_err());
+        // Round trip through the saved form.
+        let back: TrainConfig = toml::from_str(&c.to_toml()).unwrap();
+        assert_eq!(back, c);
+    }
+
+    #[test]
+    fn schedule_warms_up_then_decays() {
+        let c = TrainConfig {
+            steps: 100,
+            warmup_steps: 10,
+            lr: 1.0,
+            final_lr_fraction: 0.1,
+            ..TrainConfig::preset("tiny").unwrap()
+        };
+        assert!((c.lr_at(0) - 0.1).abs() < 1e-12 && (c.lr_at(9) - 1.0).abs() < 1e-12);
+        assert!(c.lr_at(50) < 1.0 && c.lr_at(50) > 0.1);
+        assert!((c.lr_at(100) - 0.1).abs() < 1e-9);
+    }
+}

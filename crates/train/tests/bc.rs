@@ -1,0 +1,99 @@
+//! Behavior cloning on the `debug` preset: exact resume, kill-safe checkpoints.
+
+use pidrive_data::{Manifest, SplitWriter};
+use pidrive_sim::{Camera, SynthConfig, synthesize};
+use pidrive_train::TrainConfig;
+use pidrive_train::bc::train;
+use pidrive_train::checkpoint::{latest, load_policy};
+use std::path::Path;
+
+fn dataset(dir: &Path) {
+    let cfg = SynthConfig { camera: Camera::new(32, 32, 70.0), ..Default::default() };
+    let mut splits = std::collections::BTreeMap::new();
+    for (split, n) in [("train", 8), ("val", 4)] {
+        let mut w = SplitWriter::new(dir, split).unwrap();
+        for i in 0..n {
+            w.push(
+                synthesize(100 + i as u64 + if split == "val" { 50 } else { 0 }, &format!("{split}-{i}"), split, &cfg)
+                    .unwrap()
+                    .0,
+            )
+            .unwrap();
+        }
+        splits.insert(split.to_string(), w.finish().unwrap());
+    }
+    Manifest {
+        schema_version: pidrive_data::SCHEMA_VERSION,
+        source: "synthetic".into(),
+        generator: serde_json::json!({}),
+        splits,
+    }
+    .save(dir)
+    .unwrap();
+}
+
+fn config(data: &Path) -> TrainConfig {
+    let data = data.to_str().unwrap();
+    TrainConfig::resolve(
+        "debug",
+        None,
+        &[
+            format!("data=\"{data}\""),
+            "steps=4".into(),
+            "save_every=1".into(),
+            "eval_every=2".into(),
+            "finetune=\"lora\"".into(),
+            "lora_rank=2".into(),
+        ],
+    )
+    .unwrap()
+}
+
+#[test]
+fn two_steps_then_resume_to_four_equals_four_straight() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    dataset(&data);
+    let cfg = config(&data);
+    let (straight, split) = (tmp.path().join("straight"), tmp.path().join("split"));
+    let a = train(&cfg, &straight, false, None, false).unwrap();
+    let first = train(&cfg, &split, false, Some(2), false).unwrap();
+    assert_eq!(first.steps, 2);
+    let b = train(&cfg, &split, true, None, false).unwrap();
+    assert_eq!((a.steps, b.steps), (4, 4));
+    let weights = |run: &Path| std::fs::read(latest(run).unwrap().unwrap().join("model.safetensors")).unwrap();
+    assert!(weights(&straight) == weights(&split), "resumed weights differ from the straight run's");
+    assert_eq!(a.final_train_loss, b.final_train_loss);
+    // The metrics of the resumed run are continuous: steps 1..=4 once each.
+    let steps: Vec<u64> = std::fs::read_to_string(split.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter(|v| v.get("train/loss").is_some())
+        .map(|v| v["step"].as_u64().unwrap())
+        .collect();
+    assert_eq!(steps, vec![1, 2, 3, 4]);
+}
+
+#[test]
+fn a_half_written_checkpoint_never_becomes_latest() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    dataset(&data);
+    let cfg = config(&data);
+    let run = tmp.path().join("run");
+    train(&cfg, &run, false, Some(2), false).unwrap();
+    // Simulate a kill while step 3 was being written: a temporary directory with a truncated
+    // model file, as `checkpoint::save` leaves it before its rename.
+    let half = run.join("checkpoints/.tmp-step-000003");
+    std::fs::create_dir_all(&half).unwrap();
+    std::fs::write(half.join("model.safetensors"), b"trunc").unwrap();
+    let newest = latest(&run).unwrap().unwrap();
+    assert!(newest.ends_with("step-000002"), "{newest:?}");
+    let device = burn::prelude::Device::flex();
+    load_policy(&newest, &device).expect("latest checkpoint loads");
+    // Resuming ignores and replaces the temporary directory.
+    train(&cfg, &run, true, None, false).unwrap();
+    assert!(latest(&run).unwrap().unwrap().ends_with("step-000004"));
+    assert!(!half.exists(), "the half-written checkpoint is cleaned up");
+}
