@@ -7,6 +7,7 @@ pub mod gemma;
 pub mod nn;
 pub mod parity;
 pub mod pi05;
+pub mod policy;
 pub mod prompt;
 pub mod vision;
 pub mod weights;

@@ -13,11 +13,12 @@
 //! complete checkpoint (the half-written temporary directory is ignored and removed next time).
 
 use crate::config::TrainConfig;
-use crate::data::ModelNorm;
 use anyhow::{Context, Result};
 use burn::module::Module;
 use burn::optim::ModuleOptimizer;
-use pidrive_model::{Pi05, Pi05Config, Weights};
+use pidrive_model::Pi05;
+use pidrive_model::policy::ModelNorm;
+pub use pidrive_model::policy::{Policy, load_policy, resolve};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -125,33 +126,4 @@ pub fn latest(run: &Path) -> Result<Option<PathBuf>> {
         dir.display()
     );
     Ok(Some(dir))
-}
-
-/// A checkpoint directory from a path that is either one, or a run (then `best/`, else `latest`).
-pub fn resolve(path: &Path) -> Result<PathBuf> {
-    if path.join("model.safetensors").exists() {
-        return Ok(path.to_path_buf());
-    }
-    if path.join("best/model.safetensors").exists() {
-        return Ok(path.join("best"));
-    }
-    latest(path)?
-        .with_context(|| format!("{} holds no checkpoint (no model.safetensors, best/ or latest)", path.display()))
-}
-
-/// A trained policy for inference: the model on `device`, its config and norm stats.
-pub struct Policy {
-    pub model: Pi05,
-    pub norm: ModelNorm,
-    pub train_config: TrainConfig,
-    pub dir: PathBuf,
-}
-
-pub fn load_policy(path: &Path, device: &burn::prelude::Device) -> Result<Policy> {
-    let dir = resolve(path)?;
-    let cfg: Pi05Config = serde_json::from_str(&std::fs::read_to_string(dir.join("model_config.json"))?)?;
-    let norm: ModelNorm = serde_json::from_str(&std::fs::read_to_string(dir.join("norm_stats.json"))?)?;
-    let train_config: TrainConfig = toml::from_str(&std::fs::read_to_string(dir.join("config.toml"))?)?;
-    let model = Pi05::new(&cfg, &Weights::from_file(&dir.join("model.safetensors"), device)?)?;
-    Ok(Policy { model, norm, train_config, dir })
 }

@@ -10,58 +10,17 @@
 //!   exactly (SplitMix-seeded ChaCha per step; an epoch is a seeded permutation).
 
 use burn::prelude::*;
-use pidrive_core::norm::{NormError, NormStats};
 use pidrive_core::sample::Sample;
-use pidrive_core::scene::{Command, EgoState};
+use pidrive_core::scene::Command;
 use pidrive_data::SplitReader;
-use pidrive_model::prompt::{Tokenizer, prompt_text};
+pub use pidrive_model::policy::{ModelNorm, decode_png, prompt_for, resize_rgb};
+use pidrive_model::prompt::Tokenizer;
 use pidrive_model::{Observation, Pi05Config};
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Beta, Distribution, StandardNormal};
-use serde::{Deserialize, Serialize};
 use std::path::Path;
-
-/// Normalisation of the model's inputs and outputs, saved as `norm_stats.json`.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct ModelNorm {
-    /// Ego state channels (`EgoState::FIELDS`).
-    pub state: NormStats,
-    /// Action channels: acceleration, curvature.
-    pub actions: NormStats,
-}
-
-impl ModelNorm {
-    pub fn fit(samples: &[Sample]) -> Result<Self, NormError> {
-        let states: Vec<Vec<f64>> = samples.iter().map(|s| s.ego_state.to_array().to_vec()).collect();
-        let actions: Vec<Vec<f64>> = samples.iter().flat_map(|s| s.actions.iter().map(|a| a.to_vec())).collect();
-        Ok(Self {
-            state: NormStats::fit(&EgoState::FIELDS, &states)?,
-            actions: NormStats::fit(&["accel_mps2", "curvature_per_m"], &actions)?,
-        })
-    }
-
-    /// A short id of the stats (the server's metadata carries it).
-    pub fn id(&self) -> String {
-        let text = serde_json::to_string(self).expect("stats serialise");
-        let h = text.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3));
-        format!("{h:016x}")
-    }
-
-    pub fn normalise_actions(&self, actions: &[[f64; 2]]) -> Vec<f32> {
-        actions.iter().flat_map(|a| self.actions.quantile_normalise(a).expect("2 channels")).map(|v| v as f32).collect()
-    }
-
-    pub fn unnormalise_actions(&self, flat: &[f32]) -> Vec<[f64; 2]> {
-        flat.chunks_exact(2)
-            .map(|c| {
-                let v = self.actions.quantile_unnormalise(&[c[0] as f64, c[1] as f64]).expect("2 channels");
-                [v[0], v[1]]
-            })
-            .collect()
-    }
-}
 
 /// A sample in memory, image already at the model's resolution.
 #[derive(Clone, Debug)]
@@ -69,49 +28,6 @@ pub struct Prepared {
     pub sample: Sample,
     /// RGB8, `size × size × 3`.
     pub rgb: Vec<u8>,
-}
-
-pub fn decode_png(bytes: &[u8]) -> anyhow::Result<(u32, u32, Vec<u8>)> {
-    let decoder = png::Decoder::new(std::io::Cursor::new(bytes));
-    let mut reader = decoder.read_info()?;
-    let mut buf = vec![0; reader.output_buffer_size()];
-    let info = reader.next_frame(&mut buf)?;
-    buf.truncate(info.buffer_size());
-    let rgb = match info.color_type {
-        png::ColorType::Rgb => buf,
-        png::ColorType::Rgba => buf.chunks_exact(4).flat_map(|p| [p[0], p[1], p[2]]).collect(),
-        other => anyhow::bail!("unsupported PNG colour type {other:?}"),
-    };
-    Ok((info.width, info.height, rgb))
-}
-
-/// Bilinear resize of RGB8 to `size × size` (align_corners = false, as torch's interpolate).
-pub fn resize_rgb(w: u32, h: u32, rgb: &[u8], size: usize) -> Vec<u8> {
-    if w as usize == size && h as usize == size {
-        return rgb.to_vec();
-    }
-    let (w, h) = (w as usize, h as usize);
-    let mut out = vec![0u8; size * size * 3];
-    let (sx, sy) = (w as f64 / size as f64, h as f64 / size as f64);
-    for y in 0..size {
-        let fy = ((y as f64 + 0.5) * sy - 0.5).clamp(0.0, (h - 1) as f64);
-        let (y0, ty) = (fy.floor() as usize, fy - fy.floor());
-        let y1 = (y0 + 1).min(h - 1);
-        for x in 0..size {
-            let fx = ((x as f64 + 0.5) * sx - 0.5).clamp(0.0, (w - 1) as f64);
-            let (x0, tx) = (fx.floor() as usize, fx - fx.floor());
-            let x1 = (x0 + 1).min(w - 1);
-            for c in 0..3 {
-                let p = |xx: usize, yy: usize| rgb[(yy * w + xx) * 3 + c] as f64;
-                let v = p(x0, y0) * (1.0 - tx) * (1.0 - ty)
-                    + p(x1, y0) * tx * (1.0 - ty)
-                    + p(x0, y1) * (1.0 - tx) * ty
-                    + p(x1, y1) * tx * ty;
-                out[(y * size + x) * 3 + c] = v.round().clamp(0.0, 255.0) as u8;
-            }
-        }
-    }
-    out
 }
 
 /// Loads a whole split into memory at the model's image size.
@@ -200,12 +116,6 @@ pub fn batch_indices(n: usize, batch: usize, seed: u64, step: usize) -> Vec<usiz
     let mut perm: Vec<usize> = (0..n).collect();
     perm.shuffle(&mut step_rng(seed, 1, epoch as u64));
     (0..batch).map(|k| perm[(within * batch + k) % n]).collect()
-}
-
-/// The π0.5 text of a sample: its command (or `drive`) and its discretised normalised state.
-pub fn prompt_for(sample: &Sample, command: Command, norm: &ModelNorm) -> String {
-    let state = norm.state.quantile_normalise(&sample.ego_state.to_array()).expect("4 channels");
-    prompt_text(command.as_str(), &state)
 }
 
 /// Assembles a batch from `indices` with randomness from `rng`.
