@@ -1,6 +1,7 @@
 //! `pidrive`: the command line. Argument parsing and glue only; the work lives in the crates.
 
 mod bench;
+mod eval_cmd;
 mod model_cmd;
 mod synth;
 
@@ -53,6 +54,8 @@ enum Command {
         #[command(subcommand)]
         command: TrainCommand,
     },
+    /// Open-loop evaluation: Tables 1–2, sub-scores, per-clip CSV, Figure 2.
+    Eval(eval_cmd::EvalArgs),
     /// Figure 1 of the paper for a run: train and eval loss, linear and log scale.
     Plot { run: PathBuf },
     /// Model utilities: parity with the PyTorch reference, parameter counts.
@@ -123,6 +126,10 @@ fn main() -> Result<()> {
             let summary = pidrive_train::bc::train(&cfg, &out, resume, None, true)?;
             pidrive_viz::plot_losses(&out.join("metrics.jsonl"), &out)?;
             println!("{}", serde_json::to_string_pretty(&summary)?);
+        }
+        Command::Eval(args) => {
+            eval_cmd::run(&args)?;
+            println!("{}", std::fs::read_to_string(args.out.join("REPORT.md"))?);
         }
         Command::Plot { run } => {
             for p in pidrive_viz::plot_losses(&run.join("metrics.jsonl"), &run)? {

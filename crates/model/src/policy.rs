@@ -39,14 +39,18 @@ impl ModelNorm {
         format!("{h:016x}")
     }
 
+    /// Actions use the action space's z-score (x − μ)/σ (Alpamayo, SPEC §1), not π0.5's quantile
+    /// form: curvature's q01..q99 range is set by junction turns (≈ 0.27 1/m), so a quantile unit
+    /// is 3.4× coarser than a σ unit (0.04 1/m) and a small normalised error becomes a large
+    /// heading drift once integrated. The state in the prompt keeps openpi's quantile bins.
     pub fn normalise_actions(&self, actions: &[[f64; 2]]) -> Vec<f32> {
-        actions.iter().flat_map(|a| self.actions.quantile_normalise(a).expect("2 channels")).map(|v| v as f32).collect()
+        actions.iter().flat_map(|a| self.actions.zscore(a).expect("2 channels")).map(|v| v as f32).collect()
     }
 
     pub fn unnormalise_actions(&self, flat: &[f32]) -> Vec<[f64; 2]> {
         flat.chunks_exact(2)
             .map(|c| {
-                let v = self.actions.quantile_unnormalise(&[c[0] as f64, c[1] as f64]).expect("2 channels");
+                let v = self.actions.un_zscore(&[c[0] as f64, c[1] as f64]).expect("2 channels");
                 [v[0], v[1]]
             })
             .collect()

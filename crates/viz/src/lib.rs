@@ -306,3 +306,90 @@ fn parse_metric(line: &str) -> Option<(f64, &'static str, f64)> {
     }
     None
 }
+
+/// Figure 2: top-down predicted paths against the ground truth on one clip, one line per model,
+/// per-clip ADE in the legend.
+pub fn plot_paths(
+    sample: &Sample,
+    title: &str,
+    preds: &[(String, Vec<Pose2>, f64)],
+    out: &Path,
+) -> Result<(), VizError> {
+    ensure_font()?;
+    let shown = out.display().to_string();
+    let draw_err = |e: String| VizError::Draw { path: shown.clone(), message: e };
+    let root = BitMapBackend::new(out, (720, 720)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| draw_err(e.to_string()))?;
+    let mut pts: Vec<(f64, f64)> = sample.future.iter().map(|p| td(p.position())).collect();
+    for (_, t, _) in preds {
+        pts.extend(t.iter().map(|p| td(p.position())));
+    }
+    let (mut x0, mut x1, mut y0, mut y1) = (-10.0f64, 10.0f64, -10.0f64, 20.0f64);
+    for (x, y) in &pts {
+        if x.is_finite() && y.is_finite() {
+            x0 = x0.min(*x - 8.0);
+            x1 = x1.max(*x + 8.0);
+            y0 = y0.min(*y - 8.0);
+            y1 = y1.max(*y + 8.0);
+        }
+    }
+    let span = (x1 - x0).max(y1 - y0);
+    let (cx, cy) = ((x0 + x1) / 2.0, (y0 + y1) / 2.0);
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 20))
+        .margin(10)
+        .x_label_area_size(30)
+        .y_label_area_size(40)
+        .build_cartesian_2d(cx - span / 2.0..cx + span / 2.0, cy - span / 2.0..cy + span / 2.0)
+        .map_err(|e| draw_err(e.to_string()))?;
+    chart
+        .configure_mesh()
+        .x_desc("lateral (m, right →)")
+        .y_desc("forward (m)")
+        .light_line_style(WHITE)
+        .draw()
+        .map_err(|e| draw_err(e.to_string()))?;
+    if let DrivableArea::Polygons { polygons } = &sample.scene.drivable_area {
+        for poly in polygons {
+            let p: Vec<(f64, f64)> = poly.points.iter().map(|v| td(*v)).collect();
+            chart
+                .draw_series(std::iter::once(Polygon::new(p, RGBColor(215, 215, 215).filled())))
+                .map_err(|e| draw_err(e.to_string()))?;
+        }
+    }
+    let mut gt = vec![(0.0, 0.0)];
+    gt.extend(sample.future.iter().map(|p| td(p.position())));
+    chart
+        .draw_series(std::iter::once(PathElement::new(gt, BLACK.stroke_width(4))))
+        .map_err(|e| draw_err(e.to_string()))?
+        .label("GT")
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLACK.stroke_width(3)));
+    let palette = [
+        RGBColor(31, 119, 180),
+        RGBColor(214, 39, 40),
+        RGBColor(44, 160, 44),
+        RGBColor(148, 103, 189),
+        RGBColor(255, 127, 14),
+        RGBColor(140, 86, 75),
+        RGBColor(227, 119, 194),
+    ];
+    for (i, (name, traj, ade)) in preds.iter().enumerate() {
+        let c = palette[i % palette.len()];
+        let mut line = vec![(0.0, 0.0)];
+        line.extend(traj.iter().map(|p| td(p.position())));
+        chart
+            .draw_series(std::iter::once(PathElement::new(line, c.stroke_width(2))))
+            .map_err(|e| draw_err(e.to_string()))?
+            .label(format!("{name} (ADE {ade:.2} m)"))
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperLeft)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .draw()
+        .map_err(|e| draw_err(e.to_string()))?;
+    root.present().map_err(|e| draw_err(e.to_string()))?;
+    Ok(())
+}
