@@ -97,3 +97,28 @@ fn a_half_written_checkpoint_never_becomes_latest() {
     assert!(latest(&run).unwrap().unwrap().ends_with("step-000004"));
     assert!(!half.exists(), "the half-written checkpoint is cleaned up");
 }
+
+#[test]
+fn a_pretrained_checkpoint_initialises_everything_but_the_action_projections() {
+    use burn::prelude::*;
+    use pidrive_model::{Pi05, Pi05Config, Weights};
+    let tmp = tempfile::tempdir().unwrap();
+    let device = Device::flex();
+    // A π0.5 checkpoint in the LeRobot layout with manipulation-sized (32-dim) actions.
+    let mut manip = Pi05Config::debug();
+    manip.action_dim = 32;
+    let base = Pi05::new(&manip, &Weights::random_all(11, &device)).unwrap();
+    let path = tmp.path().join("pi05_base.safetensors");
+    base.export().save(&path).unwrap();
+    let data = tmp.path().join("data");
+    let mut cfg = config(&data);
+    cfg.init_checkpoint = Some(path);
+    cfg.finetune = "full".into();
+    let model = pidrive_train::bc::initial_model(&cfg, &device).unwrap();
+    assert_eq!(model.action_in_proj.weight.dims(), [2, cfg.model_config().action_expert.width]);
+    assert_eq!(model.action_out_proj.weight.dims(), [cfg.model_config().action_expert.width, 2]);
+    let same = |a: Tensor<2>, b: Tensor<2>| (a - b).abs().max().into_scalar::<f32>() == 0.0;
+    assert!(same(model.embed_tokens.val(), base.embed_tokens.val()));
+    assert!(same(model.expert.layers[1].q_proj.weight.val(), base.expert.layers[1].q_proj.weight.val()));
+    assert!(same(model.time_mlp_in.weight.val(), base.time_mlp_in.weight.val()));
+}
