@@ -114,6 +114,9 @@ pub fn observation(
     })
 }
 
+/// Per clip, per draw: a chunk of `[a, κ]` in physical units.
+pub type Chunks = Vec<Vec<Vec<[f64; 2]>>>;
+
 /// Samples `k` action chunks (physical units) per clip from a policy, with per-clip seeded noise.
 /// Returns the chunks and the mean model time per clip and sample (ms).
 pub fn sample_policy(
@@ -124,10 +127,10 @@ pub fn sample_policy(
     k: usize,
     batch: usize,
     device: &Device,
-) -> Result<(Vec<Vec<Vec<[f64; 2]>>>, f64)> {
+) -> Result<(Chunks, f64)> {
     let cfg = &policy.model.cfg;
     let (h, d) = (cfg.action_horizon, cfg.action_dim);
-    let mut out: Vec<Vec<Vec<[f64; 2]>>> = (0..clips.len()).map(|_| Vec::new()).collect();
+    let mut out: Chunks = (0..clips.len()).map(|_| Vec::new()).collect();
     let mut model_s = 0.0;
     for sample_k in 0..k {
         for start in (0..clips.len()).step_by(batch.max(1)) {

@@ -244,7 +244,7 @@ pub fn train(
             )?;
             bar.set_position(state.step as u64);
             bar.set_message(format!("{loss_value:.4}"));
-            let eval_now = state.step % cfg.eval_every == 0 || state.step == cfg.steps;
+            let eval_now = state.step.is_multiple_of(cfg.eval_every) || state.step == cfg.steps;
             let mut improved = false;
             if eval_now {
                 let e = eval_loss(&model.valid(), &val_data, cfg, norm, tokenizer, &device.clone().without_autodiff())?;
@@ -255,7 +255,7 @@ pub fn train(
                     improved = true;
                 }
             }
-            if state.step % cfg.save_every == 0 || state.step == end || improved {
+            if state.step.is_multiple_of(cfg.save_every) || state.step == end || improved {
                 let dir = checkpoint::save(run, &model, &optim, &state, cfg, norm)?;
                 if improved {
                     checkpoint::mark_best(run, &dir)?;
