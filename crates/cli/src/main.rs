@@ -1,6 +1,7 @@
 //! `pidrive`: the command line. Argument parsing and glue only; the work lives in the crates.
 
 mod bench;
+mod demo;
 mod eval_cmd;
 mod model_cmd;
 mod synth;
@@ -22,6 +23,16 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// The main job: synthesise the data, train BC, evaluate, write OUT/REPORT.md.
+    Demo {
+        #[arg(long, default_value = "runs/demo")]
+        out: PathBuf,
+        /// A small version (about 2 minutes on two cores): the CI smoke test.
+        #[arg(long)]
+        quick: bool,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
     /// Synthesise the embedded default data set: train/val/test Parquet shards.
     Synth {
         #[arg(long)]
@@ -103,6 +114,7 @@ enum TrainCommand {
 
 fn main() -> Result<()> {
     match Cli::parse().command {
+        Command::Demo { out, quick, seed } => demo::run(&out, quick, seed)?,
         Command::Synth { out, train, val, test, seed, width, height, fov, threads, stats } => {
             if width == 0 || height == 0 {
                 bail!("--width and --height must be positive");

@@ -1,0 +1,141 @@
+//! `pidrive demo`: the main job on the embedded synthetic data — synthesise (or reuse) the data,
+//! train BC (or reuse a finished run), evaluate on the 200 test clips beside the baselines, and
+//! write `OUT/REPORT.md`, `OUT/report.json` and the figures. GRPO and DPO join when they land
+//! (issues 7 and 8); until then the report says so.
+
+use anyhow::{Context, Result};
+use std::path::{Path, PathBuf};
+
+pub struct DemoPlan {
+    pub train: usize,
+    pub val: usize,
+    pub test: usize,
+    pub image: u32,
+    pub bc_steps: usize,
+}
+
+impl DemoPlan {
+    pub fn new(quick: bool) -> Self {
+        if quick {
+            Self { train: 400, val: 32, test: 200, image: 64, bc_steps: 60 }
+        } else {
+            Self { train: 6000, val: 200, test: 200, image: 64, bc_steps: 1300 }
+        }
+    }
+}
+
+fn data_matches(dir: &Path, plan: &DemoPlan, seed: u64) -> bool {
+    let Ok(m) = pidrive_data::Manifest::load(dir) else { return false };
+    let counts = &m.generator["counts"];
+    m.generator["seed"] == seed
+        && counts["train"] == plan.train
+        && counts["val"] == plan.val
+        && counts["test"] == plan.test
+        && m.generator["config"]["camera"]["width"] == plan.image
+}
+
+fn bc_finished(run: &Path, steps: usize) -> bool {
+    pidrive_train::checkpoint::latest(run)
+        .ok()
+        .flatten()
+        .and_then(|d| std::fs::read_to_string(d.join("state.json")).ok())
+        .and_then(|s| serde_json::from_str::<serde_json::Value>(&s).ok())
+        .is_some_and(|v| v["step"].as_u64() == Some(steps as u64))
+}
+
+pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
+    let plan = DemoPlan::new(quick);
+    std::fs::create_dir_all(out)?;
+    let started = std::time::Instant::now();
+    let data = out.join("data");
+    if data_matches(&data, &plan, seed) {
+        eprintln!("[demo] reusing the data set in {}", data.display());
+    } else {
+        eprintln!("[demo] synthesising {} + {} + {} clips at {} px", plan.train, plan.val, plan.test, plan.image);
+        let cfg = pidrive_sim::SynthConfig {
+            camera: pidrive_sim::Camera::new(plan.image, plan.image, 70.0),
+            ..Default::default()
+        };
+        let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+        crate::synth::run(
+            &data,
+            &[("train", plan.train), ("val", plan.val), ("test", plan.test)],
+            seed,
+            &cfg,
+            threads,
+            false,
+        )?;
+    }
+    let bc = out.join("bc");
+    let bc_started = std::time::Instant::now();
+    if bc_finished(&bc, plan.bc_steps) {
+        eprintln!("[demo] reusing the finished BC run in {}", bc.display());
+    } else {
+        let data_arg = format!("data={:?}", data.display().to_string());
+        let sets = vec![
+            data_arg,
+            format!("steps={}", plan.bc_steps),
+            format!("seed={seed}"),
+            "eval_every=100".into(),
+            "save_every=200".into(),
+        ];
+        let cfg = pidrive_train::TrainConfig::resolve("tiny", None, &sets).map_err(anyhow::Error::msg)?;
+        let resume = bc.join("latest").exists();
+        eprintln!(
+            "[demo] behavior cloning, tiny preset, {} steps{}",
+            plan.bc_steps,
+            if resume { " (resuming)" } else { "" }
+        );
+        pidrive_train::bc::train(&cfg, &bc, resume, None, true)?;
+    }
+    let bc_wall = bc_started.elapsed().as_secs_f64();
+    let figures = pidrive_viz::plot_losses(&bc.join("metrics.jsonl"), out)?;
+    eprintln!("[demo] evaluating on the test split");
+    let args = crate::eval_cmd::EvalArgs {
+        data: data.clone(),
+        split: "test".into(),
+        models: vec![format!("bc={}", bc.display())],
+        out: out.join("eval"),
+        seed,
+        samples: 1,
+        limit: None,
+        blank_camera: true,
+        drop_commands: true,
+        batch: 16,
+    };
+    let report = crate::eval_cmd::run(&args)?;
+    std::fs::write(out.join("report.json"), serde_json::to_string_pretty(&report)?)?;
+    // The report: both tables, all figures (paths relative to OUT).
+    let eval_md = std::fs::read_to_string(out.join("eval/REPORT.md"))?.replace("](figure2_", "](eval/figure2_");
+    let mut md = format!(
+        "# π-Drive demo report\n\nCommand: `pidrive demo{}` · {} · total wall time {:.1} min (BC stage {:.1} min) on {} cores.\n\n\
+         Data: the embedded synthetic world, {} train / {} val / {} test clips at {} px (seed {seed}). \
+         Model: the `tiny` π0.5 preset trained by behavior cloning for {} steps. \
+         GRPO and DPO rows arrive with issues 7 and 8.\n\n",
+        if quick { " --quick" } else { "" },
+        std::process::Command::new("date")
+            .arg("-u")
+            .arg("+%F %TZ")
+            .output()
+            .ok()
+            .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+            .unwrap_or_default(),
+        started.elapsed().as_secs_f64() / 60.0,
+        bc_wall / 60.0,
+        std::thread::available_parallelism().map_or(1, |n| n.get()),
+        plan.train,
+        plan.val,
+        plan.test,
+        plan.image,
+        plan.bc_steps
+    );
+    md.push_str(&eval_md);
+    md.push_str("\n**Figure 1: BC flow-matching loss**\n\n");
+    for f in &figures {
+        let name: PathBuf = f.file_name().context("figure name")?.into();
+        md.push_str(&format!("![{}]({})\n", name.display(), name.display()));
+    }
+    std::fs::write(out.join("REPORT.md"), &md)?;
+    println!("{md}");
+    Ok(())
+}

@@ -1,0 +1,50 @@
+//! The CI smoke test of the main job: `pidrive demo --quick` end to end, and its output contract.
+
+use std::process::Command;
+
+#[test]
+fn quick_demo_writes_the_report_contract() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("demo");
+    let status = Command::new(env!("CARGO_BIN_EXE_pidrive"))
+        .args(["demo", "--quick", "--out", out.to_str().unwrap()])
+        .status()
+        .unwrap();
+    assert!(status.success());
+    for f in ["REPORT.md", "report.json", "loss_linear.png", "loss_log.png", "eval/per_clip.csv"] {
+        assert!(out.join(f).exists(), "missing {f}");
+    }
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["n_clips"], 200);
+    assert!(report["seed"].is_u64());
+    for name in ["bc", "constant_velocity", "constant_curvature", "ground_truth"] {
+        let m = &report["models"][name];
+        for key in [
+            "ade_mean",
+            "ade_median",
+            "fde_mean",
+            "fde_median",
+            "jerk_rms_ratio_mean",
+            "jerk_rms_ratio_median",
+            "jerk_peak_ratio_mean",
+            "jerk_peak_ratio_median",
+            "turn_command_accuracy",
+            "infer_ms",
+        ] {
+            assert!(m.get(key).is_some(), "{name}.{key} missing");
+        }
+    }
+    // The sanity row: the ground truth against itself.
+    assert_eq!(report["models"]["ground_truth"]["ade_mean"], 0.0);
+    // The BC checkpoint directory is loadable by --checkpoint.
+    pidrive_model::policy::load_policy(&out.join("bc"), &burn::prelude::Device::flex()).unwrap();
+    // A re-run reuses every finished stage.
+    let again = Command::new(env!("CARGO_BIN_EXE_pidrive"))
+        .args(["demo", "--quick", "--out", out.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(again.status.success());
+    let log = String::from_utf8_lossy(&again.stderr);
+    assert!(log.contains("reusing the data set") && log.contains("reusing the finished BC run"), "{log}");
+}
