@@ -249,7 +249,7 @@ pub fn plot_losses(metrics: &Path, out: &Path) -> Result<Vec<std::path::PathBuf>
         macro_rules! series {
             ($chart:expr) => {{
                 let mut chart = $chart;
-                chart.configure_mesh().x_desc("step").y_desc("loss").draw().map_err(|e| draw_err(e.to_string()))?;
+                chart.configure_mesh().x_desc("step").y_desc("loss").y_label_formatter(&|v| format!("{v:.3}")).draw().map_err(|e| draw_err(e.to_string()))?;
                 chart
                     .draw_series(train.iter().map(|p| Circle::new(*p, 1, RGBColor(120, 160, 230).filled())))
                     .map_err(|e| draw_err(e.to_string()))?;
