@@ -71,6 +71,24 @@ fn upscale(w: u32, h: u32, rgb: &[u8], size: u32) -> Vec<u8> {
     out
 }
 
+/// A square plot window around the finite points with `margin`, at least `min` (x0, x1, y0, y1).
+fn square_extent(
+    pts: &[(f64, f64)],
+    margin: f64,
+    min: (f64, f64, f64, f64),
+) -> (std::ops::Range<f64>, std::ops::Range<f64>) {
+    let (mut x0, mut x1, mut y0, mut y1) = min;
+    for (x, y) in pts.iter().filter(|(x, y)| x.is_finite() && y.is_finite()) {
+        x0 = x0.min(x - margin);
+        x1 = x1.max(x + margin);
+        y0 = y0.min(y - margin);
+        y1 = y1.max(y + margin);
+    }
+    let span = (x1 - x0).max(y1 - y0);
+    let (cx, cy) = ((x0 + x1) / 2.0, (y0 + y1) / 2.0);
+    (cx - span / 2.0..cx + span / 2.0, cy - span / 2.0..cy + span / 2.0)
+}
+
 /// Top-down coordinates: lateral to the right of the picture is −y; forward is up.
 fn td(p: Vec2) -> (f64, f64) {
     (-p.y, p.x)
@@ -102,20 +120,13 @@ pub fn preview(sample: &Sample, out: &Path) -> Result<(), VizError> {
 
     // Extent: the future and history, with margins.
     let pts: Vec<(f64, f64)> = sample.history.iter().chain(&sample.future).map(|p| td(p.position())).collect();
-    let (mut x0, mut x1, mut y0, mut y1) = (-20.0f64, 20.0f64, -25.0f64, 30.0f64);
-    for (x, y) in &pts {
-        x0 = x0.min(*x - 15.0);
-        x1 = x1.max(*x + 15.0);
-        y0 = y0.min(*y - 15.0);
-        y1 = y1.max(*y + 15.0);
-    }
-    let span = (x1 - x0).max(y1 - y0);
-    let (cx, cy) = ((x0 + x1) / 2.0, (y0 + y1) / 2.0);
+    let (xr, yr) = square_extent(&pts, 15.0, (-20.0, 20.0, -25.0, 30.0));
+    let xr_span = xr.end - xr.start;
     let mut chart = ChartBuilder::on(&right)
         .margin(10)
         .x_label_area_size(30)
         .y_label_area_size(40)
-        .build_cartesian_2d(cx - span / 2.0..cx + span / 2.0, cy - span / 2.0..cy + span / 2.0)
+        .build_cartesian_2d(xr, yr)
         .map_err(|e| draw_err(e.to_string()))?;
     chart
         .configure_mesh()
@@ -137,7 +148,7 @@ pub fn preview(sample: &Sample, out: &Path) -> Result<(), VizError> {
         }
         DrivableArea::Corridor { centreline, half_width_m, .. } => {
             let p: Vec<(f64, f64)> = centreline.points.iter().map(|v| td(*v)).collect();
-            let stroke = ((*half_width_m * 2.0) * panel as f64 / span) as u32;
+            let stroke = ((*half_width_m * 2.0) * panel as f64 / xr_span) as u32;
             chart
                 .draw_series(std::iter::once(PathElement::new(p, road.stroke_width(stroke.max(1)))))
                 .map_err(|e| draw_err(e.to_string()))?;
@@ -249,7 +260,13 @@ pub fn plot_losses(metrics: &Path, out: &Path) -> Result<Vec<std::path::PathBuf>
         macro_rules! series {
             ($chart:expr) => {{
                 let mut chart = $chart;
-                chart.configure_mesh().x_desc("step").y_desc("loss").y_label_formatter(&|v| format!("{v:.3}")).draw().map_err(|e| draw_err(e.to_string()))?;
+                chart
+                    .configure_mesh()
+                    .x_desc("step")
+                    .y_desc("loss")
+                    .y_label_formatter(&|v| format!("{v:.3}"))
+                    .draw()
+                    .map_err(|e| draw_err(e.to_string()))?;
                 chart
                     .draw_series(train.iter().map(|p| Circle::new(*p, 1, RGBColor(120, 160, 230).filled())))
                     .map_err(|e| draw_err(e.to_string()))?;
@@ -324,23 +341,13 @@ pub fn plot_paths(
     for (_, t, _) in preds {
         pts.extend(t.iter().map(|p| td(p.position())));
     }
-    let (mut x0, mut x1, mut y0, mut y1) = (-10.0f64, 10.0f64, -10.0f64, 20.0f64);
-    for (x, y) in &pts {
-        if x.is_finite() && y.is_finite() {
-            x0 = x0.min(*x - 8.0);
-            x1 = x1.max(*x + 8.0);
-            y0 = y0.min(*y - 8.0);
-            y1 = y1.max(*y + 8.0);
-        }
-    }
-    let span = (x1 - x0).max(y1 - y0);
-    let (cx, cy) = ((x0 + x1) / 2.0, (y0 + y1) / 2.0);
+    let (xr, yr) = square_extent(&pts, 8.0, (-10.0, 10.0, -10.0, 20.0));
     let mut chart = ChartBuilder::on(&root)
         .caption(title, ("sans-serif", 20))
         .margin(10)
         .x_label_area_size(30)
         .y_label_area_size(40)
-        .build_cartesian_2d(cx - span / 2.0..cx + span / 2.0, cy - span / 2.0..cy + span / 2.0)
+        .build_cartesian_2d(xr, yr)
         .map_err(|e| draw_err(e.to_string()))?;
     chart
         .configure_mesh()
