@@ -137,7 +137,7 @@ impl Pi05 {
     /// Builds the model from a checkpoint in the LeRobot layout or from a seeded random init.
     /// With a file, every key must be used (the expert's `lm_head` excepted) and none missing.
     pub fn new(cfg: &Pi05Config, weights: &Weights) -> Result<Self, WeightsError> {
-        cfg.validate().map_err(|e| WeightsError::Io { path: "config".into(), message: e.to_string() })?;
+        cfg.validate().map_err(|e| WeightsError::Config(e.to_string()))?;
         let vb = weights.root();
         let model = Self::build(cfg, &vb)?;
         weights.finish()?;

@@ -24,6 +24,8 @@ pub enum WeightsError {
     Shape { key: String, expected: Vec<usize>, found: Vec<usize> },
     #[error("{key}: unsupported dtype {dtype} (F32, F16, BF16 are read)")]
     DType { key: String, dtype: String },
+    #[error("invalid model config: {0}")]
+    Config(String),
     #[error("checkpoint does not match the model:\n  missing ({}): {}\n  unexpected ({}): {}", missing.len(), preview(missing), unexpected.len(), preview(unexpected))]
     Mismatch { missing: Vec<String>, unexpected: Vec<String> },
 }
@@ -231,17 +233,6 @@ impl Weights {
             Ok(())
         } else {
             Err(WeightsError::Mismatch { missing, unexpected })
-        }
-    }
-
-    /// Keys not yet read (to let callers re-initialise parts, e.g. new action projections).
-    pub fn unused_keys(&self) -> Vec<String> {
-        match &self.source {
-            Source::File(map) => {
-                let used = self.used.borrow();
-                map.keys().filter(|k| !used.contains(*k)).cloned().collect()
-            }
-            Source::Random { .. } => vec![],
         }
     }
 }
