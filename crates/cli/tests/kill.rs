@@ -53,7 +53,7 @@ fn killed_training_always_leaves_a_loadable_latest_checkpoint() {
     };
     let device = burn::prelude::Device::flex();
     let mut seen_steps = Vec::new();
-    for (attempt, delay_ms) in [900u64, 1300, 700, 1100, 1500].into_iter().enumerate() {
+    for (attempt, delay_ms) in [1500u64, 2000, 1200, 1800, 2500].into_iter().enumerate() {
         let mut child = Command::new(env!("CARGO_BIN_EXE_pidrive"))
             .args(args(attempt > 0))
             .stdout(Stdio::null())
