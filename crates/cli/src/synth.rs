@@ -15,7 +15,7 @@ use std::path::Path;
 
 /// The seed of clip `index` of `split`.
 pub fn clip_seed(seed: u64, split: &str, index: usize) -> u64 {
-    let salt = split.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3));
+    let salt = pidrive_core::fnv1a(split.as_bytes());
     mix_seed(mix_seed(seed ^ salt) ^ index as u64)
 }
 

@@ -35,7 +35,7 @@ impl ModelNorm {
     /// A short id of the stats (the server's metadata carries it).
     pub fn id(&self) -> String {
         let text = serde_json::to_string(self).expect("stats serialise");
-        let h = text.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3));
+        let h = pidrive_core::fnv1a(text.as_bytes());
         format!("{h:016x}")
     }
 

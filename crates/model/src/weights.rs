@@ -76,8 +76,7 @@ pub struct Weights {
 
 /// FNV-1a of the key: a stable parameter id.
 pub fn param_id(key: &str) -> ParamId {
-    let h = key.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3));
-    ParamId::from(h)
+    ParamId::from(pidrive_core::fnv1a(key.as_bytes()))
 }
 
 pub fn read_safetensors(path: &Path) -> Result<TensorMap, WeightsError> {
