@@ -1,7 +1,7 @@
 //! `pidrive demo`: the main job on the embedded synthetic data — synthesise (or reuse) the data,
-//! train BC (or reuse a finished run), evaluate on the 200 test clips beside the baselines, and
-//! write `OUT/REPORT.md`, `OUT/report.json` and the figures. GRPO and DPO join when they land
-//! (issues 7 and 8); until then the report says so.
+//! train BC, post-train Flow-GRPO from it (each stage reused when already finished), evaluate on
+//! the 200 test clips beside the baselines, and write `OUT/REPORT.md`, `OUT/report.json` and the
+//! figures. DPO joins with issue 8.
 
 use anyhow::{Context, Result};
 use std::path::{Path, PathBuf};
@@ -12,14 +12,15 @@ pub struct DemoPlan {
     pub test: usize,
     pub image: u32,
     pub bc_steps: usize,
+    pub grpo_steps: usize,
 }
 
 impl DemoPlan {
     pub fn new(quick: bool) -> Self {
         if quick {
-            Self { train: 400, val: 32, test: 200, image: 64, bc_steps: 60 }
+            Self { train: 400, val: 32, test: 200, image: 64, bc_steps: 60, grpo_steps: 4 }
         } else {
-            Self { train: 6000, val: 200, test: 200, image: 64, bc_steps: 1300 }
+            Self { train: 6000, val: 200, test: 200, image: 64, bc_steps: 1300, grpo_steps: GRPO_STEPS }
         }
     }
 }
@@ -34,7 +35,11 @@ fn data_matches(dir: &Path, plan: &DemoPlan, seed: u64) -> bool {
         && m.generator["config"]["camera"]["width"] == plan.image
 }
 
-fn bc_finished(run: &Path, steps: usize) -> bool {
+/// The full demo's GRPO length (≈ 5 min on two cores).
+const GRPO_STEPS: usize = 60;
+
+/// Whether a run's latest checkpoint has completed `steps` steps.
+fn finished(run: &Path, steps: usize) -> bool {
     pidrive_train::checkpoint::latest(run)
         .ok()
         .flatten()
@@ -68,7 +73,7 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
     }
     let bc = out.join("bc");
     let bc_started = std::time::Instant::now();
-    if bc_finished(&bc, plan.bc_steps) {
+    if finished(&bc, plan.bc_steps) {
         eprintln!("[demo] reusing the finished BC run in {}", bc.display());
     } else {
         let data_arg = format!("data={:?}", data.display().to_string());
@@ -87,14 +92,48 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
             if resume { " (resuming)" } else { "" }
         );
         pidrive_train::bc::train(&cfg, &bc, resume, None, true)?;
+        // Post-training started from an older BC policy is stale now.
+        for stale in ["grpo"] {
+            if out.join(stale).exists() {
+                std::fs::remove_dir_all(out.join(stale))?;
+            }
+        }
     }
     let bc_wall = bc_started.elapsed().as_secs_f64();
     let figures = pidrive_viz::plot_losses(&bc.join("metrics.jsonl"), out)?;
+
+    let grpo = out.join("grpo");
+    let grpo_started = std::time::Instant::now();
+    if finished(&grpo, plan.grpo_steps) {
+        eprintln!("[demo] reusing the finished GRPO run in {}", grpo.display());
+    } else {
+        let sets = vec![
+            format!("init={:?}", bc.display().to_string()),
+            format!("data={:?}", data.display().to_string()),
+            format!("steps={}", plan.grpo_steps),
+            format!("seed={seed}"),
+            format!("eval_every={}", (plan.grpo_steps / 4).max(1)),
+            format!("eval_scenes={}", plan.val),
+            format!("save_every={}", (plan.grpo_steps / 4).max(1)),
+        ];
+        let cfg = pidrive_train::grpo::GrpoConfig::resolve(None, &sets).map_err(anyhow::Error::msg)?;
+        let resume = grpo.join("latest").exists();
+        eprintln!(
+            "[demo] Flow-GRPO from the BC checkpoint, {} steps of {} scenes × {} candidates{}",
+            plan.grpo_steps,
+            cfg.scenes_per_step,
+            cfg.group_size,
+            if resume { " (resuming)" } else { "" }
+        );
+        pidrive_train::grpo::train(&cfg, &grpo, resume, None, true)?;
+    }
+    let grpo_wall = grpo_started.elapsed().as_secs_f64();
+    let grpo_figures = crate::grpo_figures(&grpo)?;
     eprintln!("[demo] evaluating on the test split");
     let args = crate::eval_cmd::EvalArgs {
         data: data.clone(),
         split: "test".into(),
-        models: vec![format!("bc={}", bc.display())],
+        models: vec![format!("bc={}", bc.display()), format!("grpo={}", grpo.display())],
         out: out.join("eval"),
         seed,
         samples: 1,
@@ -108,10 +147,12 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
     // The report: both tables, all figures (paths relative to OUT).
     let eval_md = std::fs::read_to_string(out.join("eval/REPORT.md"))?.replace("](figure2_", "](eval/figure2_");
     let mut md = format!(
-        "# π-Drive demo report\n\nCommand: `pidrive demo{}` · {} · total wall time {:.1} min (BC stage {:.1} min) on {} cores.\n\n\
+        "# π-Drive demo report\n\nCommand: `pidrive demo{}` · {} · total wall time {:.1} min (BC stage {:.1} min, \
+         GRPO stage {:.1} min) on {} cores.\n\n\
          Data: the embedded synthetic world, {} train / {} val / {} test clips at {} px (seed {seed}). \
-         Model: the `tiny` π0.5 preset trained by behavior cloning for {} steps. \
-         GRPO and DPO rows arrive with issues 7 and 8.\n\n",
+         Model: the `tiny` π0.5 preset trained by behavior cloning for {} steps, then Flow-GRPO \
+         for {} steps from it (`grpo` = its best-by-validation-reward checkpoint). \
+         DPO rows arrive with issue 8.\n\n",
         if quick { " --quick" } else { "" },
         std::process::Command::new("date")
             .arg("-u")
@@ -122,18 +163,25 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
             .unwrap_or_default(),
         started.elapsed().as_secs_f64() / 60.0,
         bc_wall / 60.0,
+        grpo_wall / 60.0,
         std::thread::available_parallelism().map_or(1, |n| n.get()),
         plan.train,
         plan.val,
         plan.test,
         plan.image,
-        plan.bc_steps
+        plan.bc_steps,
+        plan.grpo_steps
     );
     md.push_str(&eval_md);
     md.push_str("\n**Figure 1: BC flow-matching loss**\n\n");
     for f in &figures {
         let name: PathBuf = f.file_name().context("figure name")?.into();
         md.push_str(&format!("![{}]({})\n", name.display(), name.display()));
+    }
+    md.push_str("\n**GRPO: rollout reward terms, KL to BC and clip fraction, validation curves**\n\n");
+    for f in &grpo_figures {
+        let name: PathBuf = f.file_name().context("figure name")?.into();
+        md.push_str(&format!("![grpo {}](grpo/{})\n", name.display(), name.display()));
     }
     std::fs::write(out.join("REPORT.md"), &md)?;
     println!("{md}");

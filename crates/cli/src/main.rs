@@ -110,6 +110,27 @@ enum TrainCommand {
         #[arg(long)]
         resume: bool,
     },
+    /// Flow-GRPO post-training from a BC checkpoint (paper §3.2.1).
+    Grpo {
+        /// The BC checkpoint (or run directory) to start from; also the frozen KL reference.
+        #[arg(long)]
+        init: PathBuf,
+        /// The data set (default: the config's `data`).
+        #[arg(long)]
+        data: Option<PathBuf>,
+        /// A TOML file of overrides (keys as in the saved config.toml).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// `key=value` overrides, applied last (e.g. `--set group_size=8 --set kl_beta=0.05`).
+        #[arg(long = "set")]
+        sets: Vec<String>,
+        /// The run directory (checkpoints, metrics.jsonl, figures).
+        #[arg(long)]
+        out: PathBuf,
+        /// Continue from the run's latest checkpoint.
+        #[arg(long)]
+        resume: bool,
+    },
 }
 
 fn main() -> Result<()> {
@@ -139,12 +160,30 @@ fn main() -> Result<()> {
             pidrive_viz::plot_losses(&out.join("metrics.jsonl"), &out)?;
             println!("{}", serde_json::to_string_pretty(&summary)?);
         }
+        Command::Train { command: TrainCommand::Grpo { init, data, config, sets, out, resume } } => {
+            let mut all = vec![format!("init={}", toml_string(&init))];
+            if let Some(d) = data {
+                all.push(format!("data={}", toml_string(&d)));
+            }
+            all.extend(sets);
+            let cfg = pidrive_train::grpo::GrpoConfig::resolve(config.as_deref(), &all).map_err(anyhow::Error::msg)?;
+            let summary = pidrive_train::grpo::train(&cfg, &out, resume, None, true)?;
+            grpo_figures(&out)?;
+            println!("{}", serde_json::to_string_pretty(&summary)?);
+        }
         Command::Eval(args) => {
             eval_cmd::run(&args)?;
             println!("{}", std::fs::read_to_string(args.out.join("REPORT.md"))?);
         }
         Command::Plot { run } => {
-            for p in pidrive_viz::plot_losses(&run.join("metrics.jsonl"), &run)? {
+            let metrics = std::fs::read_to_string(run.join("metrics.jsonl"))
+                .with_context(|| format!("{}/metrics.jsonl", run.display()))?;
+            let written = if metrics.contains("\"reward/total\"") {
+                grpo_figures(&run)?
+            } else {
+                pidrive_viz::plot_losses(&run.join("metrics.jsonl"), &run)?
+            };
+            for p in written {
                 println!("wrote {}", p.display());
             }
         }
@@ -164,4 +203,35 @@ fn main() -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// A path as a TOML string literal (for `--set`).
+fn toml_string(path: &std::path::Path) -> String {
+    toml_quote(&path.display().to_string())
+}
+
+fn toml_quote(s: &str) -> String {
+    format!("\"{}\"", s.replace('\\', "\\\\").replace('"', "\\\""))
+}
+
+/// A GRPO run's figures: the reward terms, KL and clip fraction, and the validation curves.
+pub fn grpo_figures(run: &std::path::Path) -> Result<Vec<PathBuf>> {
+    let metrics = run.join("metrics.jsonl");
+    let terms =
+        ["reward/total", "reward/dac", "reward/ttc", "reward/comfort", "reward/progress", "reward/cmd", "reward/ref"];
+    Ok(vec![
+        pidrive_viz::plot_series(&metrics, &run.join("reward_terms.png"), "GRPO rollout reward terms", &terms)?,
+        pidrive_viz::plot_series(
+            &metrics,
+            &run.join("kl_clip.png"),
+            "GRPO: KL to BC, clip fraction, |log r|",
+            &["kl", "clip_frac", "max_abs_log_ratio", "grad_norm"],
+        )?,
+        pidrive_viz::plot_series(
+            &metrics,
+            &run.join("eval.png"),
+            "GRPO validation (fixed seed)",
+            &["eval/ade", "eval/reward", "eval/jerk_rms_ratio", "eval/command_match"],
+        )?,
+    ])
 }

@@ -55,10 +55,28 @@ pub struct Prefix {
 
 /// Prefix keys and values per layer (after RoPE), `[B, Nkv, L, Dh]`: computed once per
 /// observation and reused at every denoising step.
+#[derive(Clone)]
 pub struct PrefixCache {
     pub keys: Vec<Tensor<4>>,
     pub values: Vec<Tensor<4>>,
     pub pad: Vec<Vec<bool>>,
+}
+
+impl PrefixCache {
+    /// The cache of batch rows `rows` (a row may repeat): the candidates and flow draws of one
+    /// scene share its prefix. On an autodiff device the gradient flows back to the shared rows.
+    pub fn select(&self, rows: &[usize]) -> PrefixCache {
+        let device = self.keys[0].device();
+        let idx = Tensor::<1, Int>::from_data(
+            TensorData::new(rows.iter().map(|&r| r as i64).collect::<Vec<_>>(), [rows.len()]),
+            &device,
+        );
+        PrefixCache {
+            keys: self.keys.iter().map(|k| k.clone().select(0, idx.clone())).collect(),
+            values: self.values.iter().map(|v| v.clone().select(0, idx.clone())).collect(),
+            pad: rows.iter().map(|&r| self.pad[r].clone()).collect(),
+        }
+    }
 }
 
 #[derive(Module, Debug)]
@@ -290,6 +308,24 @@ impl Pi05 {
         let u = noise - actions;
         let (v, _) = self.forward_velocity(obs, x_t, t);
         (u - v).square()
+    }
+
+    /// The flow-matching velocity and target on a cached prefix, for given actions, noise and
+    /// times: `(v, u)` with `x_t = t·ε + (1 − t)·a`, `u = ε − a`. The same numbers as
+    /// `forward_velocity` (the prefix never attends to the suffix), but one prefix serves every
+    /// candidate and draw of a scene — what makes the RL and DPO surrogates affordable.
+    pub fn flow_on_cache(
+        &self,
+        cache: &PrefixCache,
+        actions: Tensor<3>,
+        noise: Tensor<3>,
+        t: &[f32],
+    ) -> (Tensor<3>, Tensor<3>) {
+        let [b, _, _] = actions.dims();
+        let tt = Tensor::<1>::from_data(TensorData::new(t.to_vec(), [b]), &self.device()).reshape([b, 1, 1]);
+        let x_t = noise.clone() * tt.clone() + actions.clone() * (tt.neg() + 1.0);
+        let u = noise - actions;
+        (self.denoise_step(cache, x_t, t), u)
     }
 
     /// Runs the backbone over the prefix once and keeps every layer's keys and values.

@@ -218,3 +218,48 @@ fn parameter_groups_add_up_to_the_config_count() {
     let counted: usize = groups.values().sum();
     assert_eq!(counted, cfg.param_counts().total(), "{groups:?}");
 }
+
+/// Rows `rows` of an observation (repeats allowed).
+fn select_rows(obs: &Observation, rows: &[usize]) -> Observation {
+    let device = obs.images[0].device();
+    let idx = Tensor::<1, Int>::from_data(
+        TensorData::new(rows.iter().map(|&r| r as i64).collect::<Vec<_>>(), [rows.len()]),
+        &device,
+    );
+    Observation {
+        images: obs.images.iter().map(|i| i.clone().select(0, idx.clone())).collect(),
+        image_masks: obs.image_masks.iter().map(|m| rows.iter().map(|&r| m[r]).collect()).collect(),
+        tokens: rows.iter().map(|&r| obs.tokens[r].clone()).collect(),
+        token_mask: rows.iter().map(|&r| obs.token_mask[r].clone()).collect(),
+    }
+}
+
+#[test]
+fn the_flow_loss_on_a_shared_prefix_equals_the_full_forward_values_and_gradients() {
+    let device = Device::flex().autodiff();
+    let m = model(&device);
+    let obs = observation(&m.cfg, &device, 4);
+    let rows = [0usize, 0, 1, 0, 1, 1];
+    let (h, d) = (m.cfg.action_horizon, m.cfg.action_dim);
+    let actions = Tensor::<3>::random([rows.len(), h, d], Distribution::Normal(0.0, 1.0), &device);
+    let noise = Tensor::<3>::random([rows.len(), h, d], Distribution::Normal(0.0, 1.0), &device);
+    let t = [0.9f32, 0.2, 0.5, 0.05, 0.7, 1.0];
+    let full = m.compute_loss(&select_rows(&obs, &rows), actions.clone(), noise.clone(), &t);
+    let cache = m.prefix_cache(&obs).select(&rows);
+    let (v, u) = m.flow_on_cache(&cache, actions, noise, &t);
+    let shared = (u - v).square();
+    let scale = full.clone().abs().max().into_scalar::<f32>();
+    let diff = max_abs_diff(full.clone(), shared.clone());
+    assert!(diff <= 1e-5 * scale.max(1.0), "shared-prefix loss differs by {diff} (scale {scale})");
+
+    // The gradient reaches the backbone (through the cached keys/values) and matches.
+    let grad_of = |loss: Tensor<3>| {
+        let grads: Gradients = loss.sum().backward();
+        let q = &m.backbone.layers[0].q_proj.weight;
+        q.val().grad(&grads).expect("the backbone gets a gradient")
+    };
+    let (g_full, g_shared) = (grad_of(full), grad_of(shared));
+    let gscale = g_full.clone().abs().max().into_scalar::<f32>();
+    let gdiff = (g_full - g_shared).abs().max().into_scalar::<f32>();
+    assert!(gscale > 0.0 && gdiff <= 1e-4 * gscale, "backbone gradients differ by {gdiff} (scale {gscale})");
+}

@@ -80,11 +80,16 @@ pub fn initial_model(cfg: &TrainConfig, device: &Device) -> Result<Pi05> {
 }
 
 pub fn optimizer(cfg: &TrainConfig) -> ModuleOptimizer {
+    optimizer_with(cfg.beta1, cfg.beta2, cfg.weight_decay)
+}
+
+/// AdamW (ε = 1e-8), as every trainer uses it.
+pub fn optimizer_with(beta1: f64, beta2: f64, weight_decay: f64) -> ModuleOptimizer {
     AdamWConfig::new()
-        .with_beta_1(cfg.beta1 as f32)
-        .with_beta_2(cfg.beta2 as f32)
+        .with_beta_1(beta1 as f32)
+        .with_beta_2(beta2 as f32)
         .with_epsilon(1e-8)
-        .with_weight_decay(cfg.weight_decay as f32)
+        .with_weight_decay(weight_decay as f32)
         .init()
 }
 
@@ -127,7 +132,7 @@ pub fn eval_loss(
     Ok(total / n.max(1) as f64)
 }
 
-fn append_jsonl(path: &Path, value: &serde_json::Value) -> Result<()> {
+pub(crate) fn append_jsonl(path: &Path, value: &serde_json::Value) -> Result<()> {
     let mut f = std::fs::OpenOptions::new().create(true).append(true).open(path)?;
     writeln!(f, "{value}")?;
     Ok(())
@@ -256,7 +261,7 @@ pub fn train(
                 }
             }
             if state.step.is_multiple_of(cfg.save_every) || state.step == end || improved {
-                let dir = checkpoint::save(run, &model, &optim, &state, cfg, norm)?;
+                let dir = checkpoint::save(run, &model, &optim, state.step, &state, &cfg.to_toml(), norm)?;
                 if improved {
                     checkpoint::mark_best(run, &dir)?;
                 }
@@ -273,7 +278,7 @@ pub fn train(
     })
 }
 
-fn truncate_metrics(path: &Path, step: usize) -> Result<()> {
+pub(crate) fn truncate_metrics(path: &Path, step: usize) -> Result<()> {
     let Ok(text) = std::fs::read_to_string(path) else { return Ok(()) };
     let kept: Vec<&str> = text
         .lines()

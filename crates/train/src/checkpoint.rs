@@ -12,7 +12,6 @@
 //! replaced by rename after that. A process killed at any point leaves `latest` pointing at a
 //! complete checkpoint (the half-written temporary directory is ignored and removed next time).
 
-use crate::config::TrainConfig;
 use anyhow::{Context, Result};
 use burn::module::Module;
 use burn::optim::ModuleOptimizer;
@@ -42,23 +41,25 @@ pub fn checkpoint_name(step: usize) -> String {
 }
 
 /// Writes a complete checkpoint directory atomically and points `RUN/latest` at it.
+/// `step` names the checkpoint; `state` is the trainer's resume state (`state.json`), `config_toml` its config (`config.toml`).
 pub fn save(
     run: &Path,
     model: &Pi05,
     optim: &ModuleOptimizer,
-    state: &TrainState,
-    cfg: &TrainConfig,
+    step: usize,
+    state: &impl Serialize,
+    config_toml: &str,
     norm: &ModelNorm,
 ) -> Result<PathBuf> {
     let dir = run.join("checkpoints");
     std::fs::create_dir_all(&dir)?;
-    let name = checkpoint_name(state.step);
+    let name = checkpoint_name(step);
     let tmp = dir.join(format!(".tmp-{name}"));
     if tmp.exists() {
         std::fs::remove_dir_all(&tmp)?;
     }
     std::fs::create_dir_all(&tmp)?;
-    write_files(&tmp, model, Some(optim), state, cfg, norm)?;
+    write_files(&tmp, model, Some(optim), state, config_toml, norm)?;
     let done = dir.join(&name);
     if done.exists() {
         std::fs::remove_dir_all(&done)?;
@@ -72,8 +73,8 @@ fn write_files(
     dir: &Path,
     model: &Pi05,
     optim: Option<&ModuleOptimizer>,
-    state: &TrainState,
-    cfg: &TrainConfig,
+    state: &impl Serialize,
+    config_toml: &str,
     norm: &ModelNorm,
 ) -> Result<()> {
     model.export().save(&dir.join("model.safetensors"))?;
@@ -82,7 +83,7 @@ fn write_files(
         o.save(dir.join("optim.bpk")).map_err(|e| anyhow::anyhow!("saving optimiser: {e:?}"))?;
     }
     std::fs::write(dir.join("state.json"), serde_json::to_string_pretty(state)?)?;
-    std::fs::write(dir.join("config.toml"), cfg.to_toml())?;
+    std::fs::write(dir.join("config.toml"), config_toml)?;
     std::fs::write(dir.join("model_config.json"), serde_json::to_string_pretty(&model.cfg)?)?;
     std::fs::write(dir.join("norm_stats.json"), serde_json::to_string_pretty(norm)?)?;
     // Make the files durable before the directory is renamed into place.

@@ -85,27 +85,7 @@ impl TrainConfig {
 
     /// Preset, then an optional TOML file, then `key=value` overrides.
     pub fn resolve(preset: &str, file: Option<&Path>, sets: &[String]) -> Result<Self, String> {
-        let mut value = toml::Value::try_from(Self::preset(preset)?).map_err(|e| e.to_string())?;
-        if let Some(path) = file {
-            let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
-            let file_value: toml::Value = toml::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?;
-            merge(&mut value, file_value);
-        }
-        for set in sets {
-            let (k, v) = set.split_once('=').ok_or_else(|| format!("--set {set:?}: expected key=value"))?;
-            let parsed: toml::Value = toml::from_str(&format!("x = {v}"))
-                .map(|t: toml::Table| t["x"].clone())
-                .unwrap_or(toml::Value::String(v.to_string()));
-            let table = value.as_table_mut().expect("config is a table");
-            if !table.contains_key(k) {
-                return Err(format!(
-                    "--set {k}: unknown key (known: {})",
-                    table.keys().cloned().collect::<Vec<_>>().join(", ")
-                ));
-            }
-            table.insert(k.to_string(), parsed);
-        }
-        let cfg: Self = value.try_into().map_err(|e: toml::de::Error| e.to_string())?;
+        let cfg: Self = layered(&Self::preset(preset)?, file, sets)?;
         cfg.validate()?;
         Ok(cfg)
     }
@@ -148,14 +128,50 @@ impl TrainConfig {
 
     /// Learning rate at `step` (0-based): linear warm-up, then cosine to `final_lr_fraction·lr`.
     pub fn lr_at(&self, step: usize) -> f64 {
-        if step < self.warmup_steps {
-            return self.lr * (step + 1) as f64 / self.warmup_steps as f64;
-        }
-        let span = (self.steps - self.warmup_steps.min(self.steps)).max(1) as f64;
-        let progress = ((step - self.warmup_steps) as f64 / span).min(1.0);
-        let floor = self.lr * self.final_lr_fraction;
-        floor + (self.lr - floor) * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos())
+        warmup_cosine(self.lr, self.warmup_steps, self.steps, self.final_lr_fraction, step)
     }
+}
+
+/// Linear warm-up over `warmup` steps to `lr`, then cosine decay to `final_fraction·lr` at `steps`.
+pub fn warmup_cosine(lr: f64, warmup: usize, steps: usize, final_fraction: f64, step: usize) -> f64 {
+    if step < warmup {
+        return lr * (step + 1) as f64 / warmup as f64;
+    }
+    let span = (steps - warmup.min(steps)).max(1) as f64;
+    let progress = ((step - warmup) as f64 / span).min(1.0);
+    let floor = lr * final_fraction;
+    floor + (lr - floor) * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos())
+}
+
+/// `base`, then the keys of an optional TOML file, then `key=value` overrides (values in TOML
+/// syntax; a bare word is a string). Unknown keys are errors, listing the known ones. Every
+/// training config (BC, GRPO, DPO) resolves through this.
+pub fn layered<T: Serialize + serde::de::DeserializeOwned>(
+    base: &T,
+    file: Option<&Path>,
+    sets: &[String],
+) -> Result<T, String> {
+    let mut value = toml::Value::try_from(base).map_err(|e| e.to_string())?;
+    if let Some(path) = file {
+        let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+        let file_value: toml::Value = toml::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?;
+        merge(&mut value, file_value);
+    }
+    for set in sets {
+        let (k, v) = set.split_once('=').ok_or_else(|| format!("--set {set:?}: expected key=value"))?;
+        let parsed: toml::Value = toml::from_str(&format!("x = {v}"))
+            .map(|t: toml::Table| t["x"].clone())
+            .unwrap_or(toml::Value::String(v.to_string()));
+        let table = value.as_table_mut().expect("config is a table");
+        if !table.contains_key(k) {
+            return Err(format!(
+                "--set {k}: unknown key (known: {})",
+                table.keys().cloned().collect::<Vec<_>>().join(", ")
+            ));
+        }
+        table.insert(k.to_string(), parsed);
+    }
+    value.try_into().map_err(|e: toml::de::Error| e.to_string())
 }
 
 fn merge(base: &mut toml::Value, over: toml::Value) {

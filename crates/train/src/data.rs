@@ -58,6 +58,8 @@ pub struct HostBatch {
     pub time: Vec<f32>,
     pub horizon: usize,
     pub action_dim: usize,
+    /// The command each prompt carries (after dropout).
+    pub commands: Vec<Command>,
 }
 
 impl HostBatch {
@@ -131,7 +133,7 @@ pub fn assemble(
     let s = cfg.vision.image_size;
     let (h, d) = (cfg.action_horizon, cfg.action_dim);
     let mut images = Vec::with_capacity(indices.len() * 3 * s * s);
-    let (mut tokens, mut token_mask, mut actions) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut tokens, mut token_mask, mut actions, mut commands) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for &i in indices {
         let p = &data[i];
         anyhow::ensure!(p.rgb.len() == s * s * 3, "{}: image is not {s}×{s}", p.sample.clip_id);
@@ -146,6 +148,7 @@ pub fn assemble(
         let t = tokenizer.encode_padded(&prompt_for(&p.sample, command, norm), cfg.max_tokens)?;
         tokens.push(t.ids);
         token_mask.push(t.mask);
+        commands.push(command);
         anyhow::ensure!(
             p.sample.actions.len() == h && d == 2,
             "{}: {} actions, model horizon {h} × {d}",
@@ -159,5 +162,16 @@ pub fn assemble(
     let beta = Beta::new(opts.time_beta.0, opts.time_beta.1).map_err(|e| anyhow::anyhow!("time beta: {e}"))?;
     // openpi `sample_time`: Beta(1.5, 1)·0.999 + 0.001 (t = 1 is noise).
     let time: Vec<f32> = (0..b).map(|_| (beta.sample(rng) * 0.999 + 0.001) as f32).collect();
-    Ok(HostBatch { images, image_size: s, tokens, token_mask, actions, noise, time, horizon: h, action_dim: d })
+    Ok(HostBatch {
+        images,
+        image_size: s,
+        tokens,
+        token_mask,
+        actions,
+        noise,
+        time,
+        horizon: h,
+        action_dim: d,
+        commands,
+    })
 }

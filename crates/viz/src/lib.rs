@@ -400,3 +400,66 @@ pub fn plot_paths(
     root.present().map_err(|e| draw_err(e.to_string()))?;
     Ok(())
 }
+
+/// The value of `key` in a metrics JSON line, and the line's step.
+fn metric_value(line: &str, key: &str) -> Option<(f64, f64)> {
+    let field = |name: &str| -> Option<f64> {
+        let pos = line.find(&format!("\"{name}\":"))?;
+        let rest = &line[pos + name.len() + 3..];
+        let end = rest.find([',', '}']).unwrap_or(rest.len());
+        rest[..end].trim().parse().ok()
+    };
+    Some((field("step")?, field(key)?))
+}
+
+/// One small panel per metric key over steps, from a run's `metrics.jsonl` (GRPO's reward terms,
+/// KL and clip fraction; DPO's surrogate losses). Keys with no finite entries are left out; at
+/// least one must have data.
+pub fn plot_series(metrics: &Path, out: &Path, title: &str, keys: &[&str]) -> Result<std::path::PathBuf, VizError> {
+    ensure_font()?;
+    let shown = out.display().to_string();
+    let err = |m: String| VizError::Draw { path: shown.clone(), message: m };
+    let text = std::fs::read_to_string(metrics).map_err(|e| err(format!("{}: {e}", metrics.display())))?;
+    let series: Vec<(&str, Vec<(f64, f64)>)> = keys
+        .iter()
+        .map(|k| (*k, text.lines().filter_map(|l| metric_value(l, k)).filter(|p| p.1.is_finite()).collect::<Vec<_>>()))
+        .filter(|(_, pts)| !pts.is_empty())
+        .collect();
+    if series.is_empty() {
+        return Err(err(format!("none of {keys:?} in {}", metrics.display())));
+    }
+    let cols = if series.len() > 2 { 2 } else { series.len() };
+    let rows = series.len().div_ceil(cols);
+    let root = BitMapBackend::new(out, (520 * cols as u32, 60 + 260 * rows as u32)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
+    let root = root.titled(title, ("sans-serif", 22)).map_err(|e| err(e.to_string()))?;
+    let palette = [BLUE, RED, RGBColor(0, 140, 70), RGBColor(200, 120, 0), MAGENTA, CYAN, BLACK];
+    for (i, (panel, (key, pts))) in root.split_evenly((rows, cols)).iter().zip(&series).enumerate() {
+        let (x0, x1) = pts.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p.0), b.max(p.0)));
+        let (y0, y1) = pts.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p.1), b.max(p.1)));
+        let pad = ((y1 - y0) * 0.08).max(1e-6 * y1.abs().max(1.0));
+        let x1 = if x1 > x0 { x1 } else { x0 + 1.0 };
+        let mut chart = ChartBuilder::on(panel)
+            .caption(*key, ("sans-serif", 16))
+            .margin(8)
+            .x_label_area_size(28)
+            .y_label_area_size(56)
+            .build_cartesian_2d(x0..x1, (y0 - pad)..(y1 + pad))
+            .map_err(|e| err(e.to_string()))?;
+        chart
+            .configure_mesh()
+            .x_desc("step")
+            .y_label_formatter(&|v| format!("{v:.3}"))
+            .draw()
+            .map_err(|e| err(e.to_string()))?;
+        let colour = palette[i % palette.len()];
+        chart.draw_series(LineSeries::new(pts.clone(), colour.stroke_width(2))).map_err(|e| err(e.to_string()))?;
+        if pts.len() < 60 {
+            chart
+                .draw_series(pts.iter().map(|p| Circle::new(*p, 2, colour.filled())))
+                .map_err(|e| err(e.to_string()))?;
+        }
+    }
+    root.present().map_err(|e| err(e.to_string()))?;
+    Ok(out.to_path_buf())
+}

@@ -1,0 +1,561 @@
+//! Flow-GRPO post-training (paper §3.2.1, SPEC §4).
+//!
+//! One step:
+//! 1. `scenes_per_step` training scenes (seeded order, as BC); `group_size` candidates each from
+//!    the current policy θ_old (see `rollout` for how exploration enters).
+//! 2. Each candidate is integrated through the unicycle model and scored by the core's reward
+//!    (R = 0.5·R_drive + 0.3·R_cmd + 0.2·R_ref); every term is logged.
+//! 3. Advantages are standardised within each scene's group.
+//! 4. K flow draws (t, ε) per candidate, fixed for the step. θ_old's and the frozen BC
+//!    reference's surrogate are evaluated once on them; then `epochs` updates of
+//!    −mean(min(r·A, clip(r)·A)) + β·KL, with r = exp(L_FM^old − L_FM^θ) on the same draws.
+//!
+//! KL estimators (`kl_estimator`): `velocity` (default) is the mean squared difference of the
+//! predicted velocity fields of θ and the reference on the draws — Flow-GRPO's KL between the
+//! Gaussian SDE steps up to a time-dependent weight; non-negative, zero exactly at the
+//! reference. `k3` is Schulman's k3 on the surrogate log-ratio ρ = L_FM^θ − L_FM^ref:
+//! exp(ρ) − 1 − ρ.
+//!
+//! Randomness is a function of (seed, step), the optimiser and the model are checkpointed, so
+//! `--resume` continues exactly. A non-finite reward, ratio or loss stops the run and keeps the
+//! last good checkpoint.
+
+use crate::bc::{append_jsonl, clip_grad_norm, optimizer_with, truncate_metrics};
+use crate::checkpoint;
+use crate::config::layered;
+use crate::data::{BatchOptions, HostBatch, Prepared, assemble, batch_indices, load_split, step_rng};
+use crate::rollout::{
+    Exploration, FlowDraws, clipped_objective, group_advantages, sample_group, score_candidates, surrogate,
+};
+use anyhow::{Context, Result, bail};
+use burn::module::Module;
+use burn::optim::GradientsParams;
+use burn::prelude::*;
+use indicatif::{ProgressBar, ProgressStyle};
+use pidrive_core::reward::RewardConfig;
+use pidrive_eval::{Ablation, EvalClip, Predictor, evaluate};
+use pidrive_model::Pi05;
+use pidrive_model::finetune::Finetune;
+use pidrive_model::policy::{ModelNorm, Policy, load_policy};
+use pidrive_model::prompt::BuiltinVocab;
+use rand_distr::{Distribution, StandardNormal};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// Streams of `data::step_rng`.
+const SCENE_STREAM: u64 = 10;
+const ROLLOUT_STREAM: u64 = 11;
+const DRAW_STREAM: u64 = 12;
+
+/// Every hyper-parameter of a GRPO run (`config.toml`). Defaults are the paper's where it states
+/// them (G = 8, weights 0.5/0.3/0.2, R_ref clip −3) and our tuning for the `tiny` preset
+/// elsewhere.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GrpoConfig {
+    /// The data set (`pidrive synth` / `pidrive import pai`).
+    pub data: PathBuf,
+    /// The BC checkpoint (or run) to start from; it is also the frozen KL reference.
+    pub init: PathBuf,
+    pub seed: u64,
+    /// Rollout-and-update iterations.
+    pub steps: usize,
+    pub scenes_per_step: usize,
+    /// G: candidates per scene.
+    pub group_size: usize,
+    /// K: flow draws (t, ε) per candidate for the surrogate.
+    pub flow_draws: usize,
+    /// Optimisation epochs per batch of rollouts.
+    pub epochs: usize,
+    /// PPO clip range ε.
+    pub clip_eps: f64,
+    /// β of the KL penalty.
+    pub kl_beta: f64,
+    /// `velocity` or `k3`.
+    pub kl_estimator: String,
+    /// `ode` (initial noise only) or `sde` (Flow-GRPO's stochastic Euler steps).
+    pub exploration: String,
+    /// Flow-GRPO's noise level a (σ_t = a·√(t/(1−t))), for `sde`.
+    pub sde_noise_level: f64,
+    /// ε of the advantage's std.
+    pub adv_eps: f64,
+    /// Fraction of rollout prompts whose command is replaced by `drive` (R_cmd is then 1).
+    pub command_dropout: f64,
+    pub lr: f64,
+    pub warmup_steps: usize,
+    pub final_lr_fraction: f64,
+    pub weight_decay: f64,
+    pub beta1: f64,
+    pub beta2: f64,
+    pub grad_clip_norm: f64,
+    /// `full`, `lora` or `expert_only`.
+    pub finetune: String,
+    pub lora_rank: usize,
+    pub lora_alpha: f64,
+    /// Reward weights and the R_ref clip (m).
+    pub w_drive: f64,
+    pub w_cmd: f64,
+    pub w_ref: f64,
+    pub ref_clip_m: f64,
+    pub time_beta_alpha: f64,
+    pub time_beta_beta: f64,
+    pub eval_every: usize,
+    /// Validation scenes scored (one fixed-seed sample each) at every evaluation.
+    pub eval_scenes: usize,
+    pub save_every: usize,
+    /// Which eval metric picks `best/`: `reward` (higher) or `ade` (lower).
+    pub select_by: String,
+}
+
+impl Default for GrpoConfig {
+    fn default() -> Self {
+        Self {
+            data: PathBuf::from("runs/data"),
+            init: PathBuf::from("runs/demo/bc"),
+            seed: 0,
+            steps: 60,
+            scenes_per_step: 4,
+            group_size: 8,
+            flow_draws: 2,
+            epochs: 2,
+            clip_eps: 0.2,
+            kl_beta: 0.05,
+            kl_estimator: "velocity".into(),
+            exploration: "ode".into(),
+            sde_noise_level: 0.7,
+            adv_eps: 1e-4,
+            command_dropout: 0.0,
+            lr: 3e-4,
+            warmup_steps: 10,
+            final_lr_fraction: 0.1,
+            weight_decay: 0.0,
+            beta1: 0.9,
+            beta2: 0.95,
+            grad_clip_norm: 1.0,
+            finetune: "full".into(),
+            lora_rank: 32,
+            lora_alpha: 64.0,
+            w_drive: 0.5,
+            w_cmd: 0.3,
+            w_ref: 0.2,
+            ref_clip_m: 3.0,
+            time_beta_alpha: 1.5,
+            time_beta_beta: 1.0,
+            eval_every: 25,
+            eval_scenes: 64,
+            save_every: 50,
+            select_by: "reward".into(),
+        }
+    }
+}
+
+impl GrpoConfig {
+    /// Defaults, then an optional TOML file, then `key=value` overrides.
+    pub fn resolve(file: Option<&Path>, sets: &[String]) -> Result<Self, String> {
+        let cfg: Self = layered(&Self::default(), file, sets)?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        let bad = |m: &str| Err(m.to_string());
+        if self.steps == 0 || self.scenes_per_step == 0 || self.flow_draws == 0 || self.epochs == 0 {
+            return bad("steps, scenes_per_step, flow_draws and epochs must be positive");
+        }
+        if self.group_size < 2 {
+            return bad("group_size must be at least 2 (advantages are relative to the group)");
+        }
+        if !(self.lr > 0.0 && self.lr.is_finite() && self.clip_eps > 0.0 && self.clip_eps < 1.0) {
+            return bad("lr must be positive and clip_eps in (0, 1)");
+        }
+        if ![self.w_drive, self.w_cmd, self.w_ref, self.ref_clip_m, self.kl_beta].iter().all(|v| v.is_finite()) {
+            return bad("reward weights, ref_clip_m and kl_beta must be finite");
+        }
+        if self.kl_beta < 0.0 || self.adv_eps <= 0.0 {
+            return bad("kl_beta must be ≥ 0 and adv_eps > 0");
+        }
+        if !matches!(self.kl_estimator.as_str(), "velocity" | "k3") {
+            return bad("kl_estimator must be velocity or k3");
+        }
+        if !matches!(self.select_by.as_str(), "reward" | "ade") {
+            return bad("select_by must be reward or ade");
+        }
+        if !(0.0..=1.0).contains(&self.command_dropout) || !(0.0..=1.0).contains(&self.final_lr_fraction) {
+            return bad("command_dropout and final_lr_fraction must be in [0, 1]");
+        }
+        if self.eval_every == 0 || self.save_every == 0 || self.eval_scenes == 0 {
+            return bad("eval_every, eval_scenes and save_every must be positive");
+        }
+        self.exploration()?;
+        self.finetune_mode()?;
+        Ok(())
+    }
+
+    pub fn exploration(&self) -> Result<Exploration, String> {
+        Exploration::parse(&self.exploration, self.sde_noise_level)
+    }
+
+    pub fn finetune_mode(&self) -> Result<Finetune, String> {
+        match self.finetune.as_str() {
+            "full" => Ok(Finetune::Full),
+            "lora" => Ok(Finetune::Lora { rank: self.lora_rank, alpha: self.lora_alpha }),
+            "expert_only" | "expert-only" => Ok(Finetune::ExpertOnly),
+            other => Err(format!("finetune {other:?}: expected full, lora or expert_only")),
+        }
+    }
+
+    pub fn reward(&self) -> RewardConfig {
+        RewardConfig {
+            w_drive: self.w_drive,
+            w_cmd: self.w_cmd,
+            w_ref: self.w_ref,
+            ref_clip_m: self.ref_clip_m,
+            ..RewardConfig::default()
+        }
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).expect("config serialises")
+    }
+
+    /// Warm-up, then cosine decay (as BC).
+    pub fn lr_at(&self, step: usize) -> f64 {
+        crate::config::warmup_cosine(self.lr, self.warmup_steps, self.steps, self.final_lr_fraction, step)
+    }
+}
+
+/// The resume state (`state.json`). `best_score` is lower-is-better (−reward or ADE).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct GrpoState {
+    pub step: usize,
+    pub best_score: Option<f64>,
+    pub best_step: Option<usize>,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct GrpoSummary {
+    pub steps: usize,
+    pub final_reward: f64,
+    pub best_step: Option<usize>,
+    pub best_score: Option<f64>,
+    pub wall_s: f64,
+}
+
+/// What one step measured (`metrics.jsonl`).
+#[derive(Clone, Debug, Default)]
+pub struct StepMetrics {
+    pub entries: Vec<(String, f64)>,
+}
+
+impl StepMetrics {
+    fn push(&mut self, key: &str, value: f64) {
+        self.entries.push((key.to_string(), value));
+    }
+
+    pub fn get(&self, key: &str) -> Option<f64> {
+        self.entries.iter().find(|(k, _)| k == key).map(|(_, v)| *v)
+    }
+
+    fn json(&self, step: usize) -> serde_json::Value {
+        let mut m = serde_json::Map::new();
+        m.insert("step".into(), step.into());
+        for (k, v) in &self.entries {
+            m.insert(k.clone(), serde_json::json!(v));
+        }
+        serde_json::Value::Object(m)
+    }
+}
+
+/// The models and data of a run.
+pub struct Trainer {
+    pub cfg: GrpoConfig,
+    /// The trained policy (autodiff device).
+    pub model: Pi05,
+    /// The frozen BC reference (same device, no gradients: the same kernels as the trained
+    /// model, so the KL is exactly zero at the reference).
+    pub reference: Pi05,
+    pub norm: ModelNorm,
+    pub train: Vec<Prepared>,
+    pub val: Vec<EvalClip>,
+    pub device: Device,
+    pub inner: Device,
+}
+
+impl Trainer {
+    pub fn new(cfg: &GrpoConfig) -> Result<Self> {
+        let inner = Device::flex();
+        let device = inner.clone().autodiff();
+        let init = load_policy(&cfg.init, &device).with_context(|| format!("GRPO init {}", cfg.init.display()))?;
+        let reference = load_policy(&cfg.init, &device)?.model.no_grad();
+        let mode = cfg.finetune_mode().map_err(anyhow::Error::msg)?;
+        let model = init.model.prepare_finetune(&mode, cfg.seed);
+        let size = model.cfg.vision.image_size;
+        anyhow::ensure!(
+            model.cfg.vocab_size >= BuiltinVocab::SIZE,
+            "the init model's vocabulary ({}) is smaller than the built-in one",
+            model.cfg.vocab_size
+        );
+        let train = load_split(&cfg.data, "train", size, None)?;
+        let val = load_split(&cfg.data, "val", size, Some(cfg.eval_scenes))?
+            .into_iter()
+            .map(|p| EvalClip { sample: p.sample, rgb: p.rgb })
+            .collect();
+        Ok(Self { cfg: cfg.clone(), model, reference, norm: init.norm, train, val, device, inner })
+    }
+
+    /// The host batch of step `step`'s scenes (commands possibly dropped to `drive`).
+    fn scenes(&self, step: usize) -> Result<(Vec<usize>, HostBatch)> {
+        let cfg = &self.cfg;
+        let idx = batch_indices(self.train.len(), cfg.scenes_per_step, cfg.seed ^ 0x6772_706f, step);
+        let opts = BatchOptions {
+            command_dropout: cfg.command_dropout,
+            time_beta: (cfg.time_beta_alpha, cfg.time_beta_beta),
+            blank_images: false,
+            drop_all_commands: false,
+        };
+        let mut rng = step_rng(cfg.seed, SCENE_STREAM, step as u64);
+        let host = assemble(&self.train, &idx, &self.model.cfg, &self.norm, &BuiltinVocab::new(), &opts, &mut rng)?;
+        Ok((idx, host))
+    }
+
+    /// One GRPO step on the current model; returns the updated model's metrics. `optim` is the
+    /// run's optimiser.
+    pub fn step(&mut self, step: usize, optim: &mut burn::optim::ModuleOptimizer) -> Result<StepMetrics> {
+        let cfg = self.cfg.clone();
+        let (h, d) = (self.model.cfg.action_horizon, self.model.cfg.action_dim);
+        let g = cfg.group_size;
+        let mut m = StepMetrics::default();
+
+        // 1–2. Rollouts from θ_old, scored.
+        let t0 = Instant::now();
+        let (idx, host) = self.scenes(step)?;
+        let s = idx.len();
+        let old = self.model.valid();
+        let obs_inner = host.observation(&self.inner);
+        let mut rng = step_rng(cfg.seed, ROLLOUT_STREAM, step as u64);
+        let noise: Vec<f32> = (0..s * g * h * d).map(|_| StandardNormal.sample(&mut rng)).collect();
+        let exploration = cfg.exploration().map_err(anyhow::Error::msg)?;
+        let flat = sample_group(&old, &obs_inner, g, noise, exploration, &mut rng)?;
+        let reward_cfg = cfg.reward();
+        let mut candidates = Vec::with_capacity(s * g);
+        for (j, &i) in idx.iter().enumerate() {
+            let rows = &flat[j * g * h * d..(j + 1) * g * h * d];
+            candidates.extend(score_candidates(
+                &self.train[i].sample,
+                host.commands[j],
+                rows,
+                &self.norm,
+                h,
+                &reward_cfg,
+            )?);
+        }
+        let rollout_s = t0.elapsed().as_secs_f64();
+        let rewards: Vec<f64> = candidates.iter().map(|c| c.terms.total).collect();
+        if let Some(bad) = rewards.iter().find(|r| !r.is_finite()) {
+            bail!("step {step}: a reward is {bad}");
+        }
+        let n = candidates.len() as f64;
+        for (key, _) in candidates[0].terms.log_entries() {
+            let mean = candidates
+                .iter()
+                .map(|c| c.terms.log_entries().iter().find(|(k, _)| *k == key).expect("same keys").1)
+                .sum::<f64>()
+                / n;
+            m.push(key, mean);
+        }
+        let within_std = rewards
+            .chunks(g)
+            .map(|grp| {
+                let mu = grp.iter().sum::<f64>() / g as f64;
+                (grp.iter().map(|r| (r - mu).powi(2)).sum::<f64>() / g as f64).sqrt()
+            })
+            .sum::<f64>()
+            / s as f64;
+        m.push("reward/group_std", within_std);
+        m.push("rollout/collision_rate", candidates.iter().filter(|c| c.terms.collision).count() as f64 / n);
+        m.push("rollout/ade", candidates.iter().map(|c| -c.terms.r_ref).sum::<f64>() / n);
+
+        // 3. Advantages.
+        let adv = group_advantages(&rewards, g, cfg.adv_eps);
+
+        // 4. Draws; old and reference surrogates on them.
+        let t1 = Instant::now();
+        let draws = FlowDraws::sample(
+            s * g,
+            cfg.flow_draws,
+            h * d,
+            (cfg.time_beta_alpha, cfg.time_beta_beta),
+            &mut step_rng(cfg.seed, DRAW_STREAM, step as u64),
+        )?;
+        let scene_of: Vec<usize> = (0..s).flat_map(|j| std::iter::repeat_n(j, g)).collect();
+        let actions: Vec<f32> = candidates.iter().flat_map(|c| c.normalised.iter().copied()).collect();
+        // θ_old's surrogate through the same kernels as the update's (a frozen copy on the
+        // autodiff device), so the first epoch's ratio is exactly 1.
+        let obs = host.observation(&self.device);
+        let old_sur = surrogate(&self.model.clone().no_grad(), &obs, &scene_of, &actions, &draws);
+        let ref_sur = surrogate(&self.reference, &obs, &scene_of, &actions, &draws);
+        let (l_old, l_ref, v_ref) = (old_sur.loss, ref_sur.loss, ref_sur.velocity);
+        let adv_t = Tensor::<1>::from_data(
+            TensorData::new(adv.iter().map(|a| *a as f32).collect::<Vec<_>>(), [adv.len()]),
+            &self.device,
+        );
+        let lr = cfg.lr_at(step);
+        let (mut kl_first, mut clip_sum, mut ratio_dev, mut loss_last, mut gn_sum) = (0.0, 0.0, 0.0f64, 0.0, 0.0);
+        for epoch in 0..cfg.epochs {
+            let sur = surrogate(&self.model, &obs, &scene_of, &actions, &draws);
+            let log_ratio = l_old.clone() - sur.loss.clone();
+            let lr_values: Vec<f32> = log_ratio.clone().try_into_vec_as()?;
+            if let Some(bad) = lr_values.iter().find(|v| !v.is_finite()) {
+                bail!("step {step} epoch {epoch}: a log-ratio is {bad}");
+            }
+            ratio_dev = ratio_dev.max(lr_values.iter().fold(0f64, |a, v| a.max(v.abs() as f64)));
+            let (pg, clip_frac) = clipped_objective(log_ratio, adv_t.clone(), cfg.clip_eps);
+            let kl = match cfg.kl_estimator.as_str() {
+                "velocity" => (sur.velocity - v_ref.clone()).square().mean(),
+                _ => {
+                    let rho = sur.loss - l_ref.clone();
+                    (rho.clone().exp() - rho - 1.0).mean()
+                }
+            };
+            let kl_value = kl.clone().into_scalar::<f32>() as f64;
+            let loss = pg + kl.mul_scalar(cfg.kl_beta);
+            let loss_value = loss.clone().into_scalar::<f32>() as f64;
+            if !loss_value.is_finite() || !kl_value.is_finite() {
+                bail!("step {step} epoch {epoch}: the GRPO loss is {loss_value} (KL {kl_value})");
+            }
+            let mut grads = GradientsParams::from_grads(loss.backward(), &self.model);
+            let gn = clip_grad_norm(&self.model, &mut grads, cfg.grad_clip_norm);
+            if !gn.is_finite() {
+                bail!("step {step} epoch {epoch}: the gradient norm is {gn}");
+            }
+            self.model = optim.step(lr, self.model.clone(), grads);
+            if epoch == 0 {
+                kl_first = kl_value;
+            }
+            clip_sum += clip_frac;
+            gn_sum += gn;
+            loss_last = loss_value;
+        }
+        let update_s = t1.elapsed().as_secs_f64();
+        m.push("kl", kl_first);
+        m.push("clip_frac", clip_sum / cfg.epochs as f64);
+        m.push("max_abs_log_ratio", ratio_dev);
+        m.push("loss", loss_last);
+        m.push("grad_norm", gn_sum / cfg.epochs as f64);
+        m.push("lr", lr);
+        m.push("rollout_scenes_per_s", s as f64 / rollout_s);
+        m.push("update_scenes_per_s", s as f64 / update_s);
+        Ok(m)
+    }
+
+    /// Scores the current policy on the fixed validation scenes (one seeded sample each).
+    pub fn evaluate(&self) -> Result<pidrive_eval::ModelSummary> {
+        let policy = Policy { model: self.model.valid(), norm: self.norm.clone(), dir: self.cfg.init.clone() };
+        let (_, summary) = evaluate(
+            &Predictor::Policy { policy: &policy, ablation: Ablation::default() },
+            &self.val,
+            self.cfg.seed,
+            1,
+            16,
+            &self.inner,
+        )?;
+        Ok(summary)
+    }
+}
+
+/// Runs (or resumes) GRPO into `run`; `stop_after` ends early after that many steps (tests).
+pub fn train(
+    cfg: &GrpoConfig,
+    run: &Path,
+    resume: bool,
+    stop_after: Option<usize>,
+    show_progress: bool,
+) -> Result<GrpoSummary> {
+    let started = Instant::now();
+    std::fs::create_dir_all(run)?;
+    let mut trainer = Trainer::new(cfg)?;
+    let mut optim = optimizer_with(cfg.beta1, cfg.beta2, cfg.weight_decay);
+    let mut state = GrpoState { step: 0, best_score: None, best_step: None };
+    let metrics = run.join("metrics.jsonl");
+    if resume && let Some(dir) = checkpoint::latest(run)? {
+        let saved: GrpoConfig = toml::from_str(&std::fs::read_to_string(dir.join("config.toml"))?)?;
+        anyhow::ensure!(
+            saved == *cfg,
+            "--resume with a different config than {} (HINT: resume with the saved config.toml)",
+            dir.display()
+        );
+        trainer.model = trainer
+            .model
+            .clone()
+            .try_load_file(dir.join("model.bpk"))
+            .map_err(|e| anyhow::anyhow!("loading model record: {e:?}"))?;
+        optim = optim.load(dir.join("optim.bpk")).map_err(|e| anyhow::anyhow!("loading optimiser: {e:?}"))?;
+        state = serde_json::from_str(&std::fs::read_to_string(dir.join("state.json"))?)?;
+        truncate_metrics(&metrics, state.step)?;
+    } else {
+        let _ = std::fs::remove_file(&metrics);
+        // Step 0: the BC policy itself, for the curves.
+        let e = trainer.evaluate()?;
+        append_jsonl(&metrics, &eval_json(0, &e))?;
+    }
+    std::fs::write(run.join("config.toml"), cfg.to_toml())?;
+    std::fs::write(run.join("norm_stats.json"), serde_json::to_string_pretty(&trainer.norm)?)?;
+
+    let end = stop_after.map_or(cfg.steps, |s| s.min(cfg.steps));
+    let bar = if show_progress { ProgressBar::new(cfg.steps as u64) } else { ProgressBar::hidden() };
+    bar.set_style(
+        ProgressStyle::with_template("grpo {bar:40} {pos}/{len} steps  reward {msg}  eta {eta}").expect("template"),
+    );
+    bar.set_position(state.step as u64);
+    let mut last_reward = f64::NAN;
+    let toml_text = cfg.to_toml();
+    while state.step < end {
+        let step = state.step;
+        let m = trainer
+            .step(step, &mut optim)
+            .with_context(|| format!("GRPO stopped; the last good checkpoint is kept under {}", run.display()))?;
+        state.step = step + 1;
+        last_reward = m.get("reward/total").unwrap_or(f64::NAN);
+        append_jsonl(&metrics, &m.json(state.step))?;
+        bar.set_position(state.step as u64);
+        bar.set_message(format!("{last_reward:.3}"));
+        let mut improved = false;
+        if state.step.is_multiple_of(cfg.eval_every) || state.step == cfg.steps {
+            let e = trainer.evaluate()?;
+            append_jsonl(&metrics, &eval_json(state.step, &e))?;
+            let score = if cfg.select_by == "ade" { e.ade_mean } else { -e.reward };
+            if state.best_score.is_none_or(|b| score < b) {
+                state.best_score = Some(score);
+                state.best_step = Some(state.step);
+                improved = true;
+            }
+        }
+        if state.step.is_multiple_of(cfg.save_every) || state.step == end || improved {
+            let dir = checkpoint::save(run, &trainer.model, &optim, state.step, &state, &toml_text, &trainer.norm)?;
+            if improved {
+                checkpoint::mark_best(run, &dir)?;
+            }
+        }
+    }
+    bar.finish();
+    Ok(GrpoSummary {
+        steps: state.step,
+        final_reward: last_reward,
+        best_step: state.best_step,
+        best_score: state.best_score,
+        wall_s: started.elapsed().as_secs_f64(),
+    })
+}
+
+fn eval_json(step: usize, e: &pidrive_eval::ModelSummary) -> serde_json::Value {
+    serde_json::json!({
+        "step": step,
+        "eval/reward": e.reward,
+        "eval/ade": e.ade_mean,
+        "eval/fde": e.fde_mean,
+        "eval/jerk_rms_ratio": e.jerk_rms_ratio_median,
+        "eval/command_match": e.command_match,
+        "eval/collision_rate": e.collision_rate,
+    })
+}

@@ -1,0 +1,183 @@
+//! Flow-GRPO on the `debug` preset: the ratio and KL identities, exact resume, the safety rail.
+
+use burn::prelude::*;
+use pidrive_data::{Manifest, SplitWriter};
+use pidrive_model::prompt::BuiltinVocab;
+use pidrive_sim::{Camera, SynthConfig, synthesize};
+use pidrive_train::TrainConfig;
+use pidrive_train::checkpoint::latest;
+use pidrive_train::data::{BatchOptions, assemble, step_rng};
+use pidrive_train::grpo::{GrpoConfig, Trainer, train};
+use pidrive_train::rollout::{FlowDraws, surrogate};
+use std::path::{Path, PathBuf};
+
+fn dataset(dir: &Path) {
+    let cfg = SynthConfig { camera: Camera::new(32, 32, 70.0), ..Default::default() };
+    let mut splits = std::collections::BTreeMap::new();
+    for (split, n) in [("train", 6), ("val", 3)] {
+        let mut w = SplitWriter::new(dir, split).unwrap();
+        for i in 0..n {
+            let seed = 300 + i as u64 + if split == "val" { 50 } else { 0 };
+            w.push(synthesize(seed, &format!("{split}-{i}"), split, &cfg).unwrap().0).unwrap();
+        }
+        splits.insert(split.to_string(), w.finish().unwrap());
+    }
+    Manifest {
+        schema_version: pidrive_data::SCHEMA_VERSION,
+        source: "synthetic".into(),
+        generator: serde_json::json!({}),
+        splits,
+    }
+    .save(dir)
+    .unwrap();
+}
+
+/// A data set and a two-step BC run on it (the GRPO init).
+fn fixture(root: &Path) -> (PathBuf, PathBuf) {
+    let data = root.join("data");
+    dataset(&data);
+    let bc = root.join("bc");
+    let cfg = TrainConfig::resolve("debug", None, &[format!("data=\"{}\"", data.display()), "steps=2".into()]).unwrap();
+    pidrive_train::bc::train(&cfg, &bc, false, None, false).unwrap();
+    (data, bc)
+}
+
+fn config(data: &Path, init: &Path, extra: &[&str]) -> GrpoConfig {
+    let mut sets = vec![
+        format!("data=\"{}\"", data.display()),
+        format!("init=\"{}\"", init.display()),
+        "steps=4".into(),
+        "scenes_per_step=2".into(),
+        "group_size=3".into(),
+        "flow_draws=2".into(),
+        "eval_every=2".into(),
+        "eval_scenes=2".into(),
+        "save_every=1".into(),
+        "lr=1e-3".into(),
+    ];
+    sets.extend(extra.iter().map(|s| s.to_string()));
+    GrpoConfig::resolve(None, &sets).unwrap()
+}
+
+#[test]
+fn at_the_old_policy_the_ratio_is_exactly_one_and_at_the_reference_the_kl_is_zero() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (data, bc) = fixture(tmp.path());
+    let trainer = Trainer::new(&config(&data, &bc, &[])).unwrap();
+    let opts =
+        BatchOptions { command_dropout: 0.0, time_beta: (1.5, 1.0), blank_images: false, drop_all_commands: false };
+    let host = assemble(
+        &trainer.train,
+        &[0, 1],
+        &trainer.model.cfg,
+        &trainer.norm,
+        &BuiltinVocab::new(),
+        &opts,
+        &mut step_rng(1, 2, 3),
+    )
+    .unwrap();
+    let (h, d) = (trainer.model.cfg.action_horizon, trainer.model.cfg.action_dim);
+    // Three candidates per scene: arbitrary chunks (the GT, perturbed).
+    let scene_of = [0usize, 0, 0, 1, 1, 1];
+    let actions: Vec<f32> = scene_of
+        .iter()
+        .enumerate()
+        .flat_map(|(c, &s)| {
+            host.actions[s * h * d..(s + 1) * h * d].iter().map(move |a| a + 0.1 * c as f32).collect::<Vec<_>>()
+        })
+        .collect();
+    let draws = FlowDraws::sample(scene_of.len(), 2, h * d, (1.5, 1.0), &mut step_rng(4, 5, 6)).unwrap();
+    // θ = θ_old: the old surrogate (a frozen copy) against the trained model's.
+    let old =
+        surrogate(&trainer.model.clone().no_grad(), &host.observation(&trainer.device), &scene_of, &actions, &draws);
+    let new = surrogate(&trainer.model, &host.observation(&trainer.device), &scene_of, &actions, &draws);
+    let old_l: Vec<f32> = old.loss.try_into_vec_as().unwrap();
+    let new_l: Vec<f32> = new.loss.clone().try_into_vec_as().unwrap();
+    let ratios: Vec<f32> = old_l.iter().zip(&new_l).map(|(o, n)| (o - n).exp()).collect();
+    assert!(ratios.iter().all(|r| *r == 1.0), "ratios at θ = θ_old: {ratios:?}");
+    assert!(old_l.iter().all(|l| l.is_finite() && *l > 0.0));
+    // KL to the reference, which the model still equals: both estimators are exactly zero.
+    let reference = surrogate(&trainer.reference, &host.observation(&trainer.device), &scene_of, &actions, &draws);
+    let v_ref = reference.velocity;
+    let kl_velocity = (new.velocity - v_ref).square().mean().into_scalar::<f32>();
+    let l_ref = reference.loss;
+    let rho = new.loss - l_ref;
+    let kl_k3 = (rho.clone().exp() - rho - 1.0).mean().into_scalar::<f32>();
+    assert_eq!((kl_velocity, kl_k3), (0.0, 0.0));
+}
+
+fn metric_rows(run: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+#[test]
+fn two_steps_then_resume_to_four_equals_four_straight_and_every_term_is_logged() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (data, bc) = fixture(tmp.path());
+    let cfg = config(&data, &bc, &["exploration=\"sde\""]);
+    let (straight, split) = (tmp.path().join("straight"), tmp.path().join("split"));
+    let a = train(&cfg, &straight, false, None, false).unwrap();
+    assert_eq!(train(&cfg, &split, false, Some(2), false).unwrap().steps, 2);
+    let b = train(&cfg, &split, true, None, false).unwrap();
+    assert_eq!((a.steps, b.steps), (4, 4));
+    let weights = |run: &Path| std::fs::read(latest(run).unwrap().unwrap().join("model.safetensors")).unwrap();
+    assert!(weights(&straight) == weights(&split), "resumed weights differ from the straight run's");
+    assert_eq!(a.final_reward, b.final_reward);
+    let rows = metric_rows(&split);
+    let steps: Vec<u64> =
+        rows.iter().filter(|r| r.get("reward/total").is_some()).map(|r| r["step"].as_u64().unwrap()).collect();
+    assert_eq!(steps, vec![1, 2, 3, 4]);
+    let keys = [
+        "reward/dac",
+        "reward/ttc",
+        "reward/comfort",
+        "reward/progress",
+        "reward/cmd",
+        "reward/ref",
+        "reward/total",
+        "kl",
+        "clip_frac",
+        "grad_norm",
+        "lr",
+        "rollout_scenes_per_s",
+        "update_scenes_per_s",
+    ];
+    for row in rows.iter().filter(|r| r.get("reward/total").is_some()) {
+        for k in keys {
+            assert!(row[k].as_f64().is_some_and(f64::is_finite), "{k} missing or non-finite in {row}");
+        }
+    }
+    // The BC start is evaluated at step 0, then every eval_every steps.
+    let evals: Vec<u64> =
+        rows.iter().filter(|r| r.get("eval/ade").is_some()).map(|r| r["step"].as_u64().unwrap()).collect();
+    assert_eq!(evals, vec![0, 2, 4]);
+    // The run moved the policy: the KL is positive after the first update.
+    assert!(rows.iter().filter(|r| r["step"].as_u64() > Some(1)).any(|r| r["kl"].as_f64().unwrap_or(0.0) > 0.0));
+    // A GRPO checkpoint loads as a policy.
+    pidrive_train::checkpoint::load_policy(&split, &Device::flex()).unwrap();
+}
+
+#[test]
+fn a_non_finite_loss_stops_the_run_and_keeps_the_last_good_checkpoint() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (data, bc) = fixture(tmp.path());
+    let cfg = config(&data, &bc, &[]);
+    let run = tmp.path().join("grpo");
+    train(&cfg, &run, false, Some(2), false).unwrap();
+    let good = latest(&run).unwrap().unwrap();
+    let before = std::fs::read(good.join("model.safetensors")).unwrap();
+    // Poison the frozen reference: its velocity, hence the KL and the loss, become NaN.
+    let init = pidrive_train::checkpoint::resolve(&bc).unwrap().join("model.safetensors");
+    let mut map = pidrive_model::weights::read_safetensors(&init).unwrap();
+    let key = map.keys().find(|k| k.starts_with("action_out_proj.weight")).unwrap().clone();
+    map.get_mut(&key).unwrap().1[0] = f32::NAN;
+    pidrive_model::weights::Export { tensors: map }.save(&init).unwrap();
+    let err = format!("{:#}", train(&cfg, &run, true, None, false).unwrap_err());
+    assert!(err.contains("NaN") && err.contains("last good checkpoint"), "{err}");
+    assert_eq!(latest(&run).unwrap().unwrap(), good);
+    assert!(std::fs::read(good.join("model.safetensors")).unwrap() == before);
+}
