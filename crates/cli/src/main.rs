@@ -110,6 +110,34 @@ enum TrainCommand {
         #[arg(long)]
         resume: bool,
     },
+    /// The Flow-DPO ablation from a BC checkpoint with a pluggable judge (paper §3.2.2).
+    Dpo {
+        /// The BC checkpoint (or run directory): start, frozen reference and candidate source.
+        #[arg(long)]
+        init: PathBuf,
+        /// `safety` (built in) or `http` (an OpenAI-compatible vision endpoint, see --judge-url).
+        #[arg(long, default_value = "safety")]
+        judge: String,
+        /// `http` judge: base URL, e.g. http://127.0.0.1:8000/v1 (`/chat/completions` is appended).
+        #[arg(long)]
+        judge_url: Option<String>,
+        /// `http` judge: the model name sent in the request.
+        #[arg(long)]
+        judge_model: Option<String>,
+        /// The imitation anchor λ (0: naive DPO; the config's `anchor_lambda`).
+        #[arg(long)]
+        anchor: Option<f64>,
+        #[arg(long)]
+        data: Option<PathBuf>,
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long = "set")]
+        sets: Vec<String>,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long)]
+        resume: bool,
+    },
     /// Flow-GRPO post-training from a BC checkpoint (paper §3.2.1).
     Grpo {
         /// The BC checkpoint (or run directory) to start from; also the frozen KL reference.
@@ -171,6 +199,28 @@ fn main() -> Result<()> {
             grpo_figures(&out)?;
             println!("{}", serde_json::to_string_pretty(&summary)?);
         }
+        Command::Train {
+            command: TrainCommand::Dpo { init, judge, judge_url, judge_model, anchor, data, config, sets, out, resume },
+        } => {
+            let mut all = vec![format!("init={}", toml_string(&init)), format!("judge={}", toml_quote(&judge))];
+            if let Some(d) = data {
+                all.push(format!("data={}", toml_string(&d)));
+            }
+            if let Some(u) = judge_url {
+                all.push(format!("judge_url={}", toml_quote(&u)));
+            }
+            if let Some(m) = judge_model {
+                all.push(format!("judge_model={}", toml_quote(&m)));
+            }
+            if let Some(l) = anchor {
+                all.push(format!("anchor_lambda={l:?}"));
+            }
+            all.extend(sets);
+            let cfg = pidrive_train::dpo::DpoConfig::resolve(config.as_deref(), &all).map_err(anyhow::Error::msg)?;
+            let summary = pidrive_train::dpo::train(&cfg, &out, resume, None, true)?;
+            dpo_figures(&out)?;
+            println!("{}", serde_json::to_string_pretty(&summary)?);
+        }
         Command::Eval(args) => {
             eval_cmd::run(&args)?;
             println!("{}", std::fs::read_to_string(args.out.join("REPORT.md"))?);
@@ -180,6 +230,8 @@ fn main() -> Result<()> {
                 .with_context(|| format!("{}/metrics.jsonl", run.display()))?;
             let written = if metrics.contains("\"reward/total\"") {
                 grpo_figures(&run)?
+            } else if metrics.contains("\"dpo/margin\"") || metrics.contains("\"judge/pairs\"") {
+                dpo_figures(&run)?
             } else {
                 pidrive_viz::plot_losses(&run.join("metrics.jsonl"), &run)?
             };
@@ -231,6 +283,26 @@ pub fn grpo_figures(run: &std::path::Path) -> Result<Vec<PathBuf>> {
             &metrics,
             &run.join("eval.png"),
             "GRPO validation (fixed seed)",
+            &["eval/ade", "eval/reward", "eval/jerk_rms_ratio", "eval/command_match"],
+        )?,
+    ])
+}
+
+/// A DPO run's figures: the surrogate losses of a⁺ and a⁻ under policy and reference, the margin
+/// and the anchor (`lfm.png`), and the validation curves (`eval.png`).
+pub fn dpo_figures(run: &std::path::Path) -> Result<Vec<PathBuf>> {
+    let metrics = run.join("metrics.jsonl");
+    Ok(vec![
+        pidrive_viz::plot_series(
+            &metrics,
+            &run.join("lfm.png"),
+            "DPO: L_FM of a+ and a- under policy and reference, margin, anchor",
+            &["lfm/pos_policy", "lfm/neg_policy", "lfm/pos_ref", "lfm/neg_ref", "dpo/margin", "anchor/loss"],
+        )?,
+        pidrive_viz::plot_series(
+            &metrics,
+            &run.join("eval.png"),
+            "DPO validation (fixed seed)",
             &["eval/ade", "eval/reward", "eval/jerk_rms_ratio", "eval/command_match"],
         )?,
     ])

@@ -25,7 +25,8 @@ use crate::checkpoint;
 use crate::config::layered;
 use crate::data::{BatchOptions, HostBatch, Prepared, assemble, batch_indices, load_split, step_rng};
 use crate::rollout::{
-    Exploration, FlowDraws, clipped_objective, group_advantages, sample_group, score_candidates, surrogate,
+    Exploration, FlowDraws, clipped_objective, eval_json, evaluate_model, group_advantages, sample_group,
+    score_candidates, surrogate,
 };
 use anyhow::{Context, Result, bail};
 use burn::module::Module;
@@ -33,10 +34,10 @@ use burn::optim::GradientsParams;
 use burn::prelude::*;
 use indicatif::{ProgressBar, ProgressStyle};
 use pidrive_core::reward::RewardConfig;
-use pidrive_eval::{Ablation, EvalClip, Predictor, evaluate};
+use pidrive_eval::EvalClip;
 use pidrive_model::Pi05;
 use pidrive_model::finetune::Finetune;
-use pidrive_model::policy::{ModelNorm, Policy, load_policy};
+use pidrive_model::policy::{ModelNorm, load_policy};
 use pidrive_model::prompt::BuiltinVocab;
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
@@ -451,16 +452,7 @@ impl Trainer {
 
     /// Scores the current policy on the fixed validation scenes (one seeded sample each).
     pub fn evaluate(&self) -> Result<pidrive_eval::ModelSummary> {
-        let policy = Policy { model: self.model.valid(), norm: self.norm.clone(), dir: self.cfg.init.clone() };
-        let (_, summary) = evaluate(
-            &Predictor::Policy { policy: &policy, ablation: Ablation::default() },
-            &self.val,
-            self.cfg.seed,
-            1,
-            16,
-            &self.inner,
-        )?;
-        Ok(summary)
+        evaluate_model(&self.model, &self.norm, &self.val, self.cfg.seed, &self.inner)
     }
 }
 
@@ -545,17 +537,5 @@ pub fn train(
         best_step: state.best_step,
         best_score: state.best_score,
         wall_s: started.elapsed().as_secs_f64(),
-    })
-}
-
-fn eval_json(step: usize, e: &pidrive_eval::ModelSummary) -> serde_json::Value {
-    serde_json::json!({
-        "step": step,
-        "eval/reward": e.reward,
-        "eval/ade": e.ade_mean,
-        "eval/fde": e.fde_mean,
-        "eval/jerk_rms_ratio": e.jerk_rms_ratio_median,
-        "eval/command_match": e.command_match,
-        "eval/collision_rate": e.collision_rate,
     })
 }

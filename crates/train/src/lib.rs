@@ -1,12 +1,15 @@
 //! π-Drive training: `config` (TOML, presets, overrides), `data` (normalised, tokenized batches
 //! from shards), `bc` (behavior cloning), `grpo` (Flow-GRPO), `rollout` (candidates, rewards and the
-//! flow-loss surrogate shared by GRPO and DPO), `checkpoint` (atomic checkpoints, exact resume, policy
+//! flow-loss surrogate shared by GRPO and DPO), `dpo` (the Flow-DPO ablation) and `judge`
+//! (its preference judges and their on-disk cache), `checkpoint` (atomic checkpoints, exact resume, policy
 //! loading).
 pub mod bc;
 pub mod checkpoint;
 pub mod config;
 pub mod data;
+pub mod dpo;
 pub mod grpo;
+pub mod judge;
 pub mod rollout;
 
 pub use config::TrainConfig;

@@ -16,7 +16,8 @@ use pidrive_core::kinematics::{DT_S, action_to_traj};
 use pidrive_core::reward::{RewardConfig, RewardTerms, score};
 use pidrive_core::sample::Sample;
 use pidrive_core::scene::Command;
-use pidrive_model::policy::ModelNorm;
+use pidrive_eval::{Ablation, EvalClip, ModelSummary, Predictor, evaluate};
+use pidrive_model::policy::{ModelNorm, Policy};
 use pidrive_model::{Observation, Pi05};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Beta, Distribution, StandardNormal};
@@ -201,6 +202,34 @@ pub fn clipped_objective(log_ratio: Tensor<1>, advantages: Tensor<1>, eps: f64) 
     let unclipped = r.clone() * advantages.clone();
     let clipped = r.clamp(1.0 - eps, 1.0 + eps) * advantages;
     (unclipped.min_pair(clipped).mean().neg(), clip_frac)
+}
+
+/// Scores a model on fixed validation clips (one seeded sample each, the same noise per clip at
+/// every call): the post-training runs' `eval/*` metrics.
+pub fn evaluate_model(
+    model: &Pi05,
+    norm: &ModelNorm,
+    clips: &[EvalClip],
+    seed: u64,
+    device: &Device,
+) -> Result<ModelSummary> {
+    let policy = Policy { model: model.valid(), norm: norm.clone(), dir: Default::default() };
+    let (_, summary) =
+        evaluate(&Predictor::Policy { policy: &policy, ablation: Ablation::default() }, clips, seed, 1, 16, device)?;
+    Ok(summary)
+}
+
+/// The `eval/*` line of `metrics.jsonl`.
+pub fn eval_json(step: usize, e: &ModelSummary) -> serde_json::Value {
+    serde_json::json!({
+        "step": step,
+        "eval/reward": e.reward,
+        "eval/ade": e.ade_mean,
+        "eval/fde": e.fde_mean,
+        "eval/jerk_rms_ratio": e.jerk_rms_ratio_median,
+        "eval/command_match": e.command_match,
+        "eval/collision_rate": e.collision_rate,
+    })
 }
 
 #[cfg(test)]

@@ -1,46 +1,15 @@
 //! Flow-GRPO on the `debug` preset: the ratio and KL identities, exact resume, the safety rail.
 
 use burn::prelude::*;
-use pidrive_data::{Manifest, SplitWriter};
 use pidrive_model::prompt::BuiltinVocab;
-use pidrive_sim::{Camera, SynthConfig, synthesize};
-use pidrive_train::TrainConfig;
 use pidrive_train::checkpoint::latest;
 use pidrive_train::data::{BatchOptions, assemble, step_rng};
 use pidrive_train::grpo::{GrpoConfig, Trainer, train};
 use pidrive_train::rollout::{FlowDraws, surrogate};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
-fn dataset(dir: &Path) {
-    let cfg = SynthConfig { camera: Camera::new(32, 32, 70.0), ..Default::default() };
-    let mut splits = std::collections::BTreeMap::new();
-    for (split, n) in [("train", 6), ("val", 3)] {
-        let mut w = SplitWriter::new(dir, split).unwrap();
-        for i in 0..n {
-            let seed = 300 + i as u64 + if split == "val" { 50 } else { 0 };
-            w.push(synthesize(seed, &format!("{split}-{i}"), split, &cfg).unwrap().0).unwrap();
-        }
-        splits.insert(split.to_string(), w.finish().unwrap());
-    }
-    Manifest {
-        schema_version: pidrive_data::SCHEMA_VERSION,
-        source: "synthetic".into(),
-        generator: serde_json::json!({}),
-        splits,
-    }
-    .save(dir)
-    .unwrap();
-}
-
-/// A data set and a two-step BC run on it (the GRPO init).
-fn fixture(root: &Path) -> (PathBuf, PathBuf) {
-    let data = root.join("data");
-    dataset(&data);
-    let bc = root.join("bc");
-    let cfg = TrainConfig::resolve("debug", None, &[format!("data=\"{}\"", data.display()), "steps=2".into()]).unwrap();
-    pidrive_train::bc::train(&cfg, &bc, false, None, false).unwrap();
-    (data, bc)
-}
+mod common;
+use common::fixture;
 
 fn config(data: &Path, init: &Path, extra: &[&str]) -> GrpoConfig {
     let mut sets = vec![

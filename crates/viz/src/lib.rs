@@ -463,3 +463,114 @@ pub fn plot_series(metrics: &Path, out: &Path, title: &str, keys: &[&str]) -> Re
     root.present().map_err(|e| err(e.to_string()))?;
     Ok(out.to_path_buf())
 }
+
+/// Image coordinates (scaled to a `panel`-pixel square) of a ground point in the t0 ego frame,
+/// through the sample's pinhole camera; `None` behind or too near the camera.
+fn project_ground(cam: &pidrive_core::sample::CameraInfo, p: Vec2, panel: u32) -> Option<(i32, i32)> {
+    let (fwd, left, up) = (p.x - cam.forward_m, p.y, -cam.height_m);
+    let (sp, cp) = cam.pitch_rad.sin_cos();
+    let c = [-left, -(fwd * sp + up * cp), fwd * cp - up * sp];
+    if c[2] < 0.5 {
+        return None;
+    }
+    let u = cam.cx_px + cam.fx_px * c[0] / c[2];
+    let v = cam.cy_px + cam.fy_px * c[1] / c[2];
+    let (sx, sy) = (panel as f64 / cam.width as f64, panel as f64 / cam.height as f64);
+    let (x, y) = (u * sx, v * sy);
+    (x.abs() < 4.0 * panel as f64 && y.abs() < 4.0 * panel as f64).then_some((x as i32, y as i32))
+}
+
+/// Colours of candidates 1, 2, … in judge renders.
+pub const CANDIDATE_COLOURS: [RGBColor; 8] = [
+    RGBColor(230, 25, 75),
+    RGBColor(60, 180, 75),
+    RGBColor(0, 130, 200),
+    RGBColor(245, 130, 48),
+    RGBColor(145, 30, 180),
+    RGBColor(70, 240, 240),
+    RGBColor(240, 50, 230),
+    RGBColor(128, 128, 0),
+];
+
+/// What a preference judge sees: the camera frame with the candidate paths projected onto the
+/// road (left) beside a top-down view of the scene with the same paths (right), numbered 1…n in
+/// matching colours. No ground truth is drawn.
+pub fn render_candidates(sample: &Sample, candidates: &[Vec<Pose2>], out: &Path) -> Result<(), VizError> {
+    ensure_font()?;
+    let draw_err = |e: String| VizError::Draw { path: out.display().to_string(), message: e };
+    let panel = 384u32;
+    let root = BitMapBackend::new(out, (panel * 2, panel + 30)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| draw_err(e.to_string()))?;
+    let title =
+        format!("command: {}  ·  v0 {:.1} m/s  ·  {} candidates", sample.command, sample.v0_mps, candidates.len());
+    root.draw(&Text::new(title, (8, 6), ("sans-serif", 18).into_font())).map_err(|e| draw_err(e.to_string()))?;
+    let (left, right) = root.margin(30, 0, 0, 0).split_horizontally(panel);
+    let (w, h, rgb) = decode_png(&sample.image_png)?;
+    let big = upscale(w, h, &rgb, panel);
+    let element: BitMapElement<_> = BitMapElement::with_owned_buffer((0, 0), (panel, panel), big)
+        .ok_or_else(|| draw_err("camera buffer size".into()))?;
+    left.draw(&element).map_err(|e| draw_err(e.to_string()))?;
+    for (i, traj) in candidates.iter().enumerate() {
+        let colour = CANDIDATE_COLOURS[i % CANDIDATE_COLOURS.len()];
+        let pts: Vec<(i32, i32)> =
+            traj.iter().filter_map(|p| project_ground(&sample.camera, p.position(), panel)).collect();
+        left.draw(&PathElement::new(pts.clone(), colour.stroke_width(2))).map_err(|e| draw_err(e.to_string()))?;
+        if let Some(&(x, y)) = pts.last() {
+            let label = format!("{}", i + 1);
+            left.draw(&Text::new(
+                label,
+                (x.clamp(0, panel as i32 - 12), y.clamp(0, panel as i32 - 16)),
+                ("sans-serif", 16).into_font().color(&colour),
+            ))
+            .map_err(|e| draw_err(e.to_string()))?;
+        }
+    }
+
+    let pts: Vec<(f64, f64)> = candidates.iter().flatten().map(|p| td(p.position())).collect();
+    let (xr, yr) = square_extent(&pts, 10.0, (-20.0, 20.0, -10.0, 40.0));
+    let mut chart = ChartBuilder::on(&right)
+        .margin(8)
+        .x_label_area_size(24)
+        .y_label_area_size(34)
+        .build_cartesian_2d(xr, yr)
+        .map_err(|e| draw_err(e.to_string()))?;
+    chart.configure_mesh().light_line_style(WHITE).draw().map_err(|e| draw_err(e.to_string()))?;
+    if let DrivableArea::Polygons { polygons } = &sample.scene.drivable_area {
+        for poly in polygons {
+            let p: Vec<(f64, f64)> = poly.points.iter().map(|v| td(*v)).collect();
+            chart
+                .draw_series(std::iter::once(Polygon::new(p, RGBColor(205, 205, 205).filled())))
+                .map_err(|e| draw_err(e.to_string()))?;
+        }
+    }
+    for agent in &sample.scene.agents {
+        let b = pidrive_core::geometry::OrientedBox {
+            centre: agent.poses[0].position(),
+            heading: agent.poses[0].heading,
+            length_m: agent.length_m,
+            width_m: agent.width_m,
+        };
+        let corners: Vec<(f64, f64)> = b.corners().iter().map(|c| td(*c)).collect();
+        chart
+            .draw_series(std::iter::once(Polygon::new(corners, RGBColor(90, 90, 90).filled())))
+            .map_err(|e| draw_err(e.to_string()))?;
+    }
+    for (i, traj) in candidates.iter().enumerate() {
+        let colour = CANDIDATE_COLOURS[i % CANDIDATE_COLOURS.len()];
+        let mut p: Vec<(f64, f64)> = vec![(0.0, 0.0)];
+        p.extend(traj.iter().map(|q| td(q.position())));
+        let end = *p.last().expect("non-empty");
+        chart
+            .draw_series(std::iter::once(PathElement::new(p, colour.stroke_width(2))))
+            .map_err(|e| draw_err(e.to_string()))?;
+        chart
+            .draw_series(std::iter::once(Text::new(
+                format!("{}", i + 1),
+                end,
+                ("sans-serif", 16).into_font().color(&colour),
+            )))
+            .map_err(|e| draw_err(e.to_string()))?;
+    }
+    root.present().map_err(|e| draw_err(e.to_string()))?;
+    Ok(())
+}

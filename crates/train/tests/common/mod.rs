@@ -1,0 +1,37 @@
+//! Shared fixtures of the post-training tests: a tiny synthetic data set and a two-step BC run.
+
+use pidrive_data::{Manifest, SplitWriter};
+use pidrive_sim::{Camera, SynthConfig, synthesize};
+use pidrive_train::TrainConfig;
+use std::path::{Path, PathBuf};
+
+pub fn dataset(dir: &Path) {
+    let cfg = SynthConfig { camera: Camera::new(32, 32, 70.0), ..Default::default() };
+    let mut splits = std::collections::BTreeMap::new();
+    for (split, n) in [("train", 6), ("val", 3)] {
+        let mut w = SplitWriter::new(dir, split).unwrap();
+        for i in 0..n {
+            let seed = 300 + i as u64 + if split == "val" { 50 } else { 0 };
+            w.push(synthesize(seed, &format!("{split}-{i}"), split, &cfg).unwrap().0).unwrap();
+        }
+        splits.insert(split.to_string(), w.finish().unwrap());
+    }
+    Manifest {
+        schema_version: pidrive_data::SCHEMA_VERSION,
+        source: "synthetic".into(),
+        generator: serde_json::json!({}),
+        splits,
+    }
+    .save(dir)
+    .unwrap();
+}
+
+/// A data set and a two-step BC run on it (the GRPO init).
+pub fn fixture(root: &Path) -> (PathBuf, PathBuf) {
+    let data = root.join("data");
+    dataset(&data);
+    let bc = root.join("bc");
+    let cfg = TrainConfig::resolve("debug", None, &[format!("data=\"{}\"", data.display()), "steps=2".into()]).unwrap();
+    pidrive_train::bc::train(&cfg, &bc, false, None, false).unwrap();
+    (data, bc)
+}
