@@ -1,7 +1,7 @@
 //! `pidrive demo`: the main job on the embedded synthetic data — synthesise (or reuse) the data,
-//! train BC, post-train Flow-GRPO from it (each stage reused when already finished), evaluate on
-//! the 200 test clips beside the baselines, and write `OUT/REPORT.md`, `OUT/report.json` and the
-//! figures. DPO joins with issue 8.
+//! train BC, post-train Flow-GRPO and the Flow-DPO ablation (naive and anchored, safety judge)
+//! from it (each stage reused when already finished), evaluate on the 200 test clips beside the
+//! baselines, and write `OUT/REPORT.md`, `OUT/report.json` and the figures.
 
 use anyhow::{Context, Result};
 use std::path::{Path, PathBuf};
@@ -13,14 +13,15 @@ pub struct DemoPlan {
     pub image: u32,
     pub bc_steps: usize,
     pub grpo_steps: usize,
+    pub dpo_steps: usize,
 }
 
 impl DemoPlan {
     pub fn new(quick: bool) -> Self {
         if quick {
-            Self { train: 400, val: 32, test: 200, image: 64, bc_steps: 60, grpo_steps: 4 }
+            Self { train: 400, val: 32, test: 200, image: 64, bc_steps: 60, grpo_steps: 4, dpo_steps: 4 }
         } else {
-            Self { train: 6000, val: 200, test: 200, image: 64, bc_steps: 1300, grpo_steps: GRPO_STEPS }
+            Self { train: 6000, val: 200, test: 200, image: 64, bc_steps: 1300, grpo_steps: GRPO_STEPS, dpo_steps: DPO_STEPS }
         }
     }
 }
@@ -37,6 +38,10 @@ fn data_matches(dir: &Path, plan: &DemoPlan, seed: u64) -> bool {
 
 /// The full demo's GRPO length (≈ 5 min on two cores).
 const GRPO_STEPS: usize = 60;
+/// The full demo's DPO length per variant (≈ 2 min each).
+const DPO_STEPS: usize = 40;
+/// λ of the anchored DPO variant.
+const DPO_ANCHOR: f64 = 1.0;
 
 /// Whether a run's latest checkpoint has completed `steps` steps.
 fn finished(run: &Path, steps: usize) -> bool {
@@ -93,7 +98,7 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
         );
         pidrive_train::bc::train(&cfg, &bc, resume, None, true)?;
         // Post-training started from an older BC policy is stale now.
-        for stale in ["grpo"] {
+        for stale in ["grpo", "dpo", "dpo_anchored"] {
             if out.join(stale).exists() {
                 std::fs::remove_dir_all(out.join(stale))?;
             }
@@ -129,11 +134,46 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
     }
     let grpo_wall = grpo_started.elapsed().as_secs_f64();
     let grpo_figures = crate::grpo_figures(&grpo)?;
+
+    let dpo_started = std::time::Instant::now();
+    let mut dpo_figures = Vec::new();
+    for (name, lambda) in [("dpo", 0.0), ("dpo_anchored", DPO_ANCHOR)] {
+        let run = out.join(name);
+        if finished(&run, plan.dpo_steps) {
+            eprintln!("[demo] reusing the finished {name} run in {}", run.display());
+        } else {
+            let sets = vec![
+                format!("init={:?}", bc.display().to_string()),
+                format!("data={:?}", data.display().to_string()),
+                format!("steps={}", plan.dpo_steps),
+                format!("seed={seed}"),
+                format!("anchor_lambda={lambda:?}"),
+                format!("eval_every={}", (plan.dpo_steps / 2).max(1)),
+                format!("eval_scenes={}", plan.val),
+                format!("save_every={}", (plan.dpo_steps / 2).max(1)),
+            ];
+            let cfg = pidrive_train::dpo::DpoConfig::resolve(None, &sets).map_err(anyhow::Error::msg)?;
+            let resume = run.join("latest").exists();
+            eprintln!(
+                "[demo] Flow-DPO ({name}: λ = {lambda}), safety judge, {} steps{}",
+                plan.dpo_steps,
+                if resume { " (resuming)" } else { "" }
+            );
+            pidrive_train::dpo::train(&cfg, &run, resume, None, true)?;
+        }
+        dpo_figures.push((name, crate::dpo_figures(&run)?));
+    }
+    let dpo_wall = dpo_started.elapsed().as_secs_f64();
     eprintln!("[demo] evaluating on the test split");
     let args = crate::eval_cmd::EvalArgs {
         data: data.clone(),
         split: "test".into(),
-        models: vec![format!("bc={}", bc.display()), format!("grpo={}", grpo.display())],
+        models: vec![
+            format!("bc={}", bc.display()),
+            format!("grpo={}", grpo.display()),
+            format!("dpo={}", out.join("dpo").display()),
+            format!("dpo_anchored={}", out.join("dpo_anchored").display()),
+        ],
         out: out.join("eval"),
         seed,
         samples: 1,
@@ -148,11 +188,12 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
     let eval_md = std::fs::read_to_string(out.join("eval/REPORT.md"))?.replace("](figure2_", "](eval/figure2_");
     let mut md = format!(
         "# π-Drive demo report\n\nCommand: `pidrive demo{}` · {} · total wall time {:.1} min (BC stage {:.1} min, \
-         GRPO stage {:.1} min) on {} cores.\n\n\
+         GRPO {:.1} min, DPO {:.1} min) on {} cores.\n\n\
          Data: the embedded synthetic world, {} train / {} val / {} test clips at {} px (seed {seed}). \
          Model: the `tiny` π0.5 preset trained by behavior cloning for {} steps, then Flow-GRPO \
-         for {} steps from it (`grpo` = its best-by-validation-reward checkpoint). \
-         DPO rows arrive with issue 8.\n\n",
+         for {} steps from it; the DPO ablation for {} steps from the same BC checkpoint with the \
+         built-in safety judge, naive (`dpo`, λ = 0) and with the imitation anchor (`dpo_anchored`, \
+         λ = {DPO_ANCHOR}). Post-trained rows are each run's best-by-validation-reward checkpoint.\n\n",
         if quick { " --quick" } else { "" },
         std::process::Command::new("date")
             .arg("-u")
@@ -164,13 +205,15 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
         started.elapsed().as_secs_f64() / 60.0,
         bc_wall / 60.0,
         grpo_wall / 60.0,
+        dpo_wall / 60.0,
         std::thread::available_parallelism().map_or(1, |n| n.get()),
         plan.train,
         plan.val,
         plan.test,
         plan.image,
         plan.bc_steps,
-        plan.grpo_steps
+        plan.grpo_steps,
+        plan.dpo_steps
     );
     md.push_str(&eval_md);
     md.push_str("\n**Figure 1: BC flow-matching loss**\n\n");
@@ -182,6 +225,13 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
     for f in &grpo_figures {
         let name: PathBuf = f.file_name().context("figure name")?.into();
         md.push_str(&format!("![grpo {}](grpo/{})\n", name.display(), name.display()));
+    }
+    for (run, figs) in &dpo_figures {
+        md.push_str(&format!("\n**{run}: L_FM(a⁺), L_FM(a⁻) under policy and reference, margin, anchor; validation**\n\n"));
+        for f in figs {
+            let name: PathBuf = f.file_name().context("figure name")?.into();
+            md.push_str(&format!("![{run} {}]({run}/{})\n", name.display(), name.display()));
+        }
     }
     std::fs::write(out.join("REPORT.md"), &md)?;
     println!("{md}");

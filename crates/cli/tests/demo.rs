@@ -11,14 +11,24 @@ fn quick_demo_writes_the_report_contract() {
         .status()
         .unwrap();
     assert!(status.success());
-    for f in ["REPORT.md", "report.json", "loss_linear.png", "loss_log.png", "eval/per_clip.csv"] {
+    for f in [
+        "REPORT.md",
+        "report.json",
+        "loss_linear.png",
+        "loss_log.png",
+        "eval/per_clip.csv",
+        "grpo/reward_terms.png",
+        "grpo/kl_clip.png",
+        "dpo/lfm.png",
+        "dpo_anchored/lfm.png",
+    ] {
         assert!(out.join(f).exists(), "missing {f}");
     }
     let report: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
     assert_eq!(report["n_clips"], 200);
     assert!(report["seed"].is_u64());
-    for name in ["bc", "constant_velocity", "constant_curvature", "ground_truth"] {
+    for name in ["bc", "grpo", "dpo", "dpo_anchored", "constant_velocity", "constant_curvature", "ground_truth"] {
         let m = &report["models"][name];
         for key in [
             "ade_mean",
@@ -46,5 +56,8 @@ fn quick_demo_writes_the_report_contract() {
         .unwrap();
     assert!(again.status.success());
     let log = String::from_utf8_lossy(&again.stderr);
-    assert!(log.contains("reusing the data set") && log.contains("reusing the finished BC run"), "{log}");
+    for stage in ["reusing the data set", "reusing the finished BC run", "reusing the finished GRPO run"] {
+        assert!(log.contains(stage), "{stage:?} not in {log}");
+    }
+    assert!(log.contains("reusing the finished dpo run") && log.contains("reusing the finished dpo_anchored run"), "{log}");
 }
