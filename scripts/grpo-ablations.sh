@@ -5,6 +5,7 @@
 #
 #   scripts/grpo-ablations.sh BC_RUN DATA OUT [variant …]
 #
+# PIDRIVE=path/to/binary pins the binary (default target/release/pidrive).
 # Variants (default: all): base k4 k1 clip005 beta0 beta05 g4 sde noref epochs1 seed1
 set -euo pipefail
 BC=${1:?BC run or checkpoint}; DATA=${2:?data set}; OUT=${3:?output dir}; shift 3
@@ -29,7 +30,10 @@ for v in "${VARIANTS[@]}"; do
   if [ ! -f "$run/eval/report.json" ]; then
     start=$(date +%s)
     # shellcheck disable=SC2086
-    eval "$BIN" train grpo --init "$BC" --data "$DATA" --out "$run" --set eval_scenes=200 --set eval_every=20 ${SETS[$v]} \
+    # The base settings are spelled out so a change of the defaults cannot change an ablation.
+    eval "$BIN" train grpo --init "$BC" --data "$DATA" --out "$run" --set eval_scenes=200 --set eval_every=20 \
+      --set steps=60 --set lr=3e-4 --set flow_draws=2 --set epochs=2 --set group_size=8 --set kl_beta=0.05 \
+      --set clip_eps=0.2 ${SETS[$v]} \
       > "$run.log" 2>&1
     echo $(( $(date +%s) - start )) > "$run/wall_s"
     echo "${SETS[$v]:-defaults}" | sed 's/--set //g' > "$run/setting"

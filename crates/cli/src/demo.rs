@@ -21,7 +21,15 @@ impl DemoPlan {
         if quick {
             Self { train: 400, val: 32, test: 200, image: 64, bc_steps: 60, grpo_steps: 4, dpo_steps: 4 }
         } else {
-            Self { train: 6000, val: 200, test: 200, image: 64, bc_steps: 1300, grpo_steps: GRPO_STEPS, dpo_steps: DPO_STEPS }
+            Self {
+                train: 6000,
+                val: 200,
+                test: 200,
+                image: 64,
+                bc_steps: 1300,
+                grpo_steps: GRPO_STEPS,
+                dpo_steps: DPO_STEPS,
+            }
         }
     }
 }
@@ -227,7 +235,9 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
         md.push_str(&format!("![grpo {}](grpo/{})\n", name.display(), name.display()));
     }
     for (run, figs) in &dpo_figures {
-        md.push_str(&format!("\n**{run}: L_FM(a⁺), L_FM(a⁻) under policy and reference, margin, anchor; validation**\n\n"));
+        md.push_str(&format!(
+            "\n**{run}: L_FM(a⁺), L_FM(a⁻) under policy and reference, margin, anchor; validation**\n\n"
+        ));
         for f in figs {
             let name: PathBuf = f.file_name().context("figure name")?.into();
             md.push_str(&format!("![{run} {}]({run}/{})\n", name.display(), name.display()));

@@ -2,6 +2,7 @@
 
 mod bench;
 mod demo;
+mod drive_cmd;
 mod eval_cmd;
 mod model_cmd;
 mod synth;
@@ -66,9 +67,14 @@ enum Command {
         command: TrainCommand,
     },
     /// Open-loop evaluation: Tables 1–2, sub-scores, per-clip CSV, Figure 2.
+    /// Closed-loop driving in the synthetic world: expert, constant velocity and the models on
+    /// the seeded benchmark routes (route completion, infractions, driving score).
+    Drive(drive_cmd::DriveArgs),
     Eval(eval_cmd::EvalArgs),
     /// Figure 1 of the paper for a run: train and eval loss, linear and log scale.
-    Plot { run: PathBuf },
+    Plot {
+        run: PathBuf,
+    },
     /// Model utilities: parity with the PyTorch reference, parameter counts.
     Model {
         #[command(subcommand)]
@@ -221,6 +227,10 @@ fn main() -> Result<()> {
             dpo_figures(&out)?;
             println!("{}", serde_json::to_string_pretty(&summary)?);
         }
+        Command::Drive(args) => {
+            drive_cmd::run(&args)?;
+            println!("{}", std::fs::read_to_string(args.out.join("REPORT.md"))?);
+        }
         Command::Eval(args) => {
             eval_cmd::run(&args)?;
             println!("{}", std::fs::read_to_string(args.out.join("REPORT.md"))?);
@@ -266,25 +276,39 @@ fn toml_quote(s: &str) -> String {
     format!("\"{}\"", s.replace('\\', "\\\\").replace('"', "\\\""))
 }
 
+/// The figures that have data; a figure without any (a run too short to evaluate, a DPO run whose
+/// every scene was skipped) is reported and left out, any other drawing error is an error.
+fn figures_with_data(figures: Vec<Result<PathBuf, pidrive_viz::VizError>>) -> Result<Vec<PathBuf>> {
+    let mut out = Vec::new();
+    for f in figures {
+        match f {
+            Ok(p) => out.push(p),
+            Err(e @ pidrive_viz::VizError::NoData { .. }) => eprintln!("not drawn: {e}"),
+            Err(e) => return Err(e.into()),
+        }
+    }
+    Ok(out)
+}
+
 /// A GRPO run's figures: the reward terms, KL and clip fraction, and the validation curves.
 pub fn grpo_figures(run: &std::path::Path) -> Result<Vec<PathBuf>> {
     let metrics = run.join("metrics.jsonl");
     let terms =
         ["reward/total", "reward/dac", "reward/ttc", "reward/comfort", "reward/progress", "reward/cmd", "reward/ref"];
-    Ok(vec![
-        pidrive_viz::plot_series(&metrics, &run.join("reward_terms.png"), "GRPO rollout reward terms", &terms)?,
+    figures_with_data(vec![
+        pidrive_viz::plot_series(&metrics, &run.join("reward_terms.png"), "GRPO rollout reward terms", &terms),
         pidrive_viz::plot_series(
             &metrics,
             &run.join("kl_clip.png"),
             "GRPO: KL to BC, clip fraction, |log r|",
             &["kl", "clip_frac", "max_abs_log_ratio", "grad_norm"],
-        )?,
+        ),
         pidrive_viz::plot_series(
             &metrics,
             &run.join("eval.png"),
             "GRPO validation (fixed seed)",
             &["eval/ade", "eval/reward", "eval/jerk_rms_ratio", "eval/command_match"],
-        )?,
+        ),
     ])
 }
 
@@ -292,18 +316,18 @@ pub fn grpo_figures(run: &std::path::Path) -> Result<Vec<PathBuf>> {
 /// and the anchor (`lfm.png`), and the validation curves (`eval.png`).
 pub fn dpo_figures(run: &std::path::Path) -> Result<Vec<PathBuf>> {
     let metrics = run.join("metrics.jsonl");
-    Ok(vec![
+    figures_with_data(vec![
         pidrive_viz::plot_series(
             &metrics,
             &run.join("lfm.png"),
             "DPO: L_FM of a+ and a- under policy and reference, margin, anchor",
             &["lfm/pos_policy", "lfm/neg_policy", "lfm/pos_ref", "lfm/neg_ref", "dpo/margin", "anchor/loss"],
-        )?,
+        ),
         pidrive_viz::plot_series(
             &metrics,
             &run.join("eval.png"),
             "DPO validation (fixed seed)",
             &["eval/ade", "eval/reward", "eval/jerk_rms_ratio", "eval/command_match"],
-        )?,
+        ),
     ])
 }

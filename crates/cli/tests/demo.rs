@@ -59,5 +59,8 @@ fn quick_demo_writes_the_report_contract() {
     for stage in ["reusing the data set", "reusing the finished BC run", "reusing the finished GRPO run"] {
         assert!(log.contains(stage), "{stage:?} not in {log}");
     }
-    assert!(log.contains("reusing the finished dpo run") && log.contains("reusing the finished dpo_anchored run"), "{log}");
+    assert!(
+        log.contains("reusing the finished dpo run") && log.contains("reusing the finished dpo_anchored run"),
+        "{log}"
+    );
 }

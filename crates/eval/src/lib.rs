@@ -7,6 +7,8 @@
 //! median over clips with a defined ratio; `turn_command_accuracy` is the fraction of clips
 //! commanded `turn left`/`turn right` whose predicted meta-action is that turn.
 
+pub mod closed_loop;
+
 use anyhow::Result;
 use burn::prelude::*;
 use pidrive_core::geometry::Pose2;

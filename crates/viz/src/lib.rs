@@ -16,6 +16,8 @@ pub enum VizError {
     Png(String),
     #[error("drawing {path}: {message}")]
     Draw { path: String, message: String },
+    #[error("{path}: no data for {keys}")]
+    NoData { path: String, keys: String },
 }
 
 const FONT_CANDIDATES: [&str; 3] = [
@@ -426,7 +428,7 @@ pub fn plot_series(metrics: &Path, out: &Path, title: &str, keys: &[&str]) -> Re
         .filter(|(_, pts)| !pts.is_empty())
         .collect();
     if series.is_empty() {
-        return Err(err(format!("none of {keys:?} in {}", metrics.display())));
+        return Err(VizError::NoData { path: metrics.display().to_string(), keys: keys.join(", ") });
     }
     let cols = if series.len() > 2 { 2 } else { series.len() };
     let rows = series.len().div_ceil(cols);
@@ -572,5 +574,78 @@ pub fn render_candidates(sample: &Sample, candidates: &[Vec<Pose2>], out: &Path)
             .map_err(|e| draw_err(e.to_string()))?;
     }
     root.present().map_err(|e| draw_err(e.to_string()))?;
+    Ok(())
+}
+
+/// One frame of a closed-loop animation.
+pub struct AnimFrame {
+    /// The front camera, RGB8.
+    pub camera: (u32, u32, Vec<u8>),
+    pub ego: pidrive_core::geometry::OrientedBox,
+    pub vehicles: Vec<pidrive_core::geometry::OrientedBox>,
+    /// The current plan, world frame.
+    pub plan: Vec<Vec2>,
+    pub title: String,
+}
+
+/// An animated GIF: the camera beside a top-down view (world frame, 70 m around the ego) of the
+/// roads, traffic, the ego and its current plan.
+pub fn animate(
+    frames: &[AnimFrame],
+    roads: &[pidrive_core::geometry::Polygon],
+    out: &Path,
+    delay_ms: u32,
+) -> Result<(), VizError> {
+    ensure_font()?;
+    let draw_err = |e: String| VizError::Draw { path: out.display().to_string(), message: e };
+    if frames.is_empty() {
+        return Err(VizError::NoData { path: out.display().to_string(), keys: "frames".into() });
+    }
+    let panel = 320u32;
+    let root = BitMapBackend::gif(out, (panel * 2, panel + 28), delay_ms)
+        .map_err(|e| draw_err(e.to_string()))?
+        .into_drawing_area();
+    for f in frames {
+        root.fill(&WHITE).map_err(|e| draw_err(e.to_string()))?;
+        root.draw(&Text::new(f.title.clone(), (8, 5), ("sans-serif", 16).into_font()))
+            .map_err(|e| draw_err(e.to_string()))?;
+        let (left, right) = root.margin(28, 0, 0, 0).split_horizontally(panel);
+        let (w, h, rgb) = &f.camera;
+        let big = upscale(*w, *h, rgb, panel);
+        let element: BitMapElement<_> = BitMapElement::with_owned_buffer((0, 0), (panel, panel), big)
+            .ok_or_else(|| draw_err("camera buffer size".into()))?;
+        left.draw(&element).map_err(|e| draw_err(e.to_string()))?;
+        // Top-down, heading up: coordinates relative to the ego, rotated so it drives up.
+        let origin = Pose2::new(f.ego.centre.x, f.ego.centre.y, f.ego.heading);
+        let local = |p: Vec2| td(origin.inverse_transform_point(p));
+        let mut chart = ChartBuilder::on(&right)
+            .margin(6)
+            .build_cartesian_2d(-35.0..35.0, -20.0..50.0)
+            .map_err(|e| draw_err(e.to_string()))?;
+        for poly in roads {
+            if poly.points.iter().all(|p| p.dist(f.ego.centre) > 120.0) {
+                continue;
+            }
+            let p: Vec<(f64, f64)> = poly.points.iter().map(|v| local(*v)).collect();
+            chart
+                .draw_series(std::iter::once(Polygon::new(p, RGBColor(205, 205, 205).filled())))
+                .map_err(|e| draw_err(e.to_string()))?;
+        }
+        for v in &f.vehicles {
+            let p: Vec<(f64, f64)> = v.corners().iter().map(|c| local(*c)).collect();
+            chart
+                .draw_series(std::iter::once(Polygon::new(p, RGBColor(200, 70, 50).filled())))
+                .map_err(|e| draw_err(e.to_string()))?;
+        }
+        let plan: Vec<(f64, f64)> = f.plan.iter().map(|p| local(*p)).collect();
+        chart
+            .draw_series(std::iter::once(PathElement::new(plan, BLUE.stroke_width(2))))
+            .map_err(|e| draw_err(e.to_string()))?;
+        let ego: Vec<(f64, f64)> = f.ego.corners().iter().map(|c| local(*c)).collect();
+        chart
+            .draw_series(std::iter::once(Polygon::new(ego, RGBColor(30, 30, 30).filled())))
+            .map_err(|e| draw_err(e.to_string()))?;
+        root.present().map_err(|e| draw_err(e.to_string()))?;
+    }
     Ok(())
 }

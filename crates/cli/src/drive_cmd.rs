@@ -1,0 +1,149 @@
+//! `pidrive drive`: closed-loop driving of policies and baselines on the seeded benchmark routes.
+
+use anyhow::{Context, Result};
+use burn::prelude::*;
+use clap::Args;
+use pidrive_eval::closed_loop::{
+    ClosedLoopSummary, DriveConfig, Driver, RouteResult, benchmark_routes, drive, markdown,
+};
+use pidrive_model::policy::load_policy;
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::PathBuf;
+
+#[derive(Args, Clone)]
+pub struct DriveArgs {
+    /// `NAME=CHECKPOINT` (a checkpoint or run directory), repeatable.
+    #[arg(long = "model")]
+    pub models: Vec<String>,
+    /// Benchmark routes (kinds cycle: junction left/right, lane changes, braking and stopped
+    /// leads, bend, junction straight, cruise; night on odd routes).
+    #[arg(long, default_value_t = 18)]
+    pub routes: usize,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Replanning rate, Hz (the ego executes 10/rate steps of each chunk).
+    #[arg(long, default_value_t = 10.0)]
+    pub rate: f64,
+    /// The expert's drive after take-over that sets each route's goal, seconds.
+    #[arg(long, default_value_t = 12.0)]
+    pub duration: f64,
+    /// Animated GIFs of the first N routes per driver (camera beside top-down).
+    #[arg(long, default_value_t = 2)]
+    pub animate: usize,
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+/// `report.json` of a closed-loop run.
+#[derive(serde::Serialize)]
+pub struct DriveReport {
+    pub config: DriveConfig,
+    pub routes: Vec<serde_json::Value>,
+    pub closed_loop: BTreeMap<String, ClosedLoopSummary>,
+}
+
+pub fn run(args: &DriveArgs) -> Result<DriveReport> {
+    std::fs::create_dir_all(&args.out)?;
+    let cfg = DriveConfig {
+        routes: args.routes,
+        seed: args.seed,
+        rate_hz: args.rate,
+        duration_s: args.duration,
+        time_factor: 1.5,
+        record_routes: args.animate,
+    };
+    let device = Device::flex();
+    let routes = benchmark_routes(&cfg);
+    let mut rows: Vec<(String, ClosedLoopSummary)> = Vec::new();
+    let mut per_route: Vec<(String, Vec<RouteResult>)> = Vec::new();
+    let mut policies = Vec::new();
+    for spec in &args.models {
+        let (name, path) =
+            spec.split_once('=').with_context(|| format!("--model {spec:?}: expected NAME=CHECKPOINT"))?;
+        policies.push((name.to_string(), load_policy(std::path::Path::new(path), &device)?));
+    }
+    let mut drivers: Vec<(String, Driver)> =
+        vec![("expert".into(), Driver::Expert), ("constant_velocity".into(), Driver::ConstantVelocity)];
+    drivers.extend(policies.iter().map(|(n, p)| (n.clone(), Driver::Policy(p))));
+    for (name, driver) in &drivers {
+        eprintln!("driving {name} on {} routes", routes.len());
+        let (results, summary) = drive(driver, &routes, &cfg, &device)?;
+        for r in results.iter().filter(|r| !r.frames.is_empty()) {
+            let route = &routes[r.route];
+            let start = route.scenario.ego.pose.position();
+            let roads = route.scenario.network.polygons_near(start, 400.0);
+            let frames: Vec<pidrive_viz::AnimFrame> = r
+                .frames
+                .iter()
+                .step_by(2)
+                .map(|f| pidrive_viz::AnimFrame {
+                    camera: (f.camera.width, f.camera.height, f.camera.data.clone()),
+                    ego: pidrive_core::scene::EgoGeometry::default().footprint(f.ego),
+                    vehicles: f.vehicles.clone(),
+                    plan: f.plan.iter().map(|p| p.position()).collect(),
+                    title: format!(
+                        "{name} · route {} {} · {} · t {:.1} s · DS {:.2}",
+                        r.route, r.kind, f.command, f.time_s, r.driving_score
+                    ),
+                })
+                .collect();
+            let path = args.out.join(format!("anim_{name}_route{:02}_{}.gif", r.route, r.kind));
+            pidrive_viz::animate(&frames, &roads, &path, 200)?;
+        }
+        rows.push((name.clone(), summary));
+        per_route.push((name.clone(), results));
+    }
+    let mut csv = String::from(
+        "driver,route,kind,night,route_completion,collision_vehicle,collision_static,off_road,timeout,completed,penalty,driving_score,driven_s,comfort,jerk_rms_mps3,mean_speed_mps\n",
+    );
+    for (name, results) in &per_route {
+        for r in results {
+            csv.push_str(&format!(
+                "{name},{},{},{},{:.4},{},{},{},{},{},{:.3},{:.4},{:.1},{:.4},{:.4},{:.3}\n",
+                r.route,
+                r.kind,
+                r.night,
+                r.route_completion,
+                r.collision_vehicle,
+                r.collision_static,
+                r.off_road,
+                r.timeout,
+                r.completed,
+                r.penalty,
+                r.driving_score,
+                r.driven_s,
+                r.comfort,
+                r.jerk_rms_mps3,
+                r.mean_speed_mps
+            ));
+        }
+    }
+    std::fs::write(args.out.join("per_route.csv"), csv)?;
+    let report = DriveReport {
+        config: cfg.clone(),
+        routes: routes
+            .iter()
+            .map(|r| {
+                serde_json::json!({"route": r.index, "kind": r.kind.as_str(), "night": r.night, "seed": r.seed,
+                    "goal_m": r.goal_m - r.start_m, "expert_redraws": r.redraws})
+            })
+            .collect(),
+        closed_loop: rows.iter().cloned().collect(),
+    };
+    std::fs::write(args.out.join("report.json"), serde_json::to_string_pretty(&report)?)?;
+    let mut md = std::fs::File::create(args.out.join("REPORT.md"))?;
+    writeln!(
+        md,
+        "Closed-loop driving on {} synthetic routes (seed {}), replanning at {} Hz, goal = the expert's progress in \
+         {} s after take-over, budget {:.0} s. Driving score = route completion × Bench2Drive multipliers \
+         (vehicle collision 0.6, static 0.65, off-road 0.65, timeout 0.7).\n",
+        cfg.routes,
+        cfg.seed,
+        cfg.rate_hz,
+        cfg.duration_s,
+        cfg.duration_s * cfg.time_factor
+    )?;
+    write!(md, "{}", markdown(&rows))?;
+    Ok(report)
+}
