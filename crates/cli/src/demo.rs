@@ -1,7 +1,8 @@
 //! `pidrive demo`: the main job on the embedded synthetic data — synthesise (or reuse) the data,
 //! train BC, post-train Flow-GRPO and the Flow-DPO ablation (naive and anchored, safety judge)
 //! from it (each stage reused when already finished), evaluate on the 200 test clips beside the
-//! baselines, and write `OUT/REPORT.md`, `OUT/report.json` and the figures.
+//! baselines, drive every model closed-loop on the benchmark routes, and write `OUT/REPORT.md`,
+//! `OUT/report.json` (with a `closed_loop` section keyed like `models`) and the figures.
 
 use anyhow::{Context, Result};
 use std::path::{Path, PathBuf};
@@ -14,12 +15,24 @@ pub struct DemoPlan {
     pub bc_steps: usize,
     pub grpo_steps: usize,
     pub dpo_steps: usize,
+    pub drive_routes: usize,
+    pub drive_duration_s: f64,
 }
 
 impl DemoPlan {
     pub fn new(quick: bool) -> Self {
         if quick {
-            Self { train: 400, val: 32, test: 200, image: 64, bc_steps: 60, grpo_steps: 4, dpo_steps: 4 }
+            Self {
+                train: 400,
+                val: 32,
+                test: 200,
+                image: 64,
+                bc_steps: 60,
+                grpo_steps: 4,
+                dpo_steps: 4,
+                drive_routes: 3,
+                drive_duration_s: 4.0,
+            }
         } else {
             Self {
                 train: 6000,
@@ -29,6 +42,8 @@ impl DemoPlan {
                 bc_steps: 1300,
                 grpo_steps: GRPO_STEPS,
                 dpo_steps: DPO_STEPS,
+                drive_routes: 18,
+                drive_duration_s: 10.0,
             }
         }
     }
@@ -191,7 +206,23 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
         batch: 16,
     };
     let report = crate::eval_cmd::run(&args)?;
-    std::fs::write(out.join("report.json"), serde_json::to_string_pretty(&report)?)?;
+    eprintln!("[demo] closed-loop driving on {} routes", plan.drive_routes);
+    let drive_args = crate::drive_cmd::DriveArgs {
+        models: args.models.clone(),
+        routes: plan.drive_routes,
+        seed,
+        rate: 10.0,
+        duration: plan.drive_duration_s,
+        animate: 2,
+        out: out.join("drive"),
+    };
+    let drive_started = std::time::Instant::now();
+    let drive_report = crate::drive_cmd::run(&drive_args)?;
+    let drive_wall = drive_started.elapsed().as_secs_f64();
+    let mut json = serde_json::to_value(&report)?;
+    json["closed_loop"] = serde_json::to_value(&drive_report.closed_loop)?;
+    json["closed_loop_config"] = serde_json::to_value(&drive_report.config)?;
+    std::fs::write(out.join("report.json"), serde_json::to_string_pretty(&json)?)?;
     // The report: both tables, all figures (paths relative to OUT).
     let eval_md = std::fs::read_to_string(out.join("eval/REPORT.md"))?.replace("](figure2_", "](eval/figure2_");
     let mut md = format!(
@@ -224,6 +255,20 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
         plan.dpo_steps
     );
     md.push_str(&eval_md);
+    let drive_md = std::fs::read_to_string(out.join("drive/REPORT.md"))?;
+    md.push_str(&format!(
+        "\n**Closed loop** ({:.1} min): {drive_md}\nAnimations (camera beside top-down): {}\n",
+        drive_wall / 60.0,
+        std::fs::read_dir(out.join("drive"))?
+            .filter_map(|e| e.ok())
+            .map(|e| e.file_name().to_string_lossy().to_string())
+            .filter(|n| n.ends_with(".gif"))
+            .collect::<std::collections::BTreeSet<_>>()
+            .iter()
+            .map(|n| format!("[{n}](drive/{n})"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    ));
     md.push_str("\n**Figure 1: BC flow-matching loss**\n\n");
     for f in &figures {
         let name: PathBuf = f.file_name().context("figure name")?.into();

@@ -21,6 +21,8 @@ fn quick_demo_writes_the_report_contract() {
         "grpo/kl_clip.png",
         "dpo/lfm.png",
         "dpo_anchored/lfm.png",
+        "drive/REPORT.md",
+        "drive/per_route.csv",
     ] {
         assert!(out.join(f).exists(), "missing {f}");
     }
@@ -45,6 +47,14 @@ fn quick_demo_writes_the_report_contract() {
             assert!(m.get(key).is_some(), "{name}.{key} missing");
         }
     }
+    // The closed-loop section is keyed like `models`, plus the expert and constant velocity.
+    for name in ["bc", "grpo", "dpo", "dpo_anchored", "expert", "constant_velocity"] {
+        let c = &report["closed_loop"][name];
+        for key in ["driving_score", "route_completion", "collision_vehicle", "off_road", "timeout", "control_hz"] {
+            assert!(c[key].is_number(), "closed_loop.{name}.{key} missing in {c}");
+        }
+    }
+    assert_eq!(report["closed_loop"]["expert"]["driving_score"], 1.0);
     // The sanity row: the ground truth against itself.
     assert_eq!(report["models"]["ground_truth"]["ade_mean"], 0.0);
     // The BC checkpoint directory is loadable by --checkpoint.
