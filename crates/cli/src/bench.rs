@@ -29,6 +29,8 @@ pub enum BenchCommand {
         #[arg(long)]
         inference_only: bool,
     },
+    /// `pidrive serve` end to end over loopback: p50/p99 latency and throughput at 1, 4, 16 clients.
+    Serve(crate::bench_serve::ServeBenchArgs),
 }
 
 fn observation(cfg: &Pi05Config, b: usize, device: &Device) -> Observation {
@@ -52,6 +54,7 @@ fn median_ms(mut v: Vec<f64>) -> f64 {
 
 pub fn run(cmd: BenchCommand) -> Result<()> {
     match cmd {
+        BenchCommand::Serve(args) => crate::bench_serve::run(&args)?,
         BenchCommand::Model { preset, batch, iters, finetune, inference_only } => {
             let cfg = Pi05Config::preset(&preset)?;
             let mode = crate::model_cmd::parse_finetune(&finetune)?;

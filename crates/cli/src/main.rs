@@ -1,10 +1,12 @@
 //! `pidrive`: the command line. Argument parsing and glue only; the work lives in the crates.
 
 mod bench;
+mod bench_serve;
 mod demo;
 mod drive_cmd;
 mod eval_cmd;
 mod model_cmd;
+mod serve_cmd;
 mod synth;
 
 use anyhow::{Context, Result, bail};
@@ -71,6 +73,8 @@ enum Command {
     /// the seeded benchmark routes (route completion, infractions, driving score).
     Drive(drive_cmd::DriveArgs),
     Eval(eval_cmd::EvalArgs),
+    /// Serve a policy over openpi's websocket protocol (openpi_client's WebsocketClientPolicy).
+    Serve(serve_cmd::ServeArgs),
     /// Figure 1 of the paper for a run: train and eval loss, linear and log scale.
     Plot {
         run: PathBuf,
@@ -235,6 +239,7 @@ fn main() -> Result<()> {
             eval_cmd::run(&args)?;
             println!("{}", std::fs::read_to_string(args.out.join("REPORT.md"))?);
         }
+        Command::Serve(args) => serve_cmd::run(&args)?,
         Command::Plot { run } => {
             let metrics = std::fs::read_to_string(run.join("metrics.jsonl"))
                 .with_context(|| format!("{}/metrics.jsonl", run.display()))?;

@@ -24,6 +24,16 @@ pub enum ModelCommand {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Save an untrained policy (random weights, the training-start init, and nominal norm stats)
+    /// as a checkpoint `pidrive serve` and `pidrive eval` load: for tests and benchmarks.
+    Init {
+        #[arg(long, default_value = "tiny")]
+        preset: String,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
     /// Print a preset's configuration (JSON, the parity contract's format) and parameter counts.
     Info {
         #[arg(long, default_value = "tiny")]
@@ -52,6 +62,12 @@ pub fn run(cmd: ModelCommand) -> Result<()> {
             pidrive_model::parity::run_to_file(&config, &weights, &inputs, &out, &Device::flex())
                 .with_context(|| format!("parity run of {}", weights.display()))?;
             println!("wrote {}", out.display());
+        }
+        ModelCommand::Init { preset, out, seed } => {
+            let cfg = Pi05Config::preset(&preset)?;
+            let model = Pi05::new(&cfg, &Weights::random(seed, &Device::flex()))?;
+            pidrive_model::policy::save_policy(&out, &model, &pidrive_model::policy::ModelNorm::nominal())?;
+            println!("wrote an untrained {preset} policy (random weights, seed {seed}) to {}", out.display());
         }
         ModelCommand::Info { preset, finetune, json } => {
             let cfg = Pi05Config::preset(&preset)?;

@@ -17,8 +17,7 @@ use pidrive_core::metrics::{ade, fde, jerk_ratio, l2_at, mean_median};
 use pidrive_core::reward::{RewardConfig, score};
 use pidrive_core::sample::Sample;
 use pidrive_core::scene::Command;
-use pidrive_model::policy::{ModelNorm, Policy, prompt_for};
-use pidrive_model::prompt::{BuiltinVocab, Tokenizer};
+use pidrive_model::policy::{self, ModelNorm, Policy, PolicyInput};
 use pidrive_model::{Observation, Pi05};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -83,7 +82,7 @@ pub fn clip_noise(seed: u64, index: usize, k: usize, len: usize) -> Vec<f32> {
     (0..len).map(|_| StandardNormal.sample(&mut rng)).collect()
 }
 
-/// Model inputs for a batch of clips.
+/// Model inputs for a batch of clips (`model::policy::observation`, with the ablations applied).
 pub fn observation(
     clips: &[&EvalClip],
     model: &Pi05,
@@ -92,28 +91,17 @@ pub fn observation(
     device: &Device,
 ) -> Result<Observation> {
     let s = model.cfg.vision.image_size;
-    let tokenizer = BuiltinVocab::new();
-    let mut images = Vec::with_capacity(clips.len() * 3 * s * s);
-    let (mut tokens, mut mask) = (Vec::new(), Vec::new());
+    let blank = vec![0u8; s * s * 3]; // 0 → −1.0 exactly, as a blanked camera always was
+    let mut inputs = Vec::with_capacity(clips.len());
     for c in clips {
         anyhow::ensure!(c.rgb.len() == s * s * 3, "{}: image is not {s}×{s}", c.sample.clip_id);
-        for ch in 0..3 {
-            for px in 0..s * s {
-                images.push(if ablation.blank_camera { -1.0 } else { c.rgb[px * 3 + ch] as f32 / 255.0 * 2.0 - 1.0 });
-            }
-        }
-        let command = if ablation.drop_commands { Command::Drive } else { c.sample.command };
-        let t = tokenizer.encode_padded(&prompt_for(&c.sample, command, norm), model.cfg.max_tokens)?;
-        tokens.push(t.ids);
-        mask.push(t.mask);
+        inputs.push(PolicyInput {
+            rgb: if ablation.blank_camera { &blank } else { &c.rgb },
+            state: c.sample.ego_state,
+            command: if ablation.drop_commands { Command::Drive } else { c.sample.command },
+        });
     }
-    let b = clips.len();
-    Ok(Observation {
-        images: vec![Tensor::<4>::from_data(TensorData::new(images, [b, 3, s, s]), device)],
-        image_masks: vec![vec![true; b]],
-        tokens,
-        token_mask: mask,
-    })
+    policy::observation(&inputs, model, norm, device)
 }
 
 /// Per clip, per draw: a chunk of `[a, κ]` in physical units.

@@ -215,6 +215,11 @@ impl Pi05Config {
         }
     }
 
+    /// The preset this config is exactly, if any (the server's metadata names it).
+    pub fn preset_name(&self) -> Option<&'static str> {
+        ["debug", "tiny", "small", "pi05"].into_iter().find(|n| Self::preset(n).is_ok_and(|p| &p == self))
+    }
+
     /// Checks what the joint attention and the checkpoint layout require.
     pub fn validate(&self) -> Result<(), ConfigError> {
         let (p, e, v) = (&self.paligemma, &self.action_expert, &self.vision);

@@ -2,12 +2,12 @@
 //! model, its normalisation stats, and how a `Sample` becomes model inputs.
 
 use crate::config::Pi05Config;
-use crate::pi05::Pi05;
-use crate::prompt::prompt_text;
+use crate::pi05::{Observation, Pi05};
+use crate::prompt::{BuiltinVocab, Tokenizer, prompt_text};
 use crate::weights::Weights;
 use anyhow::Context;
 use burn::prelude::*;
-use pidrive_core::norm::{NormError, NormStats};
+use pidrive_core::norm::{ChannelStats, NormError, NormStats};
 use pidrive_core::sample::Sample;
 use pidrive_core::scene::{Command, EgoState};
 use serde::{Deserialize, Serialize};
@@ -30,6 +30,38 @@ impl ModelNorm {
             state: NormStats::fit(&EgoState::FIELDS, &states)?,
             actions: NormStats::fit(&["accel_mps2", "curvature_per_m"], &actions)?,
         })
+    }
+
+    /// Stand-in stats for a checkpoint that was never trained (`pidrive model init`, random-weight
+    /// benchmarks and server tests): Alpamayo's released action stats (accel μ 0.0290 σ 0.6810,
+    /// curvature μ 0.000269 σ 0.02615, SPEC §1) and plausible urban ranges for the state.
+    pub fn nominal() -> Self {
+        let ch = |name: &str, mean: f64, std: f64, q01: f64, q99: f64| ChannelStats {
+            name: name.into(),
+            mean,
+            std,
+            q01,
+            q99,
+            min: q01,
+            max: q99,
+            count: 0,
+        };
+        Self {
+            state: NormStats {
+                channels: vec![
+                    ch(EgoState::FIELDS[0], 9.0, 4.0, 0.0, 18.0),
+                    ch(EgoState::FIELDS[1], 0.0, 0.7, -2.5, 2.0),
+                    ch(EgoState::FIELDS[2], 0.0, 0.03, -0.15, 0.15),
+                    ch(EgoState::FIELDS[3], 0.0, 0.15, -0.5, 0.5),
+                ],
+            },
+            actions: NormStats {
+                channels: vec![
+                    ch("accel_mps2", 0.0290, 0.6810, -2.5, 2.0),
+                    ch("curvature_per_m", 0.000269, 0.02615, -0.15, 0.15),
+                ],
+            },
+        }
     }
 
     /// A short id of the stats (the server's metadata carries it).
@@ -102,8 +134,55 @@ pub fn resize_rgb(w: u32, h: u32, rgb: &[u8], size: usize) -> Vec<u8> {
 
 /// The π0.5 text of a sample: its command (or `drive`) and its discretised normalised state.
 pub fn prompt_for(sample: &Sample, command: Command, norm: &ModelNorm) -> String {
-    let state = norm.state.quantile_normalise(&sample.ego_state.to_array()).expect("4 channels");
+    prompt_for_state(&sample.ego_state, command, norm)
+}
+
+/// The π0.5 text of an ego state and a command.
+pub fn prompt_for_state(state: &EgoState, command: Command, norm: &ModelNorm) -> String {
+    let state = norm.state.quantile_normalise(&state.to_array()).expect("4 channels");
     prompt_text(command.as_str(), &state)
+}
+
+/// What the policy sees at t0: the front camera (RGB8, `image_size × image_size`, row-major
+/// HWC), the ego state and the navigation command.
+#[derive(Clone, Copy, Debug)]
+pub struct PolicyInput<'a> {
+    pub rgb: &'a [u8],
+    pub state: EgoState,
+    pub command: Command,
+}
+
+/// Model inputs for a batch: images to `[B, 3, S, S]` in [−1, 1], the prompt (command and
+/// binned state) through the built-in vocabulary. Evaluation and the server both build their
+/// observations here.
+pub fn observation(
+    inputs: &[PolicyInput],
+    model: &Pi05,
+    norm: &ModelNorm,
+    device: &Device,
+) -> anyhow::Result<Observation> {
+    let s = model.cfg.vision.image_size;
+    let tokenizer = BuiltinVocab::new();
+    let mut images = Vec::with_capacity(inputs.len() * 3 * s * s);
+    let (mut tokens, mut mask) = (Vec::new(), Vec::new());
+    for input in inputs {
+        anyhow::ensure!(input.rgb.len() == s * s * 3, "image is not {s}×{s} RGB ({} bytes)", input.rgb.len());
+        for ch in 0..3 {
+            for px in 0..s * s {
+                images.push(input.rgb[px * 3 + ch] as f32 / 255.0 * 2.0 - 1.0);
+            }
+        }
+        let t = tokenizer.encode_padded(&prompt_for_state(&input.state, input.command, norm), model.cfg.max_tokens)?;
+        tokens.push(t.ids);
+        mask.push(t.mask);
+    }
+    let b = inputs.len();
+    Ok(Observation {
+        images: vec![Tensor::<4>::from_data(TensorData::new(images, [b, 3, s, s]), device)],
+        image_masks: vec![vec![true; b]],
+        tokens,
+        token_mask: mask,
+    })
 }
 
 /// A checkpoint directory from a path that is either one, or a run (then `best/`, else the
@@ -130,6 +209,15 @@ pub struct Policy {
     pub model: Pi05,
     pub norm: ModelNorm,
     pub dir: PathBuf,
+}
+
+/// Writes the three files `load_policy` reads (weights in the LeRobot layout, config, stats).
+pub fn save_policy(dir: &Path, model: &Pi05, norm: &ModelNorm) -> anyhow::Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    model.export().save(&dir.join("model.safetensors"))?;
+    std::fs::write(dir.join("model_config.json"), serde_json::to_string_pretty(&model.cfg)?)?;
+    std::fs::write(dir.join("norm_stats.json"), serde_json::to_string_pretty(norm)?)?;
+    Ok(())
 }
 
 /// Loads `model.safetensors` (LeRobot layout), `model_config.json` and `norm_stats.json`.

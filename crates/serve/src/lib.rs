@@ -1,3 +1,21 @@
-//! The policy server (SPEC §6). Today: openpi's msgpack-numpy wire encoding, which every
-//! request and reply uses; the websocket server arrives with issue 9.
+//! The real-time policy server (SPEC §6): openpi's websocket + msgpack protocol, so an unmodified
+//! `openpi_client.websocket_client_policy.WebsocketClientPolicy` drives a π-Drive policy.
+//!
+//! - `msgpack_numpy`: openpi-client's `__ndarray__` encoding of numpy arrays.
+//! - `protocol`: request keys and validation, the reply and the metadata map.
+//! - `engine`: `Engine` (a batched policy) and `PolicyEngine` (π0.5 on burn), per-request noise.
+//! - `worker`: the one thread that owns the model; batching, panic isolation.
+//! - `server`: tokio accept loop, `/healthz`, API key, client limit, websocket sessions.
+//! - `client`: a Rust client of the same protocol (benchmark, tests).
+pub mod client;
+pub mod engine;
 pub mod msgpack_numpy;
+pub mod protocol;
+pub mod server;
+pub mod worker;
+
+pub use engine::{Engine, PolicyEngine};
+pub use protocol::{InferRequest, ModelInfo};
+pub use rmpv;
+pub use server::{ServeConfig, serve};
+pub use worker::BatchConfig;
