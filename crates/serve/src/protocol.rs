@@ -290,7 +290,7 @@ mod tests {
         let f64_state = NdArray { dtype: DType::F64, shape: vec![4], data: vec![0; 32] };
         assert!(err(request(image(4, 4), f64_state, "drive".into())).to_string().contains("float32"));
         assert_eq!(err(request(image(4, 4), state([0.0; 4]), Value::from(3))), RequestError::PromptType("an integer"));
-        assert!(matches!(err(vec![0xc1]), RequestError::NotMsgpack(_)));
+        assert!(matches!(err(vec![0x85, 0xa1]), RequestError::NotMsgpack(_)));
         assert_eq!(err(to_bytes(&Value::from(1))), RequestError::NotAMap("an integer"));
     }
 }
