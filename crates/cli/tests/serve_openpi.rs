@@ -1,7 +1,9 @@
 //! `pidrive serve` driven by the real, unmodified PyPI `openpi-client` (SPEC §6, issue 9):
 //! metadata, 100 inferences, error frames followed by good requests, an oversized message,
-//! concurrent clients and a refused API key (scripts/openpi_client_check.py). Outside CI the test
-//! skips, saying so, when python3 cannot import openpi_client; in CI (`CI` set) it must run.
+//! concurrent clients and a refused API key (scripts/openpi_client_check.py). The Python is
+//! `$PIDRIVE_OPENPI_PYTHON` (.ci/run points it at a venv holding openpi-client and its numpy<2
+//! pin), else `python3`. Outside CI the test skips, saying so, when that Python cannot import
+//! openpi_client; in CI (`CI` set) it must run.
 
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::TcpStream;
@@ -23,8 +25,12 @@ impl Drop for Server {
     }
 }
 
+fn python() -> String {
+    std::env::var("PIDRIVE_OPENPI_PYTHON").unwrap_or_else(|_| "python3".into())
+}
+
 fn openpi_client_importable() -> bool {
-    Command::new("python3")
+    Command::new(python())
         .args(["-c", "import openpi_client.websocket_client_policy, numpy"])
         .stdout(Stdio::null())
         .stderr(Stdio::null())
@@ -74,9 +80,14 @@ fn unmodified_openpi_client_drives_the_server() {
     if !openpi_client_importable() {
         assert!(
             std::env::var_os("CI").is_none(),
-            "CI must run this test: `python3 -m pip install openpi-client \"pandas<3\"` (.ci/run does)"
+            "CI must run this test: {} cannot import openpi_client (.ci/run installs it in a venv)",
+            python()
         );
-        eprintln!("SKIPPED: python3 cannot import openpi_client (python3 -m pip install openpi-client \"pandas<3\")");
+        eprintln!(
+            "SKIPPED: {} cannot import openpi_client (python3 -m venv V && V/bin/pip install openpi-client, \
+             then PIDRIVE_OPENPI_PYTHON=V/bin/python)",
+            python()
+        );
         return;
     }
     let tmp = tempfile::tempdir().unwrap();
@@ -88,7 +99,7 @@ fn unmodified_openpi_client_drives_the_server() {
 
     let (host, port) = addr.rsplit_once(':').unwrap();
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scripts/openpi_client_check.py");
-    let out = Command::new("python3").arg(&script).args([host, port, "test-key", "100"]).output().unwrap();
+    let out = Command::new(python()).arg(&script).args([host, port, "test-key", "100"]).output().unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
     println!("{stdout}");
     assert!(out.status.success(), "openpi-client check failed:\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
