@@ -112,8 +112,13 @@ pub fn run(args: &ServeArgs) -> Result<()> {
             if cfg.api_key.is_some() { "API key required" } else { "no API key" }
         );
         std::io::stdout().flush()?;
-        let shutdown = async {
-            let _ = tokio::signal::ctrl_c().await;
+        // Ctrl-C or SIGTERM (a container stop): stop accepting and exit.
+        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
+        let shutdown = async move {
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => {}
+                _ = term.recv() => {}
+            }
             eprintln!("pidrive serve: shutting down");
         };
         pidrive_serve::serve(listener, engine, cfg, shutdown).await?;
