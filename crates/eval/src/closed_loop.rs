@@ -28,9 +28,7 @@ use pidrive_core::geometry::Pose2;
 use pidrive_core::kinematics::{DT_S, HISTORY, InverseConfig};
 use pidrive_core::metrics::{ComfortBounds, comfort, longitudinal_jerk};
 use pidrive_core::scene::{AgentKind, Command, EgoState};
-use pidrive_model::Observation;
-use pidrive_model::policy::Policy;
-use pidrive_model::prompt::{BuiltinVocab, Tokenizer, prompt_text};
+use pidrive_model::policy::{Policy, PolicyInput};
 use pidrive_sim::expert::Expert;
 use pidrive_sim::render::{Camera, Palette, RgbImage, render};
 use pidrive_sim::scenario::{Scenario, ScenarioConfig, generate};
@@ -472,29 +470,15 @@ fn plan_batch(
     device: &Device,
 ) -> Result<Vec<Vec<[f64; 2]>>> {
     let cfg = &policy.model.cfg;
-    let (s, h, d) = (cfg.vision.image_size, cfg.action_horizon, cfg.action_dim);
-    let tokenizer = BuiltinVocab::new();
+    let (h, d) = (cfg.action_horizon, cfg.action_dim);
     let b = rgb.len();
-    let mut images = Vec::with_capacity(b * 3 * s * s);
-    let (mut tokens, mut mask) = (Vec::new(), Vec::new());
-    for ((img, state), command) in rgb.iter().zip(states).zip(commands) {
-        anyhow::ensure!(img.len() == s * s * 3, "rendered frame is not {s}×{s}");
-        for ch in 0..3 {
-            for px in 0..s * s {
-                images.push(img[px * 3 + ch] as f32 / 255.0 * 2.0 - 1.0);
-            }
-        }
-        let q = policy.norm.state.quantile_normalise(&state.to_array())?;
-        let t = tokenizer.encode_padded(&prompt_text(command.as_str(), &q), cfg.max_tokens)?;
-        tokens.push(t.ids);
-        mask.push(t.mask);
-    }
-    let obs = Observation {
-        images: vec![Tensor::<4>::from_data(TensorData::new(images, [b, 3, s, s]), device)],
-        image_masks: vec![vec![true; b]],
-        tokens,
-        token_mask: mask,
-    };
+    let inputs: Vec<PolicyInput> = rgb
+        .iter()
+        .zip(states)
+        .zip(commands)
+        .map(|((rgb, state), command)| PolicyInput { rgb, state: *state, command: *command })
+        .collect();
+    let obs = pidrive_model::policy::observation(&inputs, &policy.model, &policy.norm, device)?;
     // Noise per (route, tick): every model sees the same draws.
     let noise: Vec<f32> = routes.iter().flat_map(|&r| clip_noise(seed ^ 0xC105_ED10, r, tick, h * d)).collect();
     let noise = Tensor::<3>::from_data(TensorData::new(noise, [b, h, d]), device);
