@@ -321,7 +321,39 @@ pub fn grpo_figures(run: &std::path::Path) -> Result<Vec<PathBuf>> {
 /// and the anchor (`lfm.png`), and the validation curves (`eval.png`).
 pub fn dpo_figures(run: &std::path::Path) -> Result<Vec<PathBuf>> {
     let metrics = run.join("metrics.jsonl");
+    // The paper's failure mode in one picture: how far the policy's L_FM of a⁺ and of a⁻ moved
+    // from the reference's on the same draws (per step, and its running mean).
+    let rows: Vec<serde_json::Value> = std::fs::read_to_string(&metrics)
+        .with_context(|| metrics.display().to_string())?
+        .lines()
+        .filter_map(|l| serde_json::from_str(l).ok())
+        .collect();
+    let shift = |pol: &str, refk: &str| -> Vec<(f64, f64)> {
+        rows.iter().filter_map(|r| Some((r["step"].as_f64()?, r[pol].as_f64()? - r[refk].as_f64()?))).collect()
+    };
+    let running = |pts: &[(f64, f64)]| -> Vec<(f64, f64)> {
+        let mut sum = 0.0;
+        pts.iter()
+            .enumerate()
+            .map(|(i, (x, y))| {
+                sum += y;
+                (*x, sum / (i + 1) as f64)
+            })
+            .collect()
+    };
+    let (pos, neg) = (shift("lfm/pos_policy", "lfm/pos_ref"), shift("lfm/neg_policy", "lfm/neg_ref"));
+    let shift_series = vec![
+        ("L_FM(a+) policy − reference".to_string(), pos.clone()),
+        ("L_FM(a−) policy − reference".to_string(), neg.clone()),
+        ("running mean, a+".to_string(), running(&pos)),
+        ("running mean, a−".to_string(), running(&neg)),
+    ];
     figures_with_data(vec![
+        pidrive_viz::plot_points(
+            &run.join("lfm_shift.png"),
+            "DPO: does the margin come from lowering L_FM(a+) or inflating L_FM(a-)?",
+            &shift_series,
+        ),
         pidrive_viz::plot_series(
             &metrics,
             &run.join("lfm.png"),

@@ -418,17 +418,38 @@ fn metric_value(line: &str, key: &str) -> Option<(f64, f64)> {
 /// KL and clip fraction; DPO's surrogate losses). Keys with no finite entries are left out; at
 /// least one must have data.
 pub fn plot_series(metrics: &Path, out: &Path, title: &str, keys: &[&str]) -> Result<std::path::PathBuf, VizError> {
-    ensure_font()?;
-    let shown = out.display().to_string();
-    let err = |m: String| VizError::Draw { path: shown.clone(), message: m };
-    let text = std::fs::read_to_string(metrics).map_err(|e| err(format!("{}: {e}", metrics.display())))?;
-    let series: Vec<(&str, Vec<(f64, f64)>)> = keys
+    let text = std::fs::read_to_string(metrics).map_err(|e| VizError::Draw {
+        path: out.display().to_string(),
+        message: format!("{}: {e}", metrics.display()),
+    })?;
+    let series: Vec<(String, Vec<(f64, f64)>)> = keys
         .iter()
-        .map(|k| (*k, text.lines().filter_map(|l| metric_value(l, k)).filter(|p| p.1.is_finite()).collect::<Vec<_>>()))
+        .map(|k| {
+            (
+                k.to_string(),
+                text.lines().filter_map(|l| metric_value(l, k)).filter(|p| p.1.is_finite()).collect::<Vec<_>>(),
+            )
+        })
         .filter(|(_, pts)| !pts.is_empty())
         .collect();
     if series.is_empty() {
         return Err(VizError::NoData { path: metrics.display().to_string(), keys: keys.join(", ") });
+    }
+    plot_points(out, title, &series)
+}
+
+/// One small panel per named series of (step, value) points.
+pub fn plot_points(
+    out: &Path,
+    title: &str,
+    series: &[(String, Vec<(f64, f64)>)],
+) -> Result<std::path::PathBuf, VizError> {
+    ensure_font()?;
+    let shown = out.display().to_string();
+    let err = |m: String| VizError::Draw { path: shown.clone(), message: m };
+    let series: Vec<&(String, Vec<(f64, f64)>)> = series.iter().filter(|(_, p)| !p.is_empty()).collect();
+    if series.is_empty() {
+        return Err(VizError::NoData { path: shown.clone(), keys: title.into() });
     }
     let cols = if series.len() > 2 { 2 } else { series.len() };
     let rows = series.len().div_ceil(cols);
@@ -442,7 +463,7 @@ pub fn plot_series(metrics: &Path, out: &Path, title: &str, keys: &[&str]) -> Re
         let pad = ((y1 - y0) * 0.08).max(1e-6 * y1.abs().max(1.0));
         let x1 = if x1 > x0 { x1 } else { x0 + 1.0 };
         let mut chart = ChartBuilder::on(panel)
-            .caption(*key, ("sans-serif", 16))
+            .caption(key.as_str(), ("sans-serif", 16))
             .margin(8)
             .x_label_area_size(28)
             .y_label_area_size(56)
