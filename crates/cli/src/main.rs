@@ -4,6 +4,7 @@ mod bench;
 mod demo;
 mod drive_cmd;
 mod eval_cmd;
+mod import_cmd;
 mod model_cmd;
 mod synth;
 
@@ -61,6 +62,11 @@ enum Command {
         #[arg(long)]
         stats: bool,
     },
+    /// Import a real data set into shards: `pai` (NVIDIA PhysicalAI-Autonomous-Vehicles).
+    Import {
+        #[command(subcommand)]
+        command: ImportCommand,
+    },
     /// Training: behavior cloning (`bc`).
     Train {
         #[command(subcommand)]
@@ -94,6 +100,12 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+}
+
+#[derive(Subcommand)]
+enum ImportCommand {
+    /// NVIDIA PhysicalAI-AV from a local copy in the devkit's layout (README: Importing PhysicalAI-AV).
+    Pai(import_cmd::PaiArgs),
 }
 
 #[derive(Subcommand)]
@@ -185,6 +197,21 @@ fn main() -> Result<()> {
                 st.clips,
                 out.display(),
                 st.clips as f64 / secs
+            );
+        }
+        Command::Import { command: ImportCommand::Pai(args) } => {
+            let s = import_cmd::run(&args)?;
+            println!("{}", serde_json::to_string_pretty(&s)?);
+            println!(
+                "imported {} of {} planned clips ({} failed: {}/failures.jsonl; {} without local chunks) into {} \
+                 samples; {:.2} clips/s this run",
+                s.clips_imported,
+                s.clips_planned,
+                s.clips_failed,
+                args.out.display(),
+                s.clips_without_local_chunks,
+                s.samples,
+                s.clips_per_s
             );
         }
         Command::Train { command: TrainCommand::Bc { preset, config, sets, out, resume } } => {

@@ -349,6 +349,8 @@ pub fn import(opts: &ImportOptions, labels: &LabelPipeline, bar: &ProgressBar) -
     let mut fingerprinted = opts.clone();
     fingerprinted.threads = 0;
     fingerprinted.out = PathBuf::new();
+    // The dataset may move; the clip list below pins what it holds.
+    fingerprinted.root = PathBuf::new();
     fingerprinted.sample.decoder_threads = 0;
     let plan = serde_json::json!({
         "options": fingerprinted,
