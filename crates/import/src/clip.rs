@@ -23,7 +23,7 @@
 //! point at the centre. The mount (`forward_m`, `height_m`, `pitch_rad`) is a documented default.
 //! **Night** is a heuristic: mean luma of the frame below `night_luma`.
 
-use crate::egomotion::{Egomotion, EgoInterpolator, Pose3, PositionInterpolation};
+use crate::egomotion::{EgoInterpolator, Egomotion, Pose3, PositionInterpolation};
 use crate::label::{LabelInput, LabelPipeline};
 use crate::table::Table;
 use crate::video::{RgbImage, VideoSource, decode_frames, frame_at_or_before, output_size};

@@ -36,7 +36,7 @@ impl Quat {
     }
 
     /// Hamilton product: `self ∘ o` rotates by `o` first, then by `self`.
-    pub fn mul(self, o: Quat) -> Quat {
+    pub fn compose(self, o: Quat) -> Quat {
         Quat {
             w: self.w * o.w - self.x * o.x - self.y * o.y - self.z * o.z,
             x: self.w * o.x + self.x * o.w + self.y * o.z - self.z * o.y,
@@ -68,7 +68,7 @@ impl Quat {
     /// Rotates a vector.
     pub fn apply(self, v: [f64; 3]) -> [f64; 3] {
         let p = Quat { x: v[0], y: v[1], z: v[2], w: 0.0 };
-        let r = self.mul(p).mul(self.conj());
+        let r = self.compose(p).compose(self.conj());
         [r.x, r.y, r.z]
     }
 
@@ -96,7 +96,7 @@ impl Pose3 {
             other.translation[2] - self.translation[2],
         ];
         let p = inv.apply(d);
-        Pose2::new(p[0], p[1], wrap_angle(inv.mul(other.rotation).yaw()))
+        Pose2::new(p[0], p[1], wrap_angle(inv.compose(other.rotation).yaw()))
     }
 }
 
@@ -206,7 +206,8 @@ impl CubicSpline {
         lower[n - 1] = dn;
         for k in 0..3 {
             b[0][k] = ((dx[0] + 2.0 * d0) * dx[1] * slope[0][k] + dx[0] * dx[0] * slope[1][k]) / d0;
-            b[n - 1][k] = (dx[n - 2] * dx[n - 2] * slope[n - 3][k] + (2.0 * dn + dx[n - 2]) * dx[n - 3] * slope[n - 2][k]) / dn;
+            b[n - 1][k] =
+                (dx[n - 2] * dx[n - 2] * slope[n - 3][k] + (2.0 * dn + dx[n - 2]) * dx[n - 3] * slope[n - 2][k]) / dn;
         }
         // Thomas algorithm (the system is diagonally dominant apart from the end rows, which one
         // elimination step makes so).
@@ -257,7 +258,7 @@ impl EgoInterpolator {
     pub fn new(ego: &Egomotion, method: PositionInterpolation) -> Self {
         let t0_us = ego.timestamps_us[0];
         let x: Vec<f64> = ego.timestamps_us.iter().map(|t| (t - t0_us) as f64).collect();
-        let rotvecs = ego.rotations.windows(2).map(|w| w[0].conj().mul(w[1]).to_rotvec()).collect();
+        let rotvecs = ego.rotations.windows(2).map(|w| w[0].conj().compose(w[1]).to_rotvec()).collect();
         let spline = match method {
             PositionInterpolation::CubicSpline => Some(CubicSpline::new(x.clone(), ego.translations.clone())),
             PositionInterpolation::Linear => None,
@@ -279,7 +280,7 @@ impl EgoInterpolator {
         };
         let alpha = (t - self.x[i]) / (self.x[i + 1] - self.x[i]);
         let rv = self.rotvecs[i];
-        let rotation = self.rotations[i].mul(Quat::from_rotvec([rv[0] * alpha, rv[1] * alpha, rv[2] * alpha]));
+        let rotation = self.rotations[i].compose(Quat::from_rotvec([rv[0] * alpha, rv[1] * alpha, rv[2] * alpha]));
         let translation = match &self.spline {
             Some(s) => s.eval(t, i),
             None => {

@@ -161,18 +161,22 @@ struct Context<'a> {
 }
 
 impl Context<'_> {
-    fn fail(&self, clip: &ClipEntry, stage: &str, file: &str, reason: impl std::fmt::Display) -> ClipFailure {
-        ClipFailure {
+    fn fail(&self, clip: &ClipEntry, stage: &str, file: &str, reason: impl std::fmt::Display) -> Box<ClipFailure> {
+        Box::new(ClipFailure {
             clip_id: clip.clip_id.clone(),
             chunk: clip.chunk,
             split: clip.split.clone(),
             stage: stage.into(),
             file: file.into(),
             reason: reason.to_string(),
-        }
+        })
     }
 
-    fn clip(&self, clip: &ClipEntry, intr_cache: &mut IntrinsicsCache) -> Result<crate::clip::ClipOutput, ClipFailure> {
+    fn clip(
+        &self,
+        clip: &ClipEntry,
+        intr_cache: &mut IntrinsicsCache,
+    ) -> Result<crate::clip::ClipOutput, Box<ClipFailure>> {
         let (o, f) = (self.opts, self.features);
         let meta = |e: ImportError| self.fail(clip, "layout", &f.file, e);
         let ego_zip = o.root.join(f.chunk_file(&o.egomotion_feature, clip.chunk).map_err(meta)?);
@@ -182,7 +186,8 @@ impl Context<'_> {
             .or_else(|| ego_files.values().next())
             .ok_or_else(|| self.fail(clip, "layout", &f.file, "egomotion has no clip_files_in_zip member"))?;
         let ego_name = format!("{}!{ego_member}", ego_zip.display());
-        let ego_bytes = read_zip_member(&ego_zip, ego_member).map_err(|e| self.fail(clip, "egomotion", &ego_name, e))?;
+        let ego_bytes =
+            read_zip_member(&ego_zip, ego_member).map_err(|e| self.fail(clip, "egomotion", &ego_name, e))?;
         let ego = Table::from_bytes(&ego_name, ego_bytes.into())
             .and_then(|t| Egomotion::from_table(&t))
             .map_err(|e| self.fail(clip, "egomotion", &ego_name, e))?;
@@ -215,9 +220,10 @@ impl Context<'_> {
                     Some(t) => t.clone(),
                     None => {
                         let t = if file.exists() {
-                            Some(std::sync::Arc::new(Table::from_path(&file).map_err(|e| {
-                                self.fail(clip, "intrinsics", &file.display().to_string(), e)
-                            })?))
+                            Some(std::sync::Arc::new(
+                                Table::from_path(&file)
+                                    .map_err(|e| self.fail(clip, "intrinsics", &file.display().to_string(), e))?,
+                            ))
                         } else {
                             None
                         };
@@ -269,7 +275,7 @@ impl Context<'_> {
                 }
                 Err(f) => {
                     bar.suspend(|| eprintln!("import: {} failed at {}: {}: {}", f.clip_id, f.stage, f.file, f.reason));
-                    rec.failures.push(f);
+                    rec.failures.push(*f);
                 }
             }
             bar.inc(1);
@@ -281,7 +287,10 @@ impl Context<'_> {
             pidrive_data::shard::write_shard(&self.opts.out.join(&rec.shard), &samples)
                 .map_err(|e| ImportError::file(&rec.shard, e))?;
         }
-        write_atomic(&self.opts.out.join(unit.marker()), &serde_json::to_string_pretty(&rec).expect("record serialises"))?;
+        write_atomic(
+            &self.opts.out.join(unit.marker()),
+            &serde_json::to_string_pretty(&rec).expect("record serialises"),
+        )?;
         Ok(rec)
     }
 }

@@ -64,11 +64,9 @@ pub fn expand_template(template: &str, values: &[(&str, TemplateValue)]) -> Resu
                     }
                 }
                 let (name, spec) = field.split_once(':').unwrap_or((&field, ""));
-                let value = values
-                    .iter()
-                    .find(|(n, _)| *n == name)
-                    .map(|(_, v)| *v)
-                    .ok_or_else(|| format!("template {template:?} uses {{{name}}}, which the importer does not know"))?;
+                let value = values.iter().find(|(n, _)| *n == name).map(|(_, v)| *v).ok_or_else(|| {
+                    format!("template {template:?} uses {{{name}}}, which the importer does not know")
+                })?;
                 out.push_str(&format_field(value, spec).map_err(|e| format!("template {template:?}: {e}"))?);
             }
             '}' => return Err(format!("single '}}' in template {template:?}")),
@@ -88,7 +86,8 @@ fn format_field(value: TemplateValue, spec: &str) -> Result<String, String> {
                 Some(w) => (true, w),
                 None => (false, spec),
             };
-            let width: usize = if width.is_empty() { 0 } else { width.parse().map_err(|_| format!("format spec {spec:?}"))? };
+            let width: usize =
+                if width.is_empty() { 0 } else { width.parse().map_err(|_| format!("format spec {spec:?}"))? };
             Ok(if zero { format!("{i:0width$}") } else { format!("{i:width$}") })
         }
     }
@@ -167,7 +166,10 @@ impl Features {
                 None
             } else {
                 Some(serde_json::from_str::<BTreeMap<String, String>>(&zip).map_err(|e| {
-                    ImportError::file(file, format!("line {}: clip_files_in_zip is not a JSON object of strings: {e}", i + 1))
+                    ImportError::file(
+                        file,
+                        format!("line {}: clip_files_in_zip is not a JSON object of strings: {e}", i + 1),
+                    )
                 })?)
             };
             let spec = FeatureSpec { feature: get(cf), directory: get(cd), chunk_path: get(cp), clip_files_in_zip };

@@ -18,7 +18,8 @@ pub struct Table {
 impl Table {
     pub fn from_bytes(name: &str, bytes: Bytes) -> Result<Self, ImportError> {
         let err = |e: &dyn std::fmt::Display| ImportError::file(name, format!("not a readable parquet file: {e}"));
-        let reader = ParquetRecordBatchReaderBuilder::try_new(bytes).map_err(|e| err(&e))?.build().map_err(|e| err(&e))?;
+        let reader =
+            ParquetRecordBatchReaderBuilder::try_new(bytes).map_err(|e| err(&e))?.build().map_err(|e| err(&e))?;
         let batches = reader.collect::<Result<Vec<_>, _>>().map_err(|e| err(&e))?;
         Ok(Self { name: name.to_string(), batches })
     }

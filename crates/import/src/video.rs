@@ -90,7 +90,11 @@ impl VideoSource {
             let start = entry.data_start();
             let end = start + entry.size();
             let path = zip_path.canonicalize().map_err(|e| format!("{}: {e}", zip_path.display()))?;
-            return Ok(Self { url: format!("subfile,,start,{start},end,{end},,:{}", path.display()), name, temp: None });
+            return Ok(Self {
+                url: format!("subfile,,start,{start},end,{end},,:{}", path.display()),
+                name,
+                temp: None,
+            });
         }
         std::fs::create_dir_all(temp_dir).map_err(|e| format!("{}: {e}", temp_dir.display()))?;
         let unique = format!(
@@ -197,7 +201,8 @@ pub fn decode_frames(
     }
     let fps = rate.numerator() as f64 / rate.denominator() as f64;
     let start_pts = if st.start_time() == ffmpeg::ffi::AV_NOPTS_VALUE { 0 } else { st.start_time() };
-    let mut ctx = ffmpeg::codec::context::Context::from_parameters(st.parameters()).map_err(|e| format!("codec: {e}"))?;
+    let mut ctx =
+        ffmpeg::codec::context::Context::from_parameters(st.parameters()).map_err(|e| format!("codec: {e}"))?;
     ctx.set_threading(ffmpeg::codec::threading::Config {
         kind: ffmpeg::codec::threading::Type::Frame,
         count: threads.max(1),
@@ -280,6 +285,7 @@ pub fn decode_frames(
         }
         got.push((target, RgbImage { width: ow, height: oh, data }));
     }
-    let images = indices.iter().map(|i| got.iter().find(|(j, _)| j == i).expect("every wanted frame decoded").1.clone());
+    let images =
+        indices.iter().map(|i| got.iter().find(|(j, _)| j == i).expect("every wanted frame decoded").1.clone());
     Ok((images.collect(), source_size))
 }

@@ -125,7 +125,8 @@ fn devkit_interpolator_gives_our_poses_and_its_reader_our_frames() {
     for ((frame, img), &idx) in kit["frames"].as_array().unwrap().iter().zip(&images).zip(&indices) {
         assert_eq!(frame["frame_index"].as_u64().unwrap() as usize, idx, "{frame}");
         assert_eq!(frame["frame_timestamp_us"].as_i64().unwrap(), ts[idx]);
-        let rgb: Vec<i32> = frame["centre_rgb"].as_array().unwrap().iter().map(|v| v.as_i64().unwrap() as i32).collect();
+        let rgb: Vec<i32> =
+            frame["centre_rgb"].as_array().unwrap().iter().map(|v| v.as_i64().unwrap() as i32).collect();
         let ours = img.pixel(img.width / 2, img.height / 2);
         for k in 0..3 {
             assert!((rgb[k] - ours[k] as i32).abs() <= 2, "frame {idx}: devkit {rgb:?}, ours {ours:?}");

@@ -92,7 +92,11 @@ fn imported_future_is_the_analytic_path_and_the_image_is_the_frame_at_t0() {
             assert_eq!(got, want, "{}: decoded frame {got}, frame at t0 is {want}", sample.clip_id);
             let c = frame_colour(want);
             for k in 0..3 {
-                assert!((rgb[centre + k] as i32 - c[k] as i32).abs() <= 6, "colour {:?} vs {c:?}", &rgb[centre..centre + 3]);
+                assert!(
+                    (rgb[centre + k] as i32 - c[k] as i32).abs() <= 6,
+                    "colour {:?} vs {c:?}",
+                    &rgb[centre..centre + 3]
+                );
             }
             // Intrinsics: read for the first clip (scaled by 80/160), defaults for the other.
             if clip == GOOD[0] {

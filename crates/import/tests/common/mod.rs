@@ -107,7 +107,11 @@ pub fn parquet(columns: Vec<(&str, ArrayRef)>, index: Option<&str>) -> Vec<u8> {
         "pandas_version": "2.2.0",
     });
     let schema = Arc::new(
-        batch.schema().as_ref().clone().with_metadata(std::collections::HashMap::from([("pandas".to_string(), meta.to_string())])),
+        batch
+            .schema()
+            .as_ref()
+            .clone()
+            .with_metadata(std::collections::HashMap::from([("pandas".to_string(), meta.to_string())])),
     );
     let batch = RecordBatch::try_new(schema.clone(), batch.columns().to_vec()).unwrap();
     let mut buf = Vec::new();
