@@ -252,9 +252,7 @@ pub fn decode_frames(
                         return Err(format!("frame {target} missing from the video (decoded {idx} next)"));
                     }
                     restarted = true;
-                    d.input.seek(i64::MIN, ..).map_err(|e| format!("seek to start: {e}"))?;
-                    d.decoder.flush();
-                    d.eof_sent = false;
+                    d.seek_to(0)?;
                 }
             }
         }
