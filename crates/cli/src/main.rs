@@ -74,17 +74,15 @@ enum Command {
         #[command(subcommand)]
         command: TrainCommand,
     },
-    /// Open-loop evaluation: Tables 1–2, sub-scores, per-clip CSV, Figure 2.
     /// Closed-loop driving in the synthetic world: expert, constant velocity and the models on
     /// the seeded benchmark routes (route completion, infractions, driving score).
     Drive(drive_cmd::DriveArgs),
+    /// Open-loop evaluation: Tables 1–2, sub-scores, per-clip CSV, Figure 2.
     Eval(eval_cmd::EvalArgs),
     /// Serve a policy over openpi's websocket protocol (openpi_client's WebsocketClientPolicy).
     Serve(serve_cmd::ServeArgs),
     /// Figure 1 of the paper for a run: train and eval loss, linear and log scale.
-    Plot {
-        run: PathBuf,
-    },
+    Plot { run: PathBuf },
     /// Model utilities: parity with the PyTorch reference, parameter counts.
     Model {
         #[command(subcommand)]
@@ -137,9 +135,10 @@ enum TrainCommand {
         /// The BC checkpoint (or run directory): start, frozen reference and candidate source.
         #[arg(long)]
         init: PathBuf,
-        /// `safety` (built in) or `http` (an OpenAI-compatible vision endpoint, see --judge-url).
-        #[arg(long, default_value = "safety")]
-        judge: String,
+        /// `safety` (built in, the config's default) or `http` (an OpenAI-compatible vision
+        /// endpoint, see --judge-url).
+        #[arg(long)]
+        judge: Option<String>,
         /// `http` judge: base URL, e.g. http://127.0.0.1:8000/v1 (`/chat/completions` is appended).
         #[arg(long)]
         judge_url: Option<String>,
@@ -239,7 +238,10 @@ fn main() -> Result<()> {
         Command::Train {
             command: TrainCommand::Dpo { init, judge, judge_url, judge_model, anchor, data, config, sets, out, resume },
         } => {
-            let mut all = vec![format!("init={}", toml_string(&init)), format!("judge={}", toml_quote(&judge))];
+            let mut all = vec![format!("init={}", toml_string(&init))];
+            if let Some(j) = judge {
+                all.push(format!("judge={}", toml_quote(&j)));
+            }
             if let Some(d) = data {
                 all.push(format!("data={}", toml_string(&d)));
             }

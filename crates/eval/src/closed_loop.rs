@@ -6,7 +6,7 @@
 //! The benchmark: `routes` seeded routes cycling through the scenario kinds (junction turns,
 //! lane changes, braking and stopped lead vehicles, bends, cruising), day and night alternating.
 //! Every route is checked with the expert driver first (a route the expert cannot drive cleanly
-//! is redrawn, counted). The expert drives the first 1.6 s (the policy needs a history), then
+//! is redrawn, counted). The expert drives the first 1.5 s (the policy needs its 16-pose history), then
 //! the driver under test takes over; the route's goal is the progress the expert makes in
 //! `duration_s` after take-over, and the time budget is `time_factor` × `duration_s`. A route
 //! runs for the whole budget (reaching the goal early does not end it: the traffic is still

@@ -293,7 +293,9 @@ impl Run {
                         Vec::new()
                     };
                     let v = self.judge.judge(&JudgeScene { sample, candidates: &cands, image_png: &png });
-                    self.cache.put(key, &sample.clip_id, v.clone()).context("writing the judge cache")?;
+                    if self.judge.cacheable(&v) {
+                        self.cache.put(key, &sample.clip_id, v.clone()).context("writing the judge cache")?;
+                    }
                     v
                 }
             };
@@ -408,6 +410,22 @@ impl Run {
     }
 }
 
+fn truncate_skips(path: &Path, step: usize) -> Result<()> {
+    let Ok(text) = std::fs::read_to_string(path) else { return Ok(()) };
+    let kept: String = text
+        .lines()
+        .filter(|l| {
+            serde_json::from_str::<serde_json::Value>(l)
+                .ok()
+                .and_then(|v| v["step"].as_u64())
+                .is_some_and(|s| (s as usize) < step)
+        })
+        .map(|l| format!("{l}\n"))
+        .collect();
+    std::fs::write(path, kept)?;
+    Ok(())
+}
+
 fn log_skip(dir: &Path, step: usize, clip: &str, reason: &str) -> Result<()> {
     let mut f = std::fs::OpenOptions::new().create(true).append(true).open(dir.join("judge_skips.jsonl"))?;
     writeln!(f, "{}", serde_json::json!({"step": step, "clip_id": clip, "reason": reason}))?;
@@ -466,6 +484,9 @@ pub fn train(
         optim = optim.load(dir.join("optim.bpk")).map_err(|e| anyhow::anyhow!("loading optimiser: {e:?}"))?;
         state = serde_json::from_str(&std::fs::read_to_string(dir.join("state.json"))?)?;
         truncate_metrics(&metrics, state.step)?;
+        // Skips of steps after the checkpoint are logged again when those steps re-run (their
+        // `step` field is 0-based: the step being run).
+        truncate_skips(&run.join("judge_skips.jsonl"), state.step)?;
     } else {
         let _ = std::fs::remove_file(&metrics);
         let _ = std::fs::remove_file(run.join("judge_skips.jsonl"));

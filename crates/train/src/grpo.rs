@@ -375,7 +375,15 @@ impl Trainer {
             / s as f64;
         m.push("reward/group_std", within_std);
         m.push("rollout/collision_rate", candidates.iter().filter(|c| c.terms.collision).count() as f64 / n);
-        m.push("rollout/ade", candidates.iter().map(|c| -c.terms.r_ref).sum::<f64>() / n);
+        let ades: f64 = idx
+            .iter()
+            .enumerate()
+            .flat_map(|(j, &i)| {
+                let future = &self.train[i].sample.future;
+                candidates[j * g..(j + 1) * g].iter().map(move |c| pidrive_core::metrics::ade(&c.trajectory, future))
+            })
+            .sum();
+        m.push("rollout/ade", ades / n);
 
         // 3. Advantages.
         let adv = group_advantages(&rewards, g, cfg.adv_eps);

@@ -10,8 +10,10 @@
 //!   1-based). Transport errors, 429 and 5xx are retried with exponential back-off; a malformed
 //!   answer is asked again; after `retries` attempts the scene is skipped with a logged reason.
 //!
-//! Judgements (and skips) are cached in `judge_cache.jsonl`, one line per scene, flushed as they
-//! are made: a killed and resumed run never asks twice (a torn last line is ignored).
+//! Judgements are cached in `judge_cache.jsonl`, one line per scene, flushed as they are made: a
+//! killed and resumed run never asks twice for a scene it got an answer for (a torn last line is
+//! ignored). The safety judge's skips are cached too; the HTTP judge's skips (the endpoint
+//! failing) are not, so a resumed run asks again.
 
 use pidrive_core::metrics::comfort;
 use pidrive_core::reward::{RewardConfig, dac, ttc};
@@ -45,6 +47,12 @@ pub trait Judge {
     /// A stable name; part of the cache key (a different judge never reuses another's verdicts).
     fn name(&self) -> String;
     fn judge(&mut self, scene: &JudgeScene) -> Verdict;
+    /// Whether a verdict may be cached: a skip caused by a failing endpoint (an outage, a wrong
+    /// key) must be asked again after a resume, not replayed.
+    fn cacheable(&self, verdict: &Verdict) -> bool {
+        let _ = verdict;
+        true
+    }
     /// Whether the judge looks at the rendered image (renders are skipped otherwise).
     fn needs_image(&self) -> bool {
         true
@@ -201,6 +209,11 @@ pub fn parse_choice(content: &str, n: usize) -> Result<(usize, usize, String), S
 impl Judge for HttpJudge {
     fn name(&self) -> String {
         format!("http:{}:{}", self.url, self.model)
+    }
+
+    /// Pairs are cached; a skip is the endpoint failing, so it is asked again next time.
+    fn cacheable(&self, verdict: &Verdict) -> bool {
+        matches!(verdict, Verdict::Pair { .. })
     }
 
     fn judge(&mut self, scene: &JudgeScene) -> Verdict {
