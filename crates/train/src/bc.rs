@@ -170,16 +170,7 @@ pub fn train(
     let mut state = TrainState { step: 0, best_eval_loss: None, best_step: None };
     let metrics = run.join("metrics.jsonl");
     if resume && let Some(dir) = checkpoint::latest(run)? {
-        let saved: crate::config::TrainConfig = toml::from_str(&std::fs::read_to_string(dir.join("config.toml"))?)?;
-        anyhow::ensure!(
-            saved == *cfg,
-            "--resume with a different config than {} (HINT: resume with the saved config.toml)",
-            dir.display()
-        );
-        model =
-            model.try_load_file(dir.join("model.bpk")).map_err(|e| anyhow::anyhow!("loading model record: {e:?}"))?;
-        optim = optim.load(dir.join("optim.bpk")).map_err(|e| anyhow::anyhow!("loading optimiser: {e:?}"))?;
-        state = serde_json::from_str(&std::fs::read_to_string(dir.join("state.json"))?)?;
+        (model, optim, state) = checkpoint::restore(&dir, cfg, model, optim)?;
         // Metrics after the checkpoint belong to the lost part of the run.
         truncate_metrics(&metrics, state.step)?;
     } else {
@@ -278,17 +269,7 @@ pub fn train(
     })
 }
 
+/// Drops the metrics after `step` (they belong to the lost part of a resumed run).
 pub(crate) fn truncate_metrics(path: &Path, step: usize) -> Result<()> {
-    let Ok(text) = std::fs::read_to_string(path) else { return Ok(()) };
-    let kept: Vec<&str> = text
-        .lines()
-        .filter(|l| {
-            serde_json::from_str::<serde_json::Value>(l)
-                .ok()
-                .and_then(|v| v["step"].as_u64())
-                .is_some_and(|s| s as usize <= step)
-        })
-        .collect();
-    std::fs::write(path, kept.iter().map(|l| format!("{l}\n")).collect::<String>())?;
-    Ok(())
+    checkpoint::retain_steps(path, |s| s <= step)
 }

@@ -128,3 +128,50 @@ pub fn latest(run: &Path) -> Result<Option<PathBuf>> {
     );
     Ok(Some(dir))
 }
+
+/// The resume state of the post-training runs (GRPO, DPO): `best_score` is lower-is-better
+/// (−reward or ADE, by the run's `select_by`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PostState {
+    pub step: usize,
+    pub best_score: Option<f64>,
+    pub best_step: Option<usize>,
+}
+
+/// Resumes from checkpoint `dir`: checks that its `config.toml` equals `cfg`, then loads the
+/// model record, the optimiser and `state.json`. Every trainer's `--resume` goes through here.
+pub fn restore<C, S>(dir: &Path, cfg: &C, model: Pi05, optim: ModuleOptimizer) -> Result<(Pi05, ModuleOptimizer, S)>
+where
+    C: serde::de::DeserializeOwned + PartialEq,
+    S: serde::de::DeserializeOwned,
+{
+    let saved: C = toml::from_str(&std::fs::read_to_string(dir.join("config.toml"))?)?;
+    anyhow::ensure!(
+        saved == *cfg,
+        "--resume with a different config than {} (HINT: resume with the saved config.toml)",
+        dir.display()
+    );
+    let model =
+        model.try_load_file(dir.join("model.bpk")).map_err(|e| anyhow::anyhow!("loading model record: {e:?}"))?;
+    let optim = optim.load(dir.join("optim.bpk")).map_err(|e| anyhow::anyhow!("loading optimiser: {e:?}"))?;
+    let state = serde_json::from_str(&std::fs::read_to_string(dir.join("state.json"))?)?;
+    Ok((model, optim, state))
+}
+
+/// Keeps the lines of a JSONL log whose `step` satisfies `keep` (a resumed run drops what
+/// belongs to the lost part of the run). A missing file is fine.
+pub fn retain_steps(path: &Path, keep: impl Fn(usize) -> bool) -> Result<()> {
+    let Ok(text) = std::fs::read_to_string(path) else { return Ok(()) };
+    let kept: String = text
+        .lines()
+        .filter(|l| {
+            serde_json::from_str::<serde_json::Value>(l)
+                .ok()
+                .and_then(|v| v["step"].as_u64())
+                .is_some_and(|s| keep(s as usize))
+        })
+        .map(|l| format!("{l}\n"))
+        .collect();
+    std::fs::write(path, kept)?;
+    Ok(())
+}

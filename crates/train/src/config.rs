@@ -110,12 +110,7 @@ impl TrainConfig {
     }
 
     pub fn finetune_mode(&self) -> Result<Finetune, String> {
-        match self.finetune.as_str() {
-            "full" => Ok(Finetune::Full),
-            "lora" => Ok(Finetune::Lora { rank: self.lora_rank, alpha: self.lora_alpha }),
-            "expert_only" | "expert-only" => Ok(Finetune::ExpertOnly),
-            other => Err(format!("finetune {other:?}: expected full, lora or expert_only")),
-        }
+        finetune_mode(&self.finetune, self.lora_rank, self.lora_alpha)
     }
 
     pub fn model_config(&self) -> Pi05Config {
@@ -129,6 +124,16 @@ impl TrainConfig {
     /// Learning rate at `step` (0-based): linear warm-up, then cosine to `final_lr_fraction·lr`.
     pub fn lr_at(&self, step: usize) -> f64 {
         warmup_cosine(self.lr, self.warmup_steps, self.steps, self.final_lr_fraction, step)
+    }
+}
+
+/// The `finetune` key of every trainer's config: `full`, `lora` (rank, α) or `expert_only`.
+pub fn finetune_mode(name: &str, lora_rank: usize, lora_alpha: f64) -> Result<Finetune, String> {
+    match name {
+        "full" => Ok(Finetune::Full),
+        "lora" => Ok(Finetune::Lora { rank: lora_rank, alpha: lora_alpha }),
+        "expert_only" | "expert-only" => Ok(Finetune::ExpertOnly),
+        other => Err(format!("finetune {other:?}: expected full, lora or expert_only")),
     }
 }
 

@@ -15,7 +15,7 @@
 //! rather than L_FM(a⁺) lowered — shows in the `lfm.png` figure.
 
 use crate::bc::{append_jsonl, clip_grad_norm, optimizer_with, truncate_metrics};
-use crate::checkpoint;
+use crate::checkpoint::{self, PostState};
 use crate::config::layered;
 use crate::data::{BatchOptions, HostBatch, Prepared, assemble, batch_indices, load_split, step_rng};
 use crate::judge::{HttpJudge, Judge, JudgeCache, JudgeScene, SafetyJudge, Verdict};
@@ -176,12 +176,7 @@ impl DpoConfig {
     }
 
     pub fn finetune_mode(&self) -> Result<Finetune, String> {
-        match self.finetune.as_str() {
-            "full" => Ok(Finetune::Full),
-            "lora" => Ok(Finetune::Lora { rank: self.lora_rank, alpha: self.lora_alpha }),
-            "expert_only" | "expert-only" => Ok(Finetune::ExpertOnly),
-            other => Err(format!("finetune {other:?}: expected full, lora or expert_only")),
-        }
+        crate::config::finetune_mode(&self.finetune, self.lora_rank, self.lora_alpha)
     }
 
     pub fn to_toml(&self) -> String {
@@ -210,13 +205,6 @@ impl DpoConfig {
             _ => Box::new(SafetyJudge { reward: RewardConfig::default() }),
         }
     }
-}
-
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct DpoState {
-    pub step: usize,
-    pub best_score: Option<f64>,
-    pub best_step: Option<usize>,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -410,22 +398,6 @@ impl Run {
     }
 }
 
-fn truncate_skips(path: &Path, step: usize) -> Result<()> {
-    let Ok(text) = std::fs::read_to_string(path) else { return Ok(()) };
-    let kept: String = text
-        .lines()
-        .filter(|l| {
-            serde_json::from_str::<serde_json::Value>(l)
-                .ok()
-                .and_then(|v| v["step"].as_u64())
-                .is_some_and(|s| (s as usize) < step)
-        })
-        .map(|l| format!("{l}\n"))
-        .collect();
-    std::fs::write(path, kept)?;
-    Ok(())
-}
-
 fn log_skip(dir: &Path, step: usize, clip: &str, reason: &str) -> Result<()> {
     let mut f = std::fs::OpenOptions::new().create(true).append(true).open(dir.join("judge_skips.jsonl"))?;
     writeln!(f, "{}", serde_json::json!({"step": step, "clip_id": clip, "reason": reason}))?;
@@ -467,26 +439,14 @@ pub fn train(
         dir: run.to_path_buf(),
     };
     let mut optim = optimizer_with(cfg.beta1, cfg.beta2, cfg.weight_decay);
-    let mut state = DpoState { step: 0, best_score: None, best_step: None };
+    let mut state = PostState { step: 0, best_score: None, best_step: None };
     let metrics = run.join("metrics.jsonl");
     if resume && let Some(dir) = checkpoint::latest(run)? {
-        let saved: DpoConfig = toml::from_str(&std::fs::read_to_string(dir.join("config.toml"))?)?;
-        anyhow::ensure!(
-            saved == *cfg,
-            "--resume with a different config than {} (HINT: resume with the saved config.toml)",
-            dir.display()
-        );
-        r.model = r
-            .model
-            .clone()
-            .try_load_file(dir.join("model.bpk"))
-            .map_err(|e| anyhow::anyhow!("loading model record: {e:?}"))?;
-        optim = optim.load(dir.join("optim.bpk")).map_err(|e| anyhow::anyhow!("loading optimiser: {e:?}"))?;
-        state = serde_json::from_str(&std::fs::read_to_string(dir.join("state.json"))?)?;
+        (r.model, optim, state) = checkpoint::restore(&dir, cfg, r.model.clone(), optim)?;
         truncate_metrics(&metrics, state.step)?;
         // Skips of steps after the checkpoint are logged again when those steps re-run (their
         // `step` field is 0-based: the step being run).
-        truncate_skips(&run.join("judge_skips.jsonl"), state.step)?;
+        checkpoint::retain_steps(&run.join("judge_skips.jsonl"), |s| s < state.step)?;
     } else {
         let _ = std::fs::remove_file(&metrics);
         let _ = std::fs::remove_file(run.join("judge_skips.jsonl"));

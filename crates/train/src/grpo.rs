@@ -21,7 +21,7 @@
 //! last good checkpoint.
 
 use crate::bc::{append_jsonl, clip_grad_norm, optimizer_with, truncate_metrics};
-use crate::checkpoint;
+use crate::checkpoint::{self, PostState};
 use crate::config::layered;
 use crate::data::{BatchOptions, HostBatch, Prepared, assemble, batch_indices, load_split, step_rng};
 use crate::rollout::{
@@ -198,12 +198,7 @@ impl GrpoConfig {
     }
 
     pub fn finetune_mode(&self) -> Result<Finetune, String> {
-        match self.finetune.as_str() {
-            "full" => Ok(Finetune::Full),
-            "lora" => Ok(Finetune::Lora { rank: self.lora_rank, alpha: self.lora_alpha }),
-            "expert_only" | "expert-only" => Ok(Finetune::ExpertOnly),
-            other => Err(format!("finetune {other:?}: expected full, lora or expert_only")),
-        }
+        crate::config::finetune_mode(&self.finetune, self.lora_rank, self.lora_alpha)
     }
 
     pub fn reward(&self) -> RewardConfig {
@@ -224,14 +219,6 @@ impl GrpoConfig {
     pub fn lr_at(&self, step: usize) -> f64 {
         crate::config::warmup_cosine(self.lr, self.warmup_steps, self.steps, self.final_lr_fraction, step)
     }
-}
-
-/// The resume state (`state.json`). `best_score` is lower-is-better (−reward or ADE).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct GrpoState {
-    pub step: usize,
-    pub best_score: Option<f64>,
-    pub best_step: Option<usize>,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -476,22 +463,10 @@ pub fn train(
     std::fs::create_dir_all(run)?;
     let mut trainer = Trainer::new(cfg)?;
     let mut optim = optimizer_with(cfg.beta1, cfg.beta2, cfg.weight_decay);
-    let mut state = GrpoState { step: 0, best_score: None, best_step: None };
+    let mut state = PostState { step: 0, best_score: None, best_step: None };
     let metrics = run.join("metrics.jsonl");
     if resume && let Some(dir) = checkpoint::latest(run)? {
-        let saved: GrpoConfig = toml::from_str(&std::fs::read_to_string(dir.join("config.toml"))?)?;
-        anyhow::ensure!(
-            saved == *cfg,
-            "--resume with a different config than {} (HINT: resume with the saved config.toml)",
-            dir.display()
-        );
-        trainer.model = trainer
-            .model
-            .clone()
-            .try_load_file(dir.join("model.bpk"))
-            .map_err(|e| anyhow::anyhow!("loading model record: {e:?}"))?;
-        optim = optim.load(dir.join("optim.bpk")).map_err(|e| anyhow::anyhow!("loading optimiser: {e:?}"))?;
-        state = serde_json::from_str(&std::fs::read_to_string(dir.join("state.json"))?)?;
+        (trainer.model, optim, state) = checkpoint::restore(&dir, cfg, trainer.model.clone(), optim)?;
         truncate_metrics(&metrics, state.step)?;
     } else {
         let _ = std::fs::remove_file(&metrics);
