@@ -110,6 +110,23 @@ enum ImportCommand {
     Pai(import_cmd::PaiArgs),
 }
 
+/// The arguments every trainer shares.
+#[derive(clap::Args)]
+struct RunArgs {
+    /// A TOML file of overrides (keys as in the saved config.toml).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// `key=value` overrides, applied last (values in TOML syntax, e.g. `--set steps=500`).
+    #[arg(long = "set")]
+    sets: Vec<String>,
+    /// The run directory (checkpoints, metrics.jsonl, figures).
+    #[arg(long)]
+    out: PathBuf,
+    /// Continue from the run's latest checkpoint.
+    #[arg(long)]
+    resume: bool,
+}
+
 #[derive(Subcommand)]
 enum TrainCommand {
     /// Behavior cloning with the flow-matching loss (paper §3.1).
@@ -117,18 +134,8 @@ enum TrainCommand {
         /// Model and training preset: debug, tiny, small, pi05.
         #[arg(long, default_value = "tiny")]
         preset: String,
-        /// A TOML file of overrides (keys as in the saved config.toml).
-        #[arg(long)]
-        config: Option<PathBuf>,
-        /// `key=value` overrides, applied last (e.g. `--set steps=500 --set data=\"runs/data\"`).
-        #[arg(long = "set")]
-        sets: Vec<String>,
-        /// The run directory (checkpoints, metrics.jsonl, figures).
-        #[arg(long)]
-        out: PathBuf,
-        /// Continue from the run's latest checkpoint.
-        #[arg(long)]
-        resume: bool,
+        #[command(flatten)]
+        run: RunArgs,
     },
     /// The Flow-DPO ablation from a BC checkpoint with a pluggable judge (paper §3.2.2).
     Dpo {
@@ -148,16 +155,11 @@ enum TrainCommand {
         /// The imitation anchor λ (0: naive DPO; the config's `anchor_lambda`).
         #[arg(long)]
         anchor: Option<f64>,
+        /// The data set (default: the config's `data`).
         #[arg(long)]
         data: Option<PathBuf>,
-        #[arg(long)]
-        config: Option<PathBuf>,
-        #[arg(long = "set")]
-        sets: Vec<String>,
-        #[arg(long)]
-        out: PathBuf,
-        #[arg(long)]
-        resume: bool,
+        #[command(flatten)]
+        run: RunArgs,
     },
     /// Flow-GRPO post-training from a BC checkpoint (paper §3.2.1).
     Grpo {
@@ -167,18 +169,8 @@ enum TrainCommand {
         /// The data set (default: the config's `data`).
         #[arg(long)]
         data: Option<PathBuf>,
-        /// A TOML file of overrides (keys as in the saved config.toml).
-        #[arg(long)]
-        config: Option<PathBuf>,
-        /// `key=value` overrides, applied last (e.g. `--set group_size=8 --set kl_beta=0.05`).
-        #[arg(long = "set")]
-        sets: Vec<String>,
-        /// The run directory (checkpoints, metrics.jsonl, figures).
-        #[arg(long)]
-        out: PathBuf,
-        /// Continue from the run's latest checkpoint.
-        #[arg(long)]
-        resume: bool,
+        #[command(flatten)]
+        run: RunArgs,
     },
 }
 
@@ -217,14 +209,14 @@ fn main() -> Result<()> {
                 s.clips_per_s
             );
         }
-        Command::Train { command: TrainCommand::Bc { preset, config, sets, out, resume } } => {
+        Command::Train { command: TrainCommand::Bc { preset, run: RunArgs { config, sets, out, resume } } } => {
             let cfg =
                 pidrive_train::TrainConfig::resolve(&preset, config.as_deref(), &sets).map_err(anyhow::Error::msg)?;
             let summary = pidrive_train::bc::train(&cfg, &out, resume, None, true)?;
             pidrive_viz::plot_losses(&out.join("metrics.jsonl"), &out)?;
             println!("{}", serde_json::to_string_pretty(&summary)?);
         }
-        Command::Train { command: TrainCommand::Grpo { init, data, config, sets, out, resume } } => {
+        Command::Train { command: TrainCommand::Grpo { init, data, run: RunArgs { config, sets, out, resume } } } => {
             let mut all = vec![format!("init={}", toml_string(&init))];
             if let Some(d) = data {
                 all.push(format!("data={}", toml_string(&d)));
@@ -236,7 +228,16 @@ fn main() -> Result<()> {
             println!("{}", serde_json::to_string_pretty(&summary)?);
         }
         Command::Train {
-            command: TrainCommand::Dpo { init, judge, judge_url, judge_model, anchor, data, config, sets, out, resume },
+            command:
+                TrainCommand::Dpo {
+                    init,
+                    judge,
+                    judge_url,
+                    judge_model,
+                    anchor,
+                    data,
+                    run: RunArgs { config, sets, out, resume },
+                },
         } => {
             let mut all = vec![format!("init={}", toml_string(&init))];
             if let Some(j) = judge {
