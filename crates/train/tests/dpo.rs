@@ -11,22 +11,11 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 
 mod common;
-use common::fixture;
+use common::{fixture, post_sets};
 
 fn config(data: &Path, init: &Path, extra: &[String]) -> DpoConfig {
-    let mut sets = vec![
-        format!("data=\"{}\"", data.display()),
-        format!("init=\"{}\"", init.display()),
-        "steps=4".into(),
-        "scenes_per_step=2".into(),
-        "candidates=3".into(),
-        "flow_draws=2".into(),
-        "eval_every=2".into(),
-        "eval_scenes=2".into(),
-        "save_every=1".into(),
-        "lr=1e-3".into(),
-        "judge_backoff_ms=1".into(),
-    ];
+    let mut sets = post_sets(data, init);
+    sets.extend(["candidates=3".into(), "judge_backoff_ms=1".into()]);
     sets.extend(extra.iter().cloned());
     DpoConfig::resolve(None, &sets).unwrap()
 }

@@ -9,21 +9,11 @@ use pidrive_train::rollout::{FlowDraws, surrogate};
 use std::path::Path;
 
 mod common;
-use common::fixture;
+use common::{fixture, post_sets};
 
 fn config(data: &Path, init: &Path, extra: &[&str]) -> GrpoConfig {
-    let mut sets = vec![
-        format!("data=\"{}\"", data.display()),
-        format!("init=\"{}\"", init.display()),
-        "steps=4".into(),
-        "scenes_per_step=2".into(),
-        "group_size=3".into(),
-        "flow_draws=2".into(),
-        "eval_every=2".into(),
-        "eval_scenes=2".into(),
-        "save_every=1".into(),
-        "lr=1e-3".into(),
-    ];
+    let mut sets = post_sets(data, init);
+    sets.push("group_size=3".into());
     sets.extend(extra.iter().map(|s| s.to_string()));
     GrpoConfig::resolve(None, &sets).unwrap()
 }

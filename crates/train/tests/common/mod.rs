@@ -35,3 +35,19 @@ pub fn fixture(root: &Path) -> (PathBuf, PathBuf) {
     pidrive_train::bc::train(&cfg, &bc, false, None, false).unwrap();
     (data, bc)
 }
+
+/// The `--set`s both post-training tests start from: 4 short steps of 2 scenes from `init`,
+/// evaluated every 2 steps, checkpointed every step.
+pub fn post_sets(data: &Path, init: &Path) -> Vec<String> {
+    vec![
+        format!("data=\"{}\"", data.display()),
+        format!("init=\"{}\"", init.display()),
+        "steps=4".into(),
+        "scenes_per_step=2".into(),
+        "flow_draws=2".into(),
+        "eval_every=2".into(),
+        "eval_scenes=2".into(),
+        "save_every=1".into(),
+        "lr=1e-3".into(),
+    ]
+}
