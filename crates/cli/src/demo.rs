@@ -203,6 +203,7 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
         limit: None,
         blank_camera: true,
         drop_commands: true,
+        save_trajectories: false,
         batch: 16,
     };
     let report = crate::eval_cmd::run(&args)?;

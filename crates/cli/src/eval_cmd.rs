@@ -36,6 +36,9 @@ pub struct EvalArgs {
     pub drop_commands: bool,
     #[arg(long, default_value_t = 16)]
     pub batch: usize,
+    /// Also write every predicted path (`trajectories.jsonl`: model, clip_id, x, y, heading).
+    #[arg(long)]
+    pub save_trajectories: bool,
 }
 
 fn prepare(samples: &[Sample], size: usize) -> Result<Vec<EvalClip>> {
@@ -124,6 +127,23 @@ pub fn run(args: &EvalArgs) -> Result<Report> {
     };
     std::fs::write(args.out.join("report.json"), serde_json::to_string_pretty(&report)?)?;
     std::fs::write(args.out.join("per_clip.csv"), csv(&rows))?;
+    if args.save_trajectories {
+        let mut text = String::new();
+        for (name, results) in &rows {
+            for r in results {
+                let line = serde_json::json!({
+                    "model": name,
+                    "clip_id": r.clip_id,
+                    "x": r.trajectory.iter().map(|p| p.x).collect::<Vec<_>>(),
+                    "y": r.trajectory.iter().map(|p| p.y).collect::<Vec<_>>(),
+                    "heading": r.trajectory.iter().map(|p| p.heading).collect::<Vec<_>>(),
+                });
+                text.push_str(&line.to_string());
+                text.push('\n');
+            }
+        }
+        std::fs::write(args.out.join("trajectories.jsonl"), text)?;
+    }
     let mut md = markdown(&report, &order);
     md.push_str("\n**Figure 2: predicted paths vs ground truth**\n\n");
     for (tag, title, i) in figure_clips(&samples) {

@@ -194,6 +194,29 @@ impl Pi05 {
         self.action_in_proj.weight.val().device()
     }
 
+    /// Overwrites text-embedding rows `first..first + rows.len() / W` with `rows` (`[n, W]`,
+    /// in the units of the forward pass, i.e. before the ×√W scale is divided out here). Used to
+    /// seed the built-in vocabulary's state-bin tokens with `BuiltinVocab::number_code`.
+    pub fn with_token_rows(mut self, first: usize, rows: &[f32]) -> Self {
+        let w = self.cfg.paligemma.width;
+        assert!(rows.len() % w == 0, "token rows must be a multiple of the width {w}");
+        let n = rows.len() / w;
+        assert!(first + n <= self.cfg.vocab_size, "token rows {first}..{} past the vocabulary", first + n);
+        let old = self.embed_tokens.val();
+        let device = old.device();
+        let mut values: Vec<f32> = old.into_data().convert::<f32>().try_into_vec::<f32>().expect("f32 embedding");
+        let scale = 1.0 / (w as f32).sqrt();
+        for (dst, src) in values[first * w..(first + n) * w].iter_mut().zip(rows) {
+            *dst = src * scale;
+        }
+        let id = self.embed_tokens.id;
+        let t = Tensor::<2>::from_data(TensorData::new(values, [self.cfg.vocab_size, w]), &device);
+        let mut p = Param::from_tensor(t);
+        p.id = id;
+        self.embed_tokens = p;
+        self
+    }
+
     /// All weights in the LeRobot layout (LoRA merged), ready to save.
     pub fn export(&self) -> Export {
         let mut out = Export::default();

@@ -88,12 +88,43 @@ impl BuiltinVocab {
         Self { words }
     }
 
-    fn id(&self, word: &str) -> u32 {
+    /// The id of a word (`UNK` if it is not in the vocabulary).
+    pub fn id(&self, word: &str) -> u32 {
         self.words.iter().position(|w| w == word).map_or(Self::UNK, |i| i as u32)
     }
 
     pub fn word(&self, id: u32) -> &str {
         self.words.get(id as usize).map_or("<unk>", String::as_str)
+    }
+
+    /// Id of the token of state bin 0; bins are consecutive.
+    pub const FIRST_BIN: u32 = 3 + Self::WORDS.len() as u32;
+
+    /// A smooth code of each bin's value, `[STATE_BINS, width]` row-major with unit RMS per row:
+    /// √2·sin/cos of the bin centre x ∈ (0, 1) at `width / 2` frequencies spaced geometrically
+    /// from ½ to 32 cycles over the range. Neighbouring bins get near-equal rows, distant bins
+    /// near-orthogonal ones, and a linear read-out of the rows is a Fourier series in x.
+    ///
+    /// Why: openpi writes the state as numbers that a *pretrained* Gemma already reads. A
+    /// backbone trained from scratch sees 256 unrelated random tokens instead, each met a few
+    /// dozen times in a short run, and learns almost nothing about the ego speed from them
+    /// (the demo's first BC policy did worse than a ridge regression on the same state). The
+    /// code is only the initial value of those embedding rows; they stay trainable.
+    pub fn number_code(width: usize) -> Vec<f32> {
+        assert!(width >= 2 && width % 2 == 0, "number code needs an even width, got {width}");
+        let half = width / 2;
+        let mut out = Vec::with_capacity(STATE_BINS * width);
+        for bin in 0..STATE_BINS {
+            let x = (bin as f64 + 0.5) / STATE_BINS as f64;
+            for j in 0..half {
+                let cycles = if half == 1 { 1.0 } else { 0.5 * 64f64.powf(j as f64 / (half - 1) as f64) };
+                let phase = std::f64::consts::TAU * cycles * x;
+                // 2·(sin² + cos²) = 2 per pair of entries, so each row has unit RMS.
+                out.push((std::f64::consts::SQRT_2 * phase.sin()) as f32);
+                out.push((std::f64::consts::SQRT_2 * phase.cos()) as f32);
+            }
+        }
+        out
     }
 }
 
@@ -203,6 +234,26 @@ mod tests {
         assert!(t.ids[n..].iter().all(|id| *id == BuiltinVocab::PAD));
         assert!((t.ids.iter().max().copied().unwrap() as usize) < BuiltinVocab::SIZE);
         assert!(v.encode_padded("Task: drive", 2).is_err());
+    }
+
+    #[test]
+    fn the_number_code_is_smooth_in_the_bin_and_has_unit_rms() {
+        let w = 128;
+        let code = BuiltinVocab::number_code(w);
+        assert_eq!(code.len(), STATE_BINS * w);
+        let row = |b: usize| &code[b * w..(b + 1) * w];
+        let cos = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x * y) as f64).sum::<f64>() / w as f64;
+        for b in [0, 77, 255] {
+            assert!((cos(row(b), row(b)) - 1.0).abs() < 1e-5, "bin {b} is not unit RMS");
+        }
+        // Similarity falls with the distance between bins.
+        let (near, mid, far) = (cos(row(100), row(101)), cos(row(100), row(116)), cos(row(100), row(228)));
+        assert!(near > 0.9 && near > mid && mid > far, "near {near}, mid {mid}, far {far}");
+        assert!(far.abs() < 0.2, "distant bins should be near-orthogonal, got {far}");
+        // The ids the code is written to are the bin tokens.
+        let v = BuiltinVocab::new();
+        assert_eq!(v.word(BuiltinVocab::FIRST_BIN), "0");
+        assert_eq!(v.word(BuiltinVocab::FIRST_BIN + 255), "255");
     }
 }
 

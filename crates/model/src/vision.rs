@@ -41,7 +41,7 @@ impl SiglipLayer {
     }
 
     /// x `[B, N, C]`.
-    fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+    pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
         let [b, n, c] = x.dims();
         let (nh, dh) = (self.num_heads, c / self.num_heads);
         let h = self.layer_norm1.forward(x.clone());

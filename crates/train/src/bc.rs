@@ -18,6 +18,109 @@ use std::time::Instant;
 /// Streams of `data::step_rng`.
 const TRAIN_STREAM: u64 = 2;
 const EVAL_STREAM: u64 = 3;
+/// Extra (noise, time) draws of `flow_draws > 1`.
+const DRAWS_STREAM: u64 = 4;
+
+/// The training losses of one batch: the flow-matching loss (mean over samples, horizon and
+/// `draws` (noise, time) draws per sample) and, when asked for, the meta-action cross-entropy
+/// of the backbone's language head.
+pub struct BatchLoss {
+    pub flow: Tensor<1>,
+    pub meta: Option<Tensor<1>>,
+}
+
+/// Draw 0 is the batch's own (noise, time); the others come from `rng`. With more than one draw
+/// the prefix (SigLIP + backbone) runs once and its K/V serve every draw (`Pi05::flow_on_cache`):
+/// the same unbiased estimate of the loss with less variance, for the price of extra expert
+/// passes. `meta` (one draw only) adds `meta_loss` on the backbone's final outputs.
+pub fn batch_loss(
+    model: &Pi05,
+    batch: &HostBatch,
+    draws: usize,
+    meta: bool,
+    time_beta: (f64, f64),
+    rng: &mut rand_chacha::ChaCha8Rng,
+    device: &Device,
+) -> Result<BatchLoss> {
+    let obs = batch.observation(device);
+    if draws <= 1 {
+        let (b, h, d) = (batch.batch_size(), batch.horizon, batch.action_dim);
+        let tt = Tensor::<1>::from_data(TensorData::new(batch.time.clone(), [b]), device).reshape([b, 1, 1]);
+        let (actions, noise) = (batch.actions(device), batch.noise(device));
+        let x_t = noise.clone() * tt.clone() + actions.clone() * (tt.neg() + 1.0);
+        let u = noise - actions;
+        let (v, prefix_out) = model.forward_velocity(&obs, x_t, &batch.time);
+        debug_assert_eq!(v.dims(), [b, h, d]);
+        let meta = meta.then(|| meta_loss(model, prefix_out, batch, device));
+        return Ok(BatchLoss { flow: (u - v).square().mean(), meta });
+    }
+    anyhow::ensure!(!meta, "the meta-action loss needs flow_draws = 1");
+    let (b, h, d) = (batch.batch_size(), batch.horizon, batch.action_dim);
+    let (noise, time) = all_draws(batch, draws, time_beta, rng)?;
+    let rows: Vec<usize> = (0..draws).flat_map(|_| 0..b).collect();
+    let cache = model.prefix_cache(&obs).select(&rows);
+    let actions = batch.actions(device).repeat_dim(0, draws);
+    let noise = Tensor::<3>::from_data(TensorData::new(noise, [draws * b, h, d]), device);
+    let (v, u) = model.flow_on_cache(&cache, actions, noise, &time);
+    Ok(BatchLoss { flow: (v - u).square().mean(), meta: None })
+}
+
+/// The noise `[draws·B, H, D]` and times `[draws·B]` of `batch_loss`, draw-major: the batch's
+/// own first, then `draws − 1` fresh draws from `rng` (openpi's time distribution).
+pub fn all_draws(
+    batch: &HostBatch,
+    draws: usize,
+    time_beta: (f64, f64),
+    rng: &mut rand_chacha::ChaCha8Rng,
+) -> Result<(Vec<f32>, Vec<f32>)> {
+    use rand::distr::Distribution;
+    let (b, h, d) = (batch.batch_size(), batch.horizon, batch.action_dim);
+    let beta = rand_distr::Beta::new(time_beta.0, time_beta.1).map_err(|e| anyhow::anyhow!("time beta: {e}"))?;
+    let mut noise = batch.noise.clone();
+    let mut time = batch.time.clone();
+    let extra = draws.saturating_sub(1);
+    noise.extend((0..extra * b * h * d).map(|_| -> f32 { rand_distr::StandardNormal.sample(rng) }));
+    time.extend((0..extra * b).map(|_| (beta.sample(rng) * 0.999 + 0.001) as f32));
+    Ok((noise, time))
+}
+
+/// The meta-action loss: at the last valid prompt token (`Action:`, which sees the image and
+/// the whole prompt), the tied language head (`logits = h · Eᵀ`, Gemma's `lm_head`) scores the
+/// three lateral and the three longitudinal words of `data::meta_words`; the loss is the sum of
+/// the two 3-way cross-entropies, averaged over the batch. A direct perception signal for the
+/// vision tower and backbone, which the flow loss reaches only through the expert's attention.
+pub fn meta_loss(model: &Pi05, prefix_out: Tensor<3>, batch: &HostBatch, device: &Device) -> Tensor<1> {
+    let [b, l, w] = prefix_out.dims();
+    let n_text = batch.token_mask[0].len();
+    let n_image = l - n_text;
+    let vocab = BuiltinVocab::new();
+    // Row of each sample's last valid text token in the flattened [B·L, W] outputs.
+    let rows: Vec<i64> = batch
+        .token_mask
+        .iter()
+        .enumerate()
+        .map(|(i, m)| (i * l + n_image + m.iter().rposition(|v| *v).unwrap_or(0)) as i64)
+        .collect();
+    let rows = Tensor::<1, Int>::from_data(TensorData::new(rows, [b]), device);
+    let hidden = prefix_out.reshape([b * l, w]).select(0, rows); // [B, W]
+    let mut total = Tensor::<1>::zeros([1], device);
+    for (slot, words) in [crate::data::LATERAL_WORDS, crate::data::LONGITUDINAL_WORDS].iter().enumerate() {
+        let word_ids: Vec<u32> = words.iter().map(|w| vocab.id(w)).collect();
+        let ids: Vec<i64> = word_ids.iter().map(|&i| i as i64).collect();
+        let ids = Tensor::<1, Int>::from_data(TensorData::new(ids, [3]), device);
+        let head = model.embed_tokens.val().select(0, ids); // [3, W]
+        let logits = hidden.clone().matmul(head.transpose()); // [B, 3]
+        let log_p = burn::tensor::activation::log_softmax(logits, 1);
+        let target: Vec<f32> = batch
+            .meta_words
+            .iter()
+            .flat_map(|m| word_ids.iter().map(move |&id| if id == m[slot] { 1.0 } else { 0.0 }))
+            .collect();
+        let target = Tensor::<2>::from_data(TensorData::new(target, [b, 3]), device);
+        total = total + (log_p * target).sum().neg().div_scalar(b as f64).reshape([1]);
+    }
+    total
+}
 
 /// Global L2 norm of all gradients, and scaling them in place (torch's `clip_grad_norm_`; burn's
 /// own clipping is per parameter).
@@ -61,7 +164,18 @@ pub fn clip_grad_norm(model: &Pi05, grads: &mut GradientsParams, max_norm: f64) 
 pub fn initial_model(cfg: &TrainConfig, device: &Device) -> Result<Pi05> {
     let mcfg = cfg.model_config();
     let model = match &cfg.init_checkpoint {
-        None => Pi05::new(&mcfg, &Weights::random(cfg.seed, device))?,
+        // From scratch the state-bin tokens start from a smooth code of their value (a
+        // pretrained Gemma reads numbers; random rows would not); see `BuiltinVocab::number_code`.
+        None => {
+            let model = Pi05::new(&mcfg, &Weights::random(cfg.seed, device))?;
+            match cfg.state_token_init.as_str() {
+                "number" => model.with_token_rows(
+                    BuiltinVocab::FIRST_BIN as usize,
+                    &BuiltinVocab::number_code(mcfg.paligemma.width),
+                ),
+                _ => model,
+            }
+        }
         Some(path) => {
             let mut map = pidrive_model::weights::read_safetensors(path)
                 .with_context(|| format!("init checkpoint {}", path.display()))?;
@@ -76,7 +190,11 @@ pub fn initial_model(cfg: &TrainConfig, device: &Device) -> Result<Pi05> {
             Pi05::new_reinit(&mcfg, map, &["action_in_proj.", "action_out_proj."], cfg.seed, device)?
         }
     };
-    Ok(model.prepare_finetune(&cfg.finetune_mode().map_err(anyhow::Error::msg)?, cfg.seed))
+    let mut model = model.prepare_finetune(&cfg.finetune_mode().map_err(anyhow::Error::msg)?, cfg.seed);
+    if cfg.freeze_vision {
+        model.vision = model.vision.no_grad();
+    }
+    Ok(model)
 }
 
 pub fn optimizer(cfg: &TrainConfig) -> ModuleOptimizer {
@@ -218,10 +336,21 @@ pub fn train(
         for _ in state.step..end {
             let (step, batch) = rx.recv().context("data thread ended early")??;
             let t = Instant::now();
-            let loss = model
-                .compute_loss(&batch.observation(&device), batch.actions(&device), batch.noise(&device), &batch.time)
-                .mean();
-            let loss_value = loss.clone().into_scalar::<f32>() as f64;
+            let losses = batch_loss(
+                &model,
+                &batch,
+                cfg.flow_draws,
+                cfg.meta_loss_weight > 0.0,
+                (cfg.time_beta_alpha, cfg.time_beta_beta),
+                &mut step_rng(cfg.seed, DRAWS_STREAM, step as u64),
+                &device,
+            )?;
+            let loss_value = losses.flow.clone().into_scalar::<f32>() as f64;
+            let meta_value = losses.meta.as_ref().map(|m| m.clone().into_scalar::<f32>() as f64);
+            let loss = match losses.meta {
+                Some(m) => losses.flow + m.mul_scalar(cfg.meta_loss_weight),
+                None => losses.flow,
+            };
             anyhow::ensure!(
                 loss_value.is_finite(),
                 "step {step}: the training loss is {loss_value}; stopping (the last good checkpoint is kept under {})",
@@ -236,7 +365,7 @@ pub fn train(
             let sps = batch.batch_size() as f64 / t.elapsed().as_secs_f64();
             append_jsonl(
                 &metrics,
-                &serde_json::json!({"step": state.step, "train/loss": loss_value, "lr": lr, "grad_norm": grad_norm, "samples_per_s": sps}),
+                &serde_json::json!({"step": state.step, "train/loss": loss_value, "train/meta_loss": meta_value, "lr": lr, "grad_norm": grad_norm, "samples_per_s": sps}),
             )?;
             bar.set_position(state.step as u64);
             bar.set_message(format!("{loss_value:.4}"));

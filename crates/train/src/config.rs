@@ -41,6 +41,31 @@ pub struct TrainConfig {
     /// Flow-matching time distribution: t = Beta(α, β)·scale + offset (openpi: 1.5, 1, 0.999, 0.001).
     pub time_beta_alpha: f64,
     pub time_beta_beta: f64,
+    /// Initial text embedding of the built-in vocabulary's state-bin tokens when training from
+    /// scratch: `number` (a smooth code of the bin's value, `BuiltinVocab::number_code`) or
+    /// `random` (like every other row). Ignored with `init_checkpoint`. Configs written before
+    /// this key existed read as `random`, which is how they were trained.
+    #[serde(default = "random_state_tokens")]
+    pub state_token_init: String,
+    /// (noise, time) draws per sample and step; above 1 the prefix runs once for all of them
+    /// (`bc::flow_loss`). openpi draws one.
+    #[serde(default = "one_draw")]
+    pub flow_draws: usize,
+    /// Weight of the meta-action loss of the backbone's language head (`bc::meta_loss`); 0 turns
+    /// it off (openpi's BC has none).
+    #[serde(default)]
+    pub meta_loss_weight: f64,
+    /// Keep the SigLIP tower at its initial (or pretrained) weights; the projector still trains.
+    #[serde(default)]
+    pub freeze_vision: bool,
+}
+
+fn one_draw() -> usize {
+    1
+}
+
+fn random_state_tokens() -> String {
+    "random".into()
 }
 
 impl TrainConfig {
@@ -70,6 +95,10 @@ impl TrainConfig {
             save_every: 500,
             time_beta_alpha: 1.5,
             time_beta_beta: 1.0,
+            state_token_init: "number".into(),
+            flow_draws: 1,
+            meta_loss_weight: 0.0,
+            freeze_vision: false,
         };
         Ok(match name {
             "debug" => {
@@ -94,8 +123,8 @@ impl TrainConfig {
         Pi05Config::preset(&self.preset).map_err(|e| e.to_string())?;
         self.finetune_mode()?;
         let bad = |m: &str| Err(m.to_string());
-        if self.steps == 0 || self.batch_size == 0 {
-            return bad("steps and batch_size must be positive");
+        if self.steps == 0 || self.batch_size == 0 || self.flow_draws == 0 {
+            return bad("steps, batch_size and flow_draws must be positive");
         }
         if !(self.lr > 0.0 && self.lr.is_finite()) {
             return bad("lr must be positive");
@@ -105,6 +134,15 @@ impl TrainConfig {
         }
         if self.eval_every == 0 || self.save_every == 0 {
             return bad("eval_every and save_every must be positive");
+        }
+        if !(self.meta_loss_weight >= 0.0 && self.meta_loss_weight.is_finite()) {
+            return bad("meta_loss_weight must be a non-negative number");
+        }
+        if self.meta_loss_weight > 0.0 && self.flow_draws > 1 {
+            return bad("meta_loss_weight needs flow_draws = 1");
+        }
+        if !matches!(self.state_token_init.as_str(), "number" | "random") {
+            return bad("state_token_init must be number or random");
         }
         Ok(())
     }

@@ -47,6 +47,7 @@ pub fn load_split(dir: &Path, split: &str, image_size: usize, limit: Option<usiz
 }
 
 /// Host-side batch, ready to become tensors on any device.
+#[derive(Clone, Debug)]
 pub struct HostBatch {
     pub images: Vec<f32>,
     pub image_size: usize,
@@ -60,6 +61,9 @@ pub struct HostBatch {
     pub action_dim: usize,
     /// The command each prompt carries (after dropout).
     pub commands: Vec<Command>,
+    /// Per sample, the token ids of its meta-action words `[lateral, longitudinal]`
+    /// (`meta_words`), the targets of the language-head loss.
+    pub meta_words: Vec<[u32; 2]>,
 }
 
 impl HostBatch {
@@ -90,6 +94,37 @@ impl HostBatch {
             device,
         )
     }
+}
+
+/// The lateral meta-action words, in the order of the language head's 3-way choice.
+pub const LATERAL_WORDS: [&str; 3] = ["left", "straight", "right"];
+/// The longitudinal meta-action words.
+pub const LONGITUDINAL_WORDS: [&str; 3] = ["go", "keep", "stop"];
+
+/// The expert's meta-action over the chunk, as two words of the built-in vocabulary: where the
+/// car is 6.4 s on (`left` / `right` of 1.5 m, else `straight`) and how its speed goes (mean
+/// acceleration below −0.4 m/s² `stop`, above 0.2 m/s² `go`, else `keep`). The text target of
+/// the backbone's language head (`TrainConfig::meta_loss_weight`): π0.5 co-trains its VLM on
+/// text, and this is the driving subtask it can name from the image.
+pub fn meta_words(sample: &Sample) -> [&'static str; 2] {
+    let y = sample.future.last().map_or(0.0, |p| p.y);
+    let lateral = if y > 1.5 {
+        "left"
+    } else if y < -1.5 {
+        "right"
+    } else {
+        "straight"
+    };
+    let n = sample.actions.len().max(1) as f64;
+    let mean_accel = sample.actions.iter().map(|a| a[0]).sum::<f64>() / n;
+    let longitudinal = if mean_accel < -0.4 {
+        "stop"
+    } else if mean_accel > 0.2 {
+        "go"
+    } else {
+        "keep"
+    };
+    [lateral, longitudinal]
 }
 
 /// Options of batch assembly.
@@ -134,6 +169,8 @@ pub fn assemble(
     let (h, d) = (cfg.action_horizon, cfg.action_dim);
     let mut images = Vec::with_capacity(indices.len() * 3 * s * s);
     let (mut tokens, mut token_mask, mut actions, mut commands) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut meta = Vec::with_capacity(indices.len());
+    let vocab = pidrive_model::prompt::BuiltinVocab::new();
     for &i in indices {
         let p = &data[i];
         anyhow::ensure!(p.rgb.len() == s * s * 3, "{}: image is not {s}×{s}", p.sample.clip_id);
@@ -156,6 +193,7 @@ pub fn assemble(
             p.sample.actions.len()
         );
         actions.extend(norm.normalise_actions(&p.sample.actions));
+        meta.push(meta_words(&p.sample).map(|w| vocab.id(w)));
     }
     let b = indices.len();
     let noise: Vec<f32> = (0..b * h * d).map(|_| StandardNormal.sample(rng)).collect();
@@ -173,5 +211,6 @@ pub fn assemble(
         horizon: h,
         action_dim: d,
         commands,
+        meta_words: meta,
     })
 }

@@ -1,0 +1,102 @@
+//! How much a policy's actions depend on its camera: the sampled chunk with each clip's own
+//! image, a black frame, and another clip's image, all with the same noise and prompt.
+//!
+//!     cargo run --release -p pidrive --example probe_vision -- CHECKPOINT|random DATA [N]
+
+use burn::prelude::*;
+use pidrive_model::policy::{PolicyInput, decode_png, load_policy, observation, resize_rgb};
+
+fn main() -> anyhow::Result<()> {
+    let args: Vec<String> = std::env::args().collect();
+    anyhow::ensure!(args.len() >= 3, "usage: probe_vision CHECKPOINT DATA [N]");
+    let n: usize = args.get(3).map_or(Ok(32), |s| s.parse())?;
+    let device = Device::flex();
+    // `random`: a freshly initialised tiny model with the nominal stats (the init's behaviour).
+    let policy = if args[1] == "random" {
+        let model =
+            pidrive_model::Pi05::new(&pidrive_model::Pi05Config::tiny(), &pidrive_model::Weights::random(0, &device))?;
+        pidrive_model::policy::Policy { model, norm: pidrive_model::policy::ModelNorm::nominal(), dir: "random".into() }
+    } else {
+        load_policy(std::path::Path::new(&args[1]), &device)?
+    };
+    let size = policy.model.cfg.vision.image_size;
+    let reader = pidrive_data::SplitReader::open(std::path::Path::new(&args[2]), "test")?;
+    let samples: Vec<_> = reader.iter().take(n).collect::<Result<_, _>>()?;
+    let rgbs: Vec<Vec<u8>> = samples
+        .iter()
+        .map(|s| {
+            let (w, h, rgb) = decode_png(&s.image_png).unwrap();
+            resize_rgb(w, h, &rgb, size)
+        })
+        .collect();
+    let blank = vec![0u8; size * size * 3];
+    let cfg = &policy.model.cfg;
+    let noise: Vec<f32> = (0..n).flat_map(|i| pidrive_eval::clip_noise(0, i, 0, cfg.action_horizon * 2)).collect();
+    let run = |pick: &dyn Fn(usize) -> (usize, bool), drive: bool| -> anyhow::Result<(Vec<f32>, Tensor<3>)> {
+        let inputs: Vec<PolicyInput> = (0..n)
+            .map(|i| {
+                let (img, black) = pick(i);
+                PolicyInput {
+                    rgb: if black { &blank } else { &rgbs[img] },
+                    state: samples[i].ego_state,
+                    command: if drive { pidrive_core::scene::Command::Drive } else { samples[i].command },
+                }
+            })
+            .collect();
+        let obs = observation(&inputs, &policy.model, &policy.norm, &device)?;
+        let prefix = policy.model.embed_prefix(&obs).embs;
+        let eps = Tensor::<3>::from_data(TensorData::new(noise.clone(), [n, cfg.action_horizon, 2]), &device);
+        Ok((policy.model.sample_actions(&obs, eps, cfg.num_steps).try_into_vec_as()?, prefix))
+    };
+    let (own, prefix) = run(&|i| (i, false), false)?;
+    let (black, _) = run(&|i| (i, true), false)?;
+    let (other, _) = run(&|i| ((i + 1) % n, false), false)?;
+    let (drive, _) = run(&|i| (i, false), true)?;
+    let diff = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y).abs() as f64).sum::<f64>() / a.len() as f64;
+    let n_img = prefix.dims()[1] - cfg.max_tokens;
+    // Spread of the prefix embeddings across clips: image tokens vs text tokens.
+    let spread = |t: Tensor<3>| -> f64 {
+        let v: Vec<f32> = t.clone().var(0).mean().try_into_vec_as().unwrap();
+        let m: Vec<f32> = t.square().mean().try_into_vec_as().unwrap();
+        (v[0] / m[0].max(1e-12)) as f64
+    };
+    let [b, l, w] = prefix.dims();
+    // The same ratio at each stage of the vision tower, for the clips' own images.
+    let images: Vec<f32> = (0..n)
+        .flat_map(|i| {
+            let rgb = &rgbs[i];
+            (0..3).flat_map(move |c| (0..size * size).map(move |px| rgb[px * 3 + c] as f32 / 255.0 * 2.0 - 1.0))
+        })
+        .collect();
+    let images = Tensor::<4>::from_data(TensorData::new(images, [n, 3, size, size]), &device);
+    let v = &policy.model.vision;
+    let p = v.patch_size;
+    let (hp, c) = (size / p, v.patch_bias.dims()[0]);
+    let pixels: Tensor<3> =
+        images.clone().reshape([n, 3, hp, p, hp, p]).permute([0, 2, 4, 1, 3, 5]).reshape([n, hp * hp, 3 * p * p]);
+    println!("vision stages (variance across clips / mean square): pixels {:.4}", spread(pixels));
+    let patches: Tensor<6> = images.reshape([n, 3, hp, p, hp, p]);
+    let patches = patches.permute([0, 2, 4, 1, 3, 5]).reshape([n * hp * hp, 3 * p * p]);
+    let weight = v.patch_weight.val().reshape([c, 3 * p * p]).transpose();
+    let emb: Tensor<3> = (patches.matmul(weight) + v.patch_bias.val().unsqueeze_dim::<2>(0)).reshape([n, hp * hp, c]);
+    println!("  patch embedding {:.4}", spread(emb.clone()));
+    let mut x = emb + v.position_embedding.val().unsqueeze_dim::<3>(0);
+    println!("  + position {:.4}", spread(x.clone()));
+    for (i, layer) in v.layers.iter().enumerate() {
+        x = layer.forward(x);
+        println!("  after layer {i} {:.4}", spread(x.clone()));
+    }
+    let x = v.post_layernorm.forward(x);
+    println!("  post layernorm {:.4}", spread(x.clone()));
+    println!("  projector {:.4}", spread(policy.model.projector.forward(x)));
+    println!("{n} test clips, normalised action units (mean |Δ| per element):");
+    println!("  own image vs black frame       {:.4}", diff(&own, &black));
+    println!("  own image vs another clip's    {:.4}", diff(&own, &other));
+    println!("  own command vs `drive`         {:.4}", diff(&own, &drive));
+    println!(
+        "prefix embedding variance across clips / mean square: image tokens {:.4}, text tokens {:.4}",
+        spread(prefix.clone().slice([0..b, 0..n_img, 0..w])),
+        spread(prefix.slice([0..b, n_img..l, 0..w]))
+    );
+    Ok(())
+}

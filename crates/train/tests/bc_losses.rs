@@ -1,0 +1,127 @@
+//! The BC losses on the `debug` preset: several flow draws on one prefix are the plain loss of
+//! the repeated batch; the meta-action head's loss has its closed form at uniform logits and
+//! trains the vision tower, not the expert.
+
+#[allow(dead_code)] // the fixtures the other post-training tests use
+mod common;
+
+use burn::optim::GradientsParams;
+use burn::prelude::*;
+use pidrive_model::prompt::BuiltinVocab;
+use pidrive_model::{Pi05, Weights};
+use pidrive_train::bc::{all_draws, batch_loss};
+use pidrive_train::data::{BatchOptions, HostBatch, ModelNorm, assemble, load_split, meta_words, step_rng};
+use rand::SeedableRng;
+
+fn batch(model: &Pi05, data: &std::path::Path) -> HostBatch {
+    let prepared = load_split(data, "train", model.cfg.vision.image_size, None).unwrap();
+    let samples: Vec<_> = prepared.iter().map(|p| p.sample.clone()).collect();
+    let norm = ModelNorm::fit(&samples).unwrap();
+    let opts =
+        BatchOptions { command_dropout: 0.0, time_beta: (1.5, 1.0), blank_images: false, drop_all_commands: false };
+    assemble(&prepared, &[0, 1, 2], &model.cfg, &norm, &BuiltinVocab::new(), &opts, &mut step_rng(0, 9, 0)).unwrap()
+}
+
+fn model(device: &Device) -> Pi05 {
+    Pi05::new(&pidrive_model::Pi05Config::debug(), &Weights::random(3, device)).unwrap()
+}
+
+#[test]
+fn several_flow_draws_equal_the_plain_loss_of_the_repeated_batch() {
+    let tmp = tempfile::tempdir().unwrap();
+    common::dataset(tmp.path());
+    let device = Device::flex();
+    let model = model(&device);
+    let b = batch(&model, tmp.path());
+    let rng = || rand_chacha::ChaCha8Rng::seed_from_u64(11);
+
+    // One draw is exactly the model's own flow-matching loss.
+    let one = batch_loss(&model, &b, 1, false, (1.5, 1.0), &mut rng(), &device).unwrap();
+    let plain = model.compute_loss(&b.observation(&device), b.actions(&device), b.noise(&device), &b.time).mean();
+    assert_eq!(one.flow.into_scalar::<f32>(), plain.into_scalar::<f32>());
+    assert!(one.meta.is_none());
+
+    // Three draws on one cached prefix = the full forward on the batch repeated three times.
+    let three = batch_loss(&model, &b, 3, false, (1.5, 1.0), &mut rng(), &device).unwrap().flow.into_scalar::<f32>();
+    let (noise, time) = all_draws(&b, 3, (1.5, 1.0), &mut rng()).unwrap();
+    assert_eq!(time[..3], b.time[..], "draw 0 is the batch's own");
+    let repeat = |v: &Vec<f32>| -> Vec<f32> { (0..3).flat_map(|_| v.iter().copied()).collect() };
+    let big = HostBatch {
+        images: repeat(&b.images),
+        tokens: (0..3).flat_map(|_| b.tokens.clone()).collect(),
+        token_mask: (0..3).flat_map(|_| b.token_mask.clone()).collect(),
+        actions: repeat(&b.actions),
+        noise,
+        time,
+        commands: (0..3).flat_map(|_| b.commands.clone()).collect(),
+        meta_words: (0..3).flat_map(|_| b.meta_words.clone()).collect(),
+        ..b.clone()
+    };
+    let want = model
+        .compute_loss(&big.observation(&device), big.actions(&device), big.noise(&device), &big.time)
+        .mean()
+        .into_scalar::<f32>();
+    assert!((three - want).abs() <= 1e-5 * want.abs(), "3 cached draws {three} vs repeated batch {want}");
+    assert_ne!(three, one_value(&model, &b, &device), "extra draws must change the estimate");
+}
+
+fn one_value(model: &Pi05, b: &HostBatch, device: &Device) -> f32 {
+    model.compute_loss(&b.observation(device), b.actions(device), b.noise(device), &b.time).mean().into_scalar::<f32>()
+}
+
+#[test]
+fn the_meta_loss_is_two_ln3_at_uniform_logits_and_trains_vision_not_the_expert() {
+    let tmp = tempfile::tempdir().unwrap();
+    common::dataset(tmp.path());
+    let device = Device::flex().autodiff();
+    let vocab = BuiltinVocab::new();
+    // The six meta-action words share one embedding row: every logit is equal.
+    let w = pidrive_model::Pi05Config::debug().paligemma.width;
+    let mut m = model(&device);
+    for word in ["left", "straight", "right", "go", "keep", "stop"] {
+        m = m.with_token_rows(vocab.id(word) as usize, &vec![0.25; w]);
+    }
+    let b = batch(&m, tmp.path());
+    let prepared = load_split(tmp.path(), "train", m.cfg.vision.image_size, None).unwrap();
+    for (i, ids) in b.meta_words.iter().enumerate() {
+        assert_eq!(*ids, meta_words(&prepared[i].sample).map(|w| vocab.id(w)), "targets of sample {i}");
+    }
+    let losses = batch_loss(&m, &b, 1, true, (1.5, 1.0), &mut step_rng(0, 4, 0), &device).unwrap();
+    let meta = losses.meta.expect("asked for");
+    let value = meta.clone().into_scalar::<f32>() as f64;
+    assert!((value - 2.0 * 3f64.ln()).abs() < 1e-5, "uniform logits give 2·ln 3, got {value}");
+
+    // Its gradient reaches the vision tower and the backbone, and never the action expert.
+    let grads = GradientsParams::from_grads(meta.backward(), &m);
+    let mass2 = |p: &burn::module::Param<Tensor<2>>| {
+        grads.get::<2>(p.id).map_or(0.0, |g| g.abs().sum().into_scalar::<f32>() as f64)
+    };
+    let patch = grads.get::<4>(m.vision.patch_weight.id).map_or(0.0, |g| g.abs().sum().into_scalar::<f32>() as f64);
+    assert!(patch > 0.0, "no meta-loss gradient at the vision patch embedding");
+    assert!(mass2(&m.projector.weight) > 0.0 && mass2(&m.backbone.layers[0].gate_proj.weight) > 0.0);
+    assert_eq!(mass2(&m.action_out_proj.weight), 0.0);
+    assert_eq!(mass2(&m.expert.layers[0].gate_proj.weight), 0.0);
+}
+
+#[test]
+fn meta_words_name_where_the_car_goes_and_how_its_speed_changes() {
+    let tmp = tempfile::tempdir().unwrap();
+    common::dataset(tmp.path());
+    let prepared = load_split(tmp.path(), "train", 32, None).unwrap();
+    let mut s = prepared[0].sample.clone();
+    let set = |s: &mut pidrive_core::sample::Sample, y_end: f64, accel: f64| {
+        s.future.last_mut().unwrap().y = y_end;
+        for a in &mut s.actions {
+            a[0] = accel;
+        }
+    };
+    set(&mut s, 3.0, -1.0);
+    assert_eq!(meta_words(&s), ["left", "stop"]);
+    set(&mut s, -1.6, 0.5);
+    assert_eq!(meta_words(&s), ["right", "go"]);
+    set(&mut s, 1.4, 0.1);
+    assert_eq!(meta_words(&s), ["straight", "keep"]);
+    // Just past each threshold.
+    set(&mut s, -1.4, -0.41);
+    assert_eq!(meta_words(&s), ["straight", "stop"]);
+}
