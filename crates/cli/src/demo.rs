@@ -111,6 +111,10 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
             format!("seed={seed}"),
             "eval_every=100".into(),
             "save_every=200".into(),
+            // From scratch, training collapses SigLIP's output to near-constant tokens within
+            // 100 steps; frozen at its init it keeps the image's variation, trains 20% faster
+            // and gave a better policy (docs/results/bc-camera-2026-12-12.md).
+            "freeze_vision=true".into(),
         ];
         let cfg = pidrive_train::TrainConfig::resolve("tiny", None, &sets).map_err(anyhow::Error::msg)?;
         let resume = bc.join("latest").exists();
