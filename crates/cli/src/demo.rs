@@ -234,7 +234,8 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
         "# π-Drive demo report\n\nCommand: `pidrive demo{}` · {} · total wall time {:.1} min (BC stage {:.1} min, \
          GRPO {:.1} min, DPO {:.1} min) on {} cores.\n\n\
          Data: the embedded synthetic world, {} train / {} val / {} test clips at {} px (seed {seed}). \
-         Model: the `tiny` π0.5 preset trained by behavior cloning for {} steps, then Flow-GRPO \
+         Model: the `tiny` π0.5 preset trained by behavior cloning for {} steps (number-coded state \
+         tokens, SigLIP frozen at its init), then Flow-GRPO \
          for {} steps from it; the DPO ablation for {} steps from the same BC checkpoint with the \
          built-in safety judge, naive (`dpo`, λ = 0) and with the imitation anchor (`dpo_anchored`, \
          λ = {DPO_ANCHOR}). Post-trained rows are each run's best-by-validation-reward checkpoint.\n\n",

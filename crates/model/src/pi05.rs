@@ -194,12 +194,13 @@ impl Pi05 {
         self.action_in_proj.weight.val().device()
     }
 
-    /// Overwrites text-embedding rows `first..first + rows.len() / W` with `rows` (`[n, W]`,
-    /// in the units of the forward pass, i.e. before the ×√W scale is divided out here). Used to
-    /// seed the built-in vocabulary's state-bin tokens with `BuiltinVocab::number_code`.
+    /// Overwrites text-embedding rows `first..first + rows.len() / W` with `rows` (`[n, W]`).
+    /// `rows` are in the units the forward pass sees after its ×√W text scale, so they are
+    /// stored divided by √W. Seeds the built-in vocabulary's state-bin tokens with
+    /// `BuiltinVocab::number_code`.
     pub fn with_token_rows(mut self, first: usize, rows: &[f32]) -> Self {
         let w = self.cfg.paligemma.width;
-        assert!(rows.len() % w == 0, "token rows must be a multiple of the width {w}");
+        assert!(rows.len().is_multiple_of(w), "token rows must be a multiple of the width {w}");
         let n = rows.len() / w;
         assert!(first + n <= self.cfg.vocab_size, "token rows {first}..{} past the vocabulary", first + n);
         let old = self.embed_tokens.val();

@@ -111,7 +111,7 @@ impl BuiltinVocab {
     /// (the demo's first BC policy did worse than a ridge regression on the same state). The
     /// code is only the initial value of those embedding rows; they stay trainable.
     pub fn number_code(width: usize) -> Vec<f32> {
-        assert!(width >= 2 && width % 2 == 0, "number code needs an even width, got {width}");
+        assert!(width >= 2 && width.is_multiple_of(2), "number code needs an even width, got {width}");
         let half = width / 2;
         let mut out = Vec::with_capacity(STATE_BINS * width);
         for bin in 0..STATE_BINS {

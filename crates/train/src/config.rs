@@ -48,7 +48,7 @@ pub struct TrainConfig {
     #[serde(default = "random_state_tokens")]
     pub state_token_init: String,
     /// (noise, time) draws per sample and step; above 1 the prefix runs once for all of them
-    /// (`bc::flow_loss`). openpi draws one.
+    /// (`bc::batch_loss`). openpi draws one.
     #[serde(default = "one_draw")]
     pub flow_draws: usize,
     /// Weight of the meta-action loss of the backbone's language head (`bc::meta_loss`); 0 turns

@@ -33,28 +33,41 @@ fn dataset(dir: &Path) {
 }
 
 fn config(data: &Path) -> TrainConfig {
+    config_with(data, &[])
+}
+
+fn config_with(data: &Path, extra: &[&str]) -> TrainConfig {
     let data = data.to_str().unwrap();
-    TrainConfig::resolve(
-        "debug",
-        None,
-        &[
-            format!("data=\"{data}\""),
-            "steps=4".into(),
-            "save_every=1".into(),
-            "eval_every=2".into(),
-            "finetune=\"lora\"".into(),
-            "lora_rank=2".into(),
-        ],
-    )
-    .unwrap()
+    let mut sets = vec![
+        format!("data=\"{data}\""),
+        "steps=4".into(),
+        "save_every=1".into(),
+        "eval_every=2".into(),
+        "finetune=\"lora\"".into(),
+        "lora_rank=2".into(),
+    ];
+    sets.extend(extra.iter().map(|s| s.to_string()));
+    TrainConfig::resolve("debug", None, &sets).unwrap()
 }
 
 #[test]
 fn two_steps_then_resume_to_four_equals_four_straight() {
+    resume_is_exact(&[]);
+}
+
+/// The same with the from-scratch options: the meta-action loss and a frozen vision tower (full
+/// fine-tune, so freezing is what keeps SigLIP fixed), and with two flow draws per sample.
+#[test]
+fn resume_is_exact_with_the_meta_loss_frozen_vision_and_flow_draws() {
+    resume_is_exact(&["finetune=\"full\"", "meta_loss_weight=0.5", "freeze_vision=true"]);
+    resume_is_exact(&["flow_draws=2", "state_token_init=\"random\""]);
+}
+
+fn resume_is_exact(extra: &[&str]) {
     let tmp = tempfile::tempdir().unwrap();
     let data = tmp.path().join("data");
     dataset(&data);
-    let cfg = config(&data);
+    let cfg = config_with(&data, extra);
     let (straight, split) = (tmp.path().join("straight"), tmp.path().join("split"));
     let a = train(&cfg, &straight, false, None, false).unwrap();
     let first = train(&cfg, &split, false, Some(2), false).unwrap();
@@ -121,4 +134,28 @@ fn a_pretrained_checkpoint_initialises_everything_but_the_action_projections() {
     assert!(same(model.embed_tokens.val(), base.embed_tokens.val()));
     assert!(same(model.expert.layers[1].q_proj.weight.val(), base.expert.layers[1].q_proj.weight.val()));
     assert!(same(model.time_mlp_in.weight.val(), base.time_mlp_in.weight.val()));
+}
+
+#[test]
+fn a_frozen_vision_tower_stays_at_its_init_while_the_projector_trains() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    dataset(&data);
+    let cfg = config_with(&data, &["finetune=\"full\"", "freeze_vision=true"]);
+    let device = burn::prelude::Device::flex();
+    let init = pidrive_train::bc::initial_model(&cfg, &device).unwrap();
+    let run = tmp.path().join("run");
+    train(&cfg, &run, false, None, false).unwrap();
+    let trained = load_policy(&run, &device).unwrap().model;
+    let values = |t: burn::prelude::Tensor<2>| -> Vec<f32> { t.into_data().try_to_vec::<f32>().unwrap() };
+    assert_eq!(
+        values(init.vision.position_embedding.val()),
+        values(trained.vision.position_embedding.val()),
+        "the frozen tower moved"
+    );
+    assert_ne!(
+        values(init.projector.weight.val()),
+        values(trained.projector.weight.val()),
+        "the projector did not train"
+    );
 }
