@@ -66,14 +66,21 @@ const DPO_STEPS: usize = 40;
 /// λ of the anchored DPO variant.
 const DPO_ANCHOR: f64 = 1.0;
 
-/// Whether a run's latest checkpoint has completed `steps` steps.
-fn finished(run: &Path, steps: usize) -> bool {
-    pidrive_train::checkpoint::latest(run)
+/// Whether a stage's run has finished `steps` steps with exactly `config_toml`. A run trained
+/// with another config (an older demo, a changed recipe) can be neither reused nor resumed: it
+/// is removed, and the stage starts again.
+fn finished(run: &Path, steps: usize, config_toml: &str) -> Result<bool> {
+    let Some(dir) = pidrive_train::checkpoint::latest(run).ok().flatten() else { return Ok(false) };
+    let saved = std::fs::read_to_string(dir.join("config.toml")).unwrap_or_default();
+    if saved != config_toml {
+        eprintln!("[demo] {} was trained with another config; starting it again", run.display());
+        std::fs::remove_dir_all(run)?;
+        return Ok(false);
+    }
+    Ok(std::fs::read_to_string(dir.join("state.json"))
         .ok()
-        .flatten()
-        .and_then(|d| std::fs::read_to_string(d.join("state.json")).ok())
         .and_then(|s| serde_json::from_str::<serde_json::Value>(&s).ok())
-        .is_some_and(|v| v["step"].as_u64() == Some(steps as u64))
+        .is_some_and(|v| v["step"].as_u64() == Some(steps as u64)))
 }
 
 pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
@@ -101,22 +108,22 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
     }
     let bc = out.join("bc");
     let bc_started = std::time::Instant::now();
-    if finished(&bc, plan.bc_steps) {
+    let data_arg = format!("data={:?}", data.display().to_string());
+    let sets = vec![
+        data_arg,
+        format!("steps={}", plan.bc_steps),
+        format!("seed={seed}"),
+        "eval_every=100".into(),
+        "save_every=200".into(),
+        // From scratch, training collapses SigLIP's output to near-constant tokens within
+        // 100 steps; frozen at its init it keeps the image's variation, trains 20% faster
+        // and gave a better policy (docs/results/bc-camera-2026-12-12.md).
+        "freeze_vision=true".into(),
+    ];
+    let cfg = pidrive_train::TrainConfig::resolve("tiny", None, &sets).map_err(anyhow::Error::msg)?;
+    if finished(&bc, plan.bc_steps, &cfg.to_toml())? {
         eprintln!("[demo] reusing the finished BC run in {}", bc.display());
     } else {
-        let data_arg = format!("data={:?}", data.display().to_string());
-        let sets = vec![
-            data_arg,
-            format!("steps={}", plan.bc_steps),
-            format!("seed={seed}"),
-            "eval_every=100".into(),
-            "save_every=200".into(),
-            // From scratch, training collapses SigLIP's output to near-constant tokens within
-            // 100 steps; frozen at its init it keeps the image's variation, trains 20% faster
-            // and gave a better policy (docs/results/bc-camera-2026-12-12.md).
-            "freeze_vision=true".into(),
-        ];
-        let cfg = pidrive_train::TrainConfig::resolve("tiny", None, &sets).map_err(anyhow::Error::msg)?;
         let resume = bc.join("latest").exists();
         eprintln!(
             "[demo] behavior cloning, tiny preset, {} steps{}",
@@ -136,19 +143,19 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
 
     let grpo = out.join("grpo");
     let grpo_started = std::time::Instant::now();
-    if finished(&grpo, plan.grpo_steps) {
+    let sets = vec![
+        format!("init={:?}", bc.display().to_string()),
+        format!("data={:?}", data.display().to_string()),
+        format!("steps={}", plan.grpo_steps),
+        format!("seed={seed}"),
+        format!("eval_every={}", (plan.grpo_steps / 4).max(1)),
+        format!("eval_scenes={}", plan.val),
+        format!("save_every={}", (plan.grpo_steps / 4).max(1)),
+    ];
+    let cfg = pidrive_train::grpo::GrpoConfig::resolve(None, &sets).map_err(anyhow::Error::msg)?;
+    if finished(&grpo, plan.grpo_steps, &cfg.to_toml())? {
         eprintln!("[demo] reusing the finished GRPO run in {}", grpo.display());
     } else {
-        let sets = vec![
-            format!("init={:?}", bc.display().to_string()),
-            format!("data={:?}", data.display().to_string()),
-            format!("steps={}", plan.grpo_steps),
-            format!("seed={seed}"),
-            format!("eval_every={}", (plan.grpo_steps / 4).max(1)),
-            format!("eval_scenes={}", plan.val),
-            format!("save_every={}", (plan.grpo_steps / 4).max(1)),
-        ];
-        let cfg = pidrive_train::grpo::GrpoConfig::resolve(None, &sets).map_err(anyhow::Error::msg)?;
         let resume = grpo.join("latest").exists();
         eprintln!(
             "[demo] Flow-GRPO from the BC checkpoint, {} steps of {} scenes × {} candidates{}",
@@ -166,20 +173,20 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
     let mut dpo_figures = Vec::new();
     for (name, lambda) in [("dpo", 0.0), ("dpo_anchored", DPO_ANCHOR)] {
         let run = out.join(name);
-        if finished(&run, plan.dpo_steps) {
+        let sets = vec![
+            format!("init={:?}", bc.display().to_string()),
+            format!("data={:?}", data.display().to_string()),
+            format!("steps={}", plan.dpo_steps),
+            format!("seed={seed}"),
+            format!("anchor_lambda={lambda:?}"),
+            format!("eval_every={}", (plan.dpo_steps / 2).max(1)),
+            format!("eval_scenes={}", plan.val),
+            format!("save_every={}", (plan.dpo_steps / 2).max(1)),
+        ];
+        let cfg = pidrive_train::dpo::DpoConfig::resolve(None, &sets).map_err(anyhow::Error::msg)?;
+        if finished(&run, plan.dpo_steps, &cfg.to_toml())? {
             eprintln!("[demo] reusing the finished {name} run in {}", run.display());
         } else {
-            let sets = vec![
-                format!("init={:?}", bc.display().to_string()),
-                format!("data={:?}", data.display().to_string()),
-                format!("steps={}", plan.dpo_steps),
-                format!("seed={seed}"),
-                format!("anchor_lambda={lambda:?}"),
-                format!("eval_every={}", (plan.dpo_steps / 2).max(1)),
-                format!("eval_scenes={}", plan.val),
-                format!("save_every={}", (plan.dpo_steps / 2).max(1)),
-            ];
-            let cfg = pidrive_train::dpo::DpoConfig::resolve(None, &sets).map_err(anyhow::Error::msg)?;
             let resume = run.join("latest").exists();
             eprintln!(
                 "[demo] Flow-DPO ({name}: λ = {lambda}), safety judge, {} steps{}",
@@ -297,4 +304,34 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
     std::fs::write(out.join("REPORT.md"), &md)?;
     println!("{md}");
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::finished;
+
+    fn run_with(root: &std::path::Path, config: &str, step: u64) -> std::path::PathBuf {
+        let run = root.join("stage");
+        let dir = run.join("checkpoints/step-000002");
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(dir.join("config.toml"), config).unwrap();
+        std::fs::write(dir.join("state.json"), format!("{{\"step\": {step}}}")).unwrap();
+        std::fs::write(run.join("latest"), "checkpoints/step-000002").unwrap();
+        run
+    }
+
+    #[test]
+    fn a_stage_is_reused_only_when_finished_with_the_same_config() {
+        let tmp = tempfile::tempdir().unwrap();
+        let run = run_with(tmp.path(), "steps = 2\n", 2);
+        assert!(finished(&run, 2, "steps = 2\n").unwrap());
+        // Not finished yet: kept for resuming.
+        assert!(!finished(&run, 4, "steps = 2\n").unwrap());
+        assert!(run.exists());
+        // Another config: neither reusable nor resumable, so removed.
+        assert!(!finished(&run, 2, "steps = 2\nfreeze_vision = true\n").unwrap());
+        assert!(!run.exists());
+        // Nothing there yet.
+        assert!(!finished(&run, 2, "steps = 2\n").unwrap());
+    }
 }

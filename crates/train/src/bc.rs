@@ -147,6 +147,25 @@ impl ModuleVisitor for GradNorm<'_> {
     }
 }
 
+/// Moves the gradients of `module`'s parameters out of `grads` into a set of their own (to step
+/// them with another learning rate).
+pub fn take_grads<M: Module>(module: &M, grads: &mut GradientsParams) -> GradientsParams {
+    struct Take<'a> {
+        from: &'a mut GradientsParams,
+        to: GradientsParams,
+    }
+    impl ModuleVisitor for Take<'_> {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            if let Some(g) = self.from.remove::<D>(param.id) {
+                self.to.register(param.id, g);
+            }
+        }
+    }
+    let mut take = Take { from: grads, to: GradientsParams::new() };
+    module.visit(&mut take);
+    take.to
+}
+
 /// Clips the gradients to `max_norm` (global) and returns the norm before clipping.
 pub fn clip_grad_norm(model: &Pi05, grads: &mut GradientsParams, max_norm: f64) -> f64 {
     let mut v = GradNorm { grads, sum_sq: 0.0, scale: None };
@@ -359,7 +378,13 @@ pub fn train(
             let mut grads = GradientsParams::from_grads(loss.backward(), &model);
             let grad_norm = clip_grad_norm(&model, &mut grads, cfg.grad_clip_norm);
             let lr = cfg.lr_at(step);
-            model = optim.step(lr, model, grads);
+            if cfg.vision_lr_scale == 1.0 {
+                model = optim.step(lr, model, grads);
+            } else {
+                let vision = take_grads(&model.vision, &mut grads);
+                model = optim.step(lr * cfg.vision_lr_scale, model, vision);
+                model = optim.step(lr, model, grads);
+            }
             state.step = step + 1;
             last_loss = loss_value;
             let sps = batch.batch_size() as f64 / t.elapsed().as_secs_f64();

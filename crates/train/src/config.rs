@@ -58,6 +58,13 @@ pub struct TrainConfig {
     /// Keep the SigLIP tower at its initial (or pretrained) weights; the projector still trains.
     #[serde(default)]
     pub freeze_vision: bool,
+    /// The SigLIP tower's learning rate as a fraction of `lr` (warm-up and decay included).
+    #[serde(default = "one")]
+    pub vision_lr_scale: f64,
+}
+
+fn one() -> f64 {
+    1.0
 }
 
 fn one_draw() -> usize {
@@ -99,6 +106,7 @@ impl TrainConfig {
             flow_draws: 1,
             meta_loss_weight: 0.0,
             freeze_vision: false,
+            vision_lr_scale: 1.0,
         };
         Ok(match name {
             "debug" => {
@@ -140,6 +148,9 @@ impl TrainConfig {
         }
         if self.meta_loss_weight > 0.0 && self.flow_draws > 1 {
             return bad("meta_loss_weight needs flow_draws = 1");
+        }
+        if !(self.vision_lr_scale > 0.0 && self.vision_lr_scale.is_finite()) {
+            return bad("vision_lr_scale must be positive (freeze_vision = true stops the tower)");
         }
         if !matches!(self.state_token_init.as_str(), "number" | "random") {
             return bad("state_token_init must be number or random");

@@ -61,6 +61,7 @@ fn two_steps_then_resume_to_four_equals_four_straight() {
 fn resume_is_exact_with_the_meta_loss_frozen_vision_and_flow_draws() {
     resume_is_exact(&["finetune=\"full\"", "meta_loss_weight=0.5", "freeze_vision=true"]);
     resume_is_exact(&["flow_draws=2", "state_token_init=\"random\""]);
+    resume_is_exact(&["finetune=\"full\"", "vision_lr_scale=0.1"]);
 }
 
 fn resume_is_exact(extra: &[&str]) {
@@ -158,4 +159,37 @@ fn a_frozen_vision_tower_stays_at_its_init_while_the_projector_trains() {
         values(trained.projector.weight.val()),
         "the projector did not train"
     );
+}
+
+#[test]
+fn vision_lr_scale_scales_the_towers_first_step_and_nothing_else() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    dataset(&data);
+    let device = burn::prelude::Device::flex();
+    let values = |t: burn::prelude::Tensor<2>| -> Vec<f32> { t.into_data().try_to_vec::<f32>().unwrap() };
+    // One step from the same init, with the tower at 1× and 0.1× the learning rate. The
+    // meta-action loss gives the tower a real gradient at step 1 (the flow loss does not reach the
+    // prefix while the expert's adaRMS gates are still at their zero init).
+    let step = |scale: &str| {
+        let sets = ["finetune=\"full\"", "steps=1", "meta_loss_weight=1.0", &format!("vision_lr_scale={scale}")];
+        let cfg = config_with(&data, &sets);
+        let init = pidrive_train::bc::initial_model(&cfg, &device).unwrap();
+        let run = tmp.path().join(format!("run-{scale}"));
+        train(&cfg, &run, false, None, false).unwrap();
+        let after = load_policy(&run, &device).unwrap().model;
+        let delta = |a: Vec<f32>, b: Vec<f32>| -> Vec<f64> { a.iter().zip(&b).map(|(x, y)| (y - x) as f64).collect() };
+        (
+            delta(values(init.vision.position_embedding.val()), values(after.vision.position_embedding.val())),
+            delta(values(init.projector.weight.val()), values(after.projector.weight.val())),
+        )
+    };
+    let (vision_full, projector_full) = step("1.0");
+    let (vision_tenth, projector_tenth) = step("0.1");
+    let norm = |v: &[f64]| v.iter().map(|x| x * x).sum::<f64>().sqrt();
+    assert!(norm(&vision_full) > 0.0, "the tower did not move at all");
+    // AdamW's first step is lr·g/(|g| + ε) plus the decoupled decay: linear in the learning rate.
+    let ratio = norm(&vision_tenth) / norm(&vision_full);
+    assert!((ratio - 0.1).abs() < 1e-2, "tower step ratio {ratio}, want 0.1");
+    assert_eq!(projector_full, projector_tenth, "the projector's step must not depend on the tower's rate");
 }
