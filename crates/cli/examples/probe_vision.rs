@@ -32,7 +32,8 @@ fn main() -> anyhow::Result<()> {
     let blank = vec![0u8; size * size * 3];
     let cfg = &policy.model.cfg;
     let noise: Vec<f32> = (0..n).flat_map(|i| pidrive_eval::clip_noise(0, i, 0, cfg.action_horizon * 2)).collect();
-    let run = |pick: &dyn Fn(usize) -> (usize, bool), drive: bool| -> anyhow::Result<(Vec<f32>, Tensor<3>)> {
+    type Run = (Vec<f32>, Tensor<3>, Tensor<4>);
+    let run = |pick: &dyn Fn(usize) -> (usize, bool), drive: bool| -> anyhow::Result<Run> {
         let inputs: Vec<PolicyInput> = (0..n)
             .map(|i| {
                 let (img, black) = pick(i);
@@ -46,12 +47,13 @@ fn main() -> anyhow::Result<()> {
         let obs = observation(&inputs, &policy.model, &policy.norm, &device)?;
         let prefix = policy.model.embed_prefix(&obs).embs;
         let eps = Tensor::<3>::from_data(TensorData::new(noise.clone(), [n, cfg.action_horizon, 2]), &device);
-        Ok((policy.model.sample_actions(&obs, eps, cfg.num_steps).try_into_vec_as()?, prefix))
+        let actions = policy.model.sample_actions(&obs, eps, cfg.num_steps).try_into_vec_as()?;
+        Ok((actions, prefix, obs.images[0].clone()))
     };
-    let (own, prefix) = run(&|i| (i, false), false)?;
-    let (black, _) = run(&|i| (i, true), false)?;
-    let (other, _) = run(&|i| ((i + 1) % n, false), false)?;
-    let (drive, _) = run(&|i| (i, false), true)?;
+    let (own, prefix, images) = run(&|i| (i, false), false)?;
+    let (black, ..) = run(&|i| (i, true), false)?;
+    let (other, ..) = run(&|i| ((i + 1) % n, false), false)?;
+    let (drive, ..) = run(&|i| (i, false), true)?;
     let diff = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y).abs() as f64).sum::<f64>() / a.len() as f64;
     let n_img = prefix.dims()[1] - cfg.max_tokens;
     // Spread of the prefix embeddings across clips: image tokens vs text tokens.
@@ -62,25 +64,12 @@ fn main() -> anyhow::Result<()> {
     };
     let [b, l, w] = prefix.dims();
     // The same ratio at each stage of the vision tower, for the clips' own images.
-    let images: Vec<f32> = (0..n)
-        .flat_map(|i| {
-            let rgb = &rgbs[i];
-            (0..3).flat_map(move |c| (0..size * size).map(move |px| rgb[px * 3 + c] as f32 / 255.0 * 2.0 - 1.0))
-        })
-        .collect();
-    let images = Tensor::<4>::from_data(TensorData::new(images, [n, 3, size, size]), &device);
     let v = &policy.model.vision;
-    let p = v.patch_size;
-    let (hp, c) = (size / p, v.patch_bias.dims()[0]);
-    let pixels: Tensor<3> =
-        images.clone().reshape([n, 3, hp, p, hp, p]).permute([0, 2, 4, 1, 3, 5]).reshape([n, hp * hp, 3 * p * p]);
+    let pixels: Tensor<3> = images.clone().reshape([n, 1, 3 * size * size]);
     println!("vision stages (variance across clips / mean square): pixels {:.4}", spread(pixels));
-    let patches: Tensor<6> = images.reshape([n, 3, hp, p, hp, p]);
-    let patches = patches.permute([0, 2, 4, 1, 3, 5]).reshape([n * hp * hp, 3 * p * p]);
-    let weight = v.patch_weight.val().reshape([c, 3 * p * p]).transpose();
-    let emb: Tensor<3> = (patches.matmul(weight) + v.patch_bias.val().unsqueeze_dim::<2>(0)).reshape([n, hp * hp, c]);
-    println!("  patch embedding {:.4}", spread(emb.clone()));
-    let mut x = emb + v.position_embedding.val().unsqueeze_dim::<3>(0);
+    let mut x = v.embed(images);
+    let position = v.position_embedding.val().unsqueeze_dim::<3>(0);
+    println!("  patch embedding {:.4}", spread(x.clone() - position));
     println!("  + position {:.4}", spread(x.clone()));
     for (i, layer) in v.layers.iter().enumerate() {
         x = layer.forward(x);

@@ -83,6 +83,21 @@ fn finished(run: &Path, steps: usize, config_toml: &str) -> Result<bool> {
         .is_some_and(|v| v["step"].as_u64() == Some(steps as u64)))
 }
 
+/// The `--set`s both post-training stages share: from the BC run, `steps` long, evaluated and
+/// checkpointed `evals` times on `eval_scenes` validation scenes.
+fn post_sets(bc: &Path, data: &Path, steps: usize, evals: usize, eval_scenes: usize, seed: u64) -> Vec<String> {
+    let every = (steps / evals).max(1);
+    vec![
+        format!("init={:?}", bc.display().to_string()),
+        format!("data={:?}", data.display().to_string()),
+        format!("steps={steps}"),
+        format!("seed={seed}"),
+        format!("eval_every={every}"),
+        format!("eval_scenes={eval_scenes}"),
+        format!("save_every={every}"),
+    ]
+}
+
 pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
     let plan = DemoPlan::new(quick);
     std::fs::create_dir_all(out)?;
@@ -143,15 +158,7 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
 
     let grpo = out.join("grpo");
     let grpo_started = std::time::Instant::now();
-    let sets = vec![
-        format!("init={:?}", bc.display().to_string()),
-        format!("data={:?}", data.display().to_string()),
-        format!("steps={}", plan.grpo_steps),
-        format!("seed={seed}"),
-        format!("eval_every={}", (plan.grpo_steps / 4).max(1)),
-        format!("eval_scenes={}", plan.val),
-        format!("save_every={}", (plan.grpo_steps / 4).max(1)),
-    ];
+    let sets = post_sets(&bc, &data, plan.grpo_steps, 4, plan.val, seed);
     let cfg = pidrive_train::grpo::GrpoConfig::resolve(None, &sets).map_err(anyhow::Error::msg)?;
     if finished(&grpo, plan.grpo_steps, &cfg.to_toml())? {
         eprintln!("[demo] reusing the finished GRPO run in {}", grpo.display());
@@ -173,16 +180,8 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
     let mut dpo_figures = Vec::new();
     for (name, lambda) in [("dpo", 0.0), ("dpo_anchored", DPO_ANCHOR)] {
         let run = out.join(name);
-        let sets = vec![
-            format!("init={:?}", bc.display().to_string()),
-            format!("data={:?}", data.display().to_string()),
-            format!("steps={}", plan.dpo_steps),
-            format!("seed={seed}"),
-            format!("anchor_lambda={lambda:?}"),
-            format!("eval_every={}", (plan.dpo_steps / 2).max(1)),
-            format!("eval_scenes={}", plan.val),
-            format!("save_every={}", (plan.dpo_steps / 2).max(1)),
-        ];
+        let mut sets = post_sets(&bc, &data, plan.dpo_steps, 2, plan.val, seed);
+        sets.push(format!("anchor_lambda={lambda:?}"));
         let cfg = pidrive_train::dpo::DpoConfig::resolve(None, &sets).map_err(anyhow::Error::msg)?;
         if finished(&run, plan.dpo_steps, &cfg.to_toml())? {
             eprintln!("[demo] reusing the finished {name} run in {}", run.display());

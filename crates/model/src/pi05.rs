@@ -326,12 +326,21 @@ impl Pi05 {
     /// Per-element flow-matching loss `(u − v)²`, `[B, H, D]`, for given noise and times (openpi
     /// convention). RL and DPO evaluate it on fixed (t, ε) draws.
     pub fn compute_loss(&self, obs: &Observation, actions: Tensor<3>, noise: Tensor<3>, t: &[f32]) -> Tensor<3> {
-        let [b, _, _] = actions.dims();
-        let tt = Tensor::<1>::from_data(TensorData::new(t.to_vec(), [b]), &self.device()).reshape([b, 1, 1]);
-        let x_t = noise.clone() * tt.clone() + actions.clone() * (tt.neg() + 1.0);
-        let u = noise - actions;
-        let (v, _) = self.forward_velocity(obs, x_t, t);
-        (u - v).square()
+        self.compute_loss_with_prefix(obs, actions, noise, t).0
+    }
+
+    /// `compute_loss` and the final-normed prefix outputs `[B, L, W]` of the same forward (what a
+    /// loss on the backbone's language head reads).
+    pub fn compute_loss_with_prefix(
+        &self,
+        obs: &Observation,
+        actions: Tensor<3>,
+        noise: Tensor<3>,
+        t: &[f32],
+    ) -> (Tensor<3>, Tensor<3>) {
+        let (x_t, u) = self.noisy_actions(actions, noise, t);
+        let (v, prefix) = self.forward_velocity(obs, x_t, t);
+        ((u - v).square(), prefix)
     }
 
     /// The flow-matching velocity and target on a cached prefix, for given actions, noise and
@@ -345,11 +354,16 @@ impl Pi05 {
         noise: Tensor<3>,
         t: &[f32],
     ) -> (Tensor<3>, Tensor<3>) {
+        let (x_t, u) = self.noisy_actions(actions, noise, t);
+        (self.denoise_step(cache, x_t, t), u)
+    }
+
+    /// The flow path at times `t` and its target (openpi): `x_t = t·ε + (1 − t)·a`, `u = ε − a`.
+    fn noisy_actions(&self, actions: Tensor<3>, noise: Tensor<3>, t: &[f32]) -> (Tensor<3>, Tensor<3>) {
         let [b, _, _] = actions.dims();
         let tt = Tensor::<1>::from_data(TensorData::new(t.to_vec(), [b]), &self.device()).reshape([b, 1, 1]);
         let x_t = noise.clone() * tt.clone() + actions.clone() * (tt.neg() + 1.0);
-        let u = noise - actions;
-        (self.denoise_step(cache, x_t, t), u)
+        (x_t, noise - actions)
     }
 
     /// Runs the backbone over the prefix once and keeps every layer's keys and values.

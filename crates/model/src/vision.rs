@@ -104,6 +104,15 @@ impl SiglipVision {
 
     /// Images `[B, 3, H, W]` in [−1, 1] → tokens `[B, N, C]`.
     pub fn forward(&self, images: Tensor<4>) -> Tensor<3> {
+        let mut x = self.embed(images);
+        for layer in &self.layers {
+            x = layer.forward(x);
+        }
+        self.post_layernorm.forward(x)
+    }
+
+    /// The encoder's input: patch embedding plus position embedding, `[B, N, C]`.
+    pub fn embed(&self, images: Tensor<4>) -> Tensor<3> {
         let [b, ch, h, w] = images.dims();
         let p = self.patch_size;
         let (hp, wp) = (h / p, w / p);
@@ -113,11 +122,7 @@ impl SiglipVision {
         let patches = patches.permute([0, 2, 4, 1, 3, 5]).reshape([b * hp * wp, ch * p * p]);
         let weight = self.patch_weight.val().reshape([c, ch * p * p]).transpose();
         let emb = patches.matmul(weight) + self.patch_bias.val().unsqueeze_dim::<2>(0);
-        let mut x: Tensor<3> = emb.reshape([b, hp * wp, c]) + self.position_embedding.val().unsqueeze_dim::<3>(0);
-        for layer in &self.layers {
-            x = layer.forward(x);
-        }
-        self.post_layernorm.forward(x)
+        emb.reshape([b, hp * wp, c]) + self.position_embedding.val().unsqueeze_dim::<3>(0)
     }
 
     pub fn export(&self, key: &str, out: &mut Export) {

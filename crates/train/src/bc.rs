@@ -44,15 +44,10 @@ pub fn batch_loss(
 ) -> Result<BatchLoss> {
     let obs = batch.observation(device);
     if draws <= 1 {
-        let (b, h, d) = (batch.batch_size(), batch.horizon, batch.action_dim);
-        let tt = Tensor::<1>::from_data(TensorData::new(batch.time.clone(), [b]), device).reshape([b, 1, 1]);
-        let (actions, noise) = (batch.actions(device), batch.noise(device));
-        let x_t = noise.clone() * tt.clone() + actions.clone() * (tt.neg() + 1.0);
-        let u = noise - actions;
-        let (v, prefix_out) = model.forward_velocity(&obs, x_t, &batch.time);
-        debug_assert_eq!(v.dims(), [b, h, d]);
+        let (loss, prefix_out) =
+            model.compute_loss_with_prefix(&obs, batch.actions(device), batch.noise(device), &batch.time);
         let meta = meta.then(|| meta_loss(model, prefix_out, batch, device));
-        return Ok(BatchLoss { flow: (u - v).square().mean(), meta });
+        return Ok(BatchLoss { flow: loss.mean(), meta });
     }
     anyhow::ensure!(!meta, "the meta-action loss needs flow_draws = 1");
     let (b, h, d) = (batch.batch_size(), batch.horizon, batch.action_dim);
@@ -66,21 +61,18 @@ pub fn batch_loss(
 }
 
 /// The noise `[draws·B, H, D]` and times `[draws·B]` of `batch_loss`, draw-major: the batch's
-/// own first, then `draws − 1` fresh draws from `rng` (openpi's time distribution).
+/// own first, then `draws − 1` fresh i.i.d. draws from `rng` (`FlowDraws::sample`, openpi's
+/// noise and time distributions).
 pub fn all_draws(
     batch: &HostBatch,
     draws: usize,
     time_beta: (f64, f64),
     rng: &mut rand_chacha::ChaCha8Rng,
 ) -> Result<(Vec<f32>, Vec<f32>)> {
-    use rand::distr::Distribution;
     let (b, h, d) = (batch.batch_size(), batch.horizon, batch.action_dim);
-    let beta = rand_distr::Beta::new(time_beta.0, time_beta.1).map_err(|e| anyhow::anyhow!("time beta: {e}"))?;
-    let mut noise = batch.noise.clone();
-    let mut time = batch.time.clone();
-    let extra = draws.saturating_sub(1);
-    noise.extend((0..extra * b * h * d).map(|_| -> f32 { rand_distr::StandardNormal.sample(rng) }));
-    time.extend((0..extra * b).map(|_| (beta.sample(rng) * 0.999 + 0.001) as f32));
+    let extra = crate::rollout::FlowDraws::sample(b, draws.saturating_sub(1), h * d, time_beta, rng)?;
+    let noise = batch.noise.iter().copied().chain(extra.noise).collect();
+    let time = batch.time.iter().copied().chain(extra.t).collect();
     Ok((noise, time))
 }
 

@@ -19,7 +19,6 @@ use pidrive_model::{Observation, Pi05Config};
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use rand_distr::{Beta, Distribution, StandardNormal};
 use std::path::Path;
 
 /// A sample in memory, image already at the model's resolution.
@@ -196,10 +195,9 @@ pub fn assemble(
         meta.push(meta_words(&p.sample).map(|w| vocab.id(w)));
     }
     let b = indices.len();
-    let noise: Vec<f32> = (0..b * h * d).map(|_| StandardNormal.sample(rng)).collect();
-    let beta = Beta::new(opts.time_beta.0, opts.time_beta.1).map_err(|e| anyhow::anyhow!("time beta: {e}"))?;
-    // openpi `sample_time`: Beta(1.5, 1)·0.999 + 0.001 (t = 1 is noise).
-    let time: Vec<f32> = (0..b).map(|_| (beta.sample(rng) * 0.999 + 0.001) as f32).collect();
+    // openpi `sample_noise` and `sample_time` (t = 1 is noise): one draw per sample.
+    let crate::rollout::FlowDraws { noise, t: time, .. } =
+        crate::rollout::FlowDraws::sample(b, 1, h * d, opts.time_beta, rng)?;
     Ok(HostBatch {
         images,
         image_size: s,
