@@ -69,7 +69,7 @@ enum Command {
         #[command(subcommand)]
         command: ImportCommand,
     },
-    /// Training: behavior cloning (`bc`).
+    /// Training: behavior cloning (`bc`), vision pre-training (`vision`), Flow-GRPO (`grpo`), Flow-DPO (`dpo`).
     Train {
         #[command(subcommand)]
         command: TrainCommand,
@@ -132,6 +132,15 @@ enum TrainCommand {
     /// Behavior cloning with the flow-matching loss (paper §3.1).
     Bc {
         /// Model and training preset: debug, tiny, small, pi05.
+        #[arg(long, default_value = "tiny")]
+        preset: String,
+        #[command(flatten)]
+        run: RunArgs,
+    },
+    /// Vision pre-training: SigLIP and the projector regress the scene labels (lane ahead, lead
+    /// vehicle) from the image; the written model is BC's `init_checkpoint`.
+    Vision {
+        /// Model preset: debug, tiny, small, pi05.
         #[arg(long, default_value = "tiny")]
         preset: String,
         #[command(flatten)]
@@ -215,6 +224,14 @@ fn main() -> Result<()> {
             let summary = pidrive_train::bc::train(&cfg, &out, resume, None, true)?;
             pidrive_viz::plot_losses(&out.join("metrics.jsonl"), &out)?;
             println!("{}", serde_json::to_string_pretty(&summary)?);
+        }
+        Command::Train { command: TrainCommand::Vision { preset, run: RunArgs { config, sets, out, resume } } } => {
+            let cfg = pidrive_train::vision::VisionConfig::resolve(&preset, config.as_deref(), &sets)
+                .map_err(anyhow::Error::msg)?;
+            let summary = pidrive_train::vision::train(&cfg, &out, resume, None, true)?;
+            pidrive_viz::plot_losses(&out.join("metrics.jsonl"), &out)?;
+            println!("{}", serde_json::to_string_pretty(&summary)?);
+            println!("model (BC's init_checkpoint): {}", pidrive_train::vision::model_path(&out)?.display());
         }
         Command::Train { command: TrainCommand::Grpo { init, data, run: RunArgs { config, sets, out, resume } } } => {
             let mut all = vec![format!("init={}", toml_string(&init))];

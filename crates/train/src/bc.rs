@@ -9,6 +9,7 @@ use burn::module::{Module, ModuleVisitor, Param};
 use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
 use indicatif::{ProgressBar, ProgressStyle};
+use pidrive_model::nn::Linear;
 use pidrive_model::prompt::{BuiltinVocab, Tokenizer};
 use pidrive_model::{Pi05, Weights};
 use std::io::Write;
@@ -27,6 +28,8 @@ const DRAWS_STREAM: u64 = 4;
 pub struct BatchLoss {
     pub flow: Tensor<1>,
     pub meta: Option<Tensor<1>>,
+    /// The backbone's outputs over the prefix `[B, L, W]` (one draw only), for `scene_loss`.
+    pub prefix_out: Option<Tensor<3>>,
 }
 
 /// Draw 0 is the batch's own (noise, time); the others come from `rng`. With more than one draw
@@ -46,8 +49,8 @@ pub fn batch_loss(
     if draws <= 1 {
         let (loss, prefix_out) =
             model.compute_loss_with_prefix(&obs, batch.actions(device), batch.noise(device), &batch.time);
-        let meta = meta.then(|| meta_loss(model, prefix_out, batch, device));
-        return Ok(BatchLoss { flow: loss.mean(), meta });
+        let meta = meta.then(|| meta_loss(model, prefix_out.clone(), batch, device));
+        return Ok(BatchLoss { flow: loss.mean(), meta, prefix_out: Some(prefix_out) });
     }
     anyhow::ensure!(!meta, "the meta-action loss needs flow_draws = 1");
     let (b, h, d) = (batch.batch_size(), batch.horizon, batch.action_dim);
@@ -57,7 +60,7 @@ pub fn batch_loss(
     let actions = batch.actions(device).repeat_dim(0, draws);
     let noise = Tensor::<3>::from_data(TensorData::new(noise, [draws * b, h, d]), device);
     let (v, u) = model.flow_on_cache(&cache, actions, noise, &time);
-    Ok(BatchLoss { flow: (v - u).square().mean(), meta: None })
+    Ok(BatchLoss { flow: (v - u).square().mean(), meta: None, prefix_out: None })
 }
 
 /// The noise `[draws·B, H, D]` and times `[draws·B]` of `batch_loss`, draw-major: the batch's
@@ -82,19 +85,9 @@ pub fn all_draws(
 /// the two 3-way cross-entropies, averaged over the batch. A direct perception signal for the
 /// vision tower and backbone, which the flow loss reaches only through the expert's attention.
 pub fn meta_loss(model: &Pi05, prefix_out: Tensor<3>, batch: &HostBatch, device: &Device) -> Tensor<1> {
-    let [b, l, w] = prefix_out.dims();
-    let n_text = batch.token_mask[0].len();
-    let n_image = l - n_text;
+    let b = batch.batch_size();
     let vocab = BuiltinVocab::new();
-    // Row of each sample's last valid text token in the flattened [B·L, W] outputs.
-    let rows: Vec<i64> = batch
-        .token_mask
-        .iter()
-        .enumerate()
-        .map(|(i, m)| (i * l + n_image + m.iter().rposition(|v| *v).unwrap_or(0)) as i64)
-        .collect();
-    let rows = Tensor::<1, Int>::from_data(TensorData::new(rows, [b]), device);
-    let hidden = prefix_out.reshape([b * l, w]).select(0, rows); // [B, W]
+    let hidden = last_prompt_token(prefix_out, batch, device);
     let mut total = Tensor::<1>::zeros([1], device);
     for (slot, words) in [crate::data::LATERAL_WORDS, crate::data::LONGITUDINAL_WORDS].iter().enumerate() {
         let word_ids: Vec<u32> = words.iter().map(|w| vocab.id(w)).collect();
@@ -112,6 +105,39 @@ pub fn meta_loss(model: &Pi05, prefix_out: Tensor<3>, batch: &HostBatch, device:
         total = total + (log_p * target).sum().neg().div_scalar(b as f64).reshape([1]);
     }
     total
+}
+
+/// The backbone's output at each sample's last valid prompt token (`Action:`, which sees the
+/// image and the whole prompt): `[B, W]` of the prefix outputs `[B, L, W]`.
+fn last_prompt_token(prefix_out: Tensor<3>, batch: &HostBatch, device: &Device) -> Tensor<2> {
+    let [b, l, w] = prefix_out.dims();
+    let n_image = l - batch.token_mask[0].len();
+    // Row of each sample's last valid text token in the flattened [B·L, W] outputs.
+    let rows: Vec<i64> = batch
+        .token_mask
+        .iter()
+        .enumerate()
+        .map(|(i, m)| (i * l + n_image + m.iter().rposition(|v| *v).unwrap_or(0)) as i64)
+        .collect();
+    let rows = Tensor::<1, Int>::from_data(TensorData::new(rows, [b]), device);
+    prefix_out.reshape([b * l, w]).select(0, rows)
+}
+
+/// The scene-label loss: a linear `head` on the last prompt token's output regresses the
+/// standardised `vision::scene_labels` (`labels`, `[B·7]`), mean squared error. Like
+/// `meta_loss` a π0.5-style perception target for the backbone, but of what only the camera
+/// shows (the lane ahead, the lead), so the backbone must gather it from the image tokens.
+pub fn scene_loss(
+    head: &Linear,
+    prefix_out: Tensor<3>,
+    batch: &HostBatch,
+    labels: &[f32],
+    device: &Device,
+) -> Tensor<1> {
+    let b = batch.batch_size();
+    let pred = head.forward(last_prompt_token(prefix_out, batch, device)); // [B, 7]
+    let target = Tensor::<2>::from_data(TensorData::new(labels.to_vec(), [b, labels.len() / b]), device);
+    (pred - target).square().mean()
 }
 
 /// Global L2 norm of all gradients, and scaling them in place (torch's `clip_grad_norm_`; burn's
@@ -159,7 +185,7 @@ pub fn take_grads<M: Module>(module: &M, grads: &mut GradientsParams) -> Gradien
 }
 
 /// Clips the gradients to `max_norm` (global) and returns the norm before clipping.
-pub fn clip_grad_norm(model: &Pi05, grads: &mut GradientsParams, max_norm: f64) -> f64 {
+pub fn clip_grad_norm<M: Module>(model: &M, grads: &mut GradientsParams, max_norm: f64) -> f64 {
     let mut v = GradNorm { grads, sum_sq: 0.0, scale: None };
     model.visit(&mut v);
     let norm = v.sum_sq.sqrt();
@@ -294,12 +320,33 @@ pub fn train(
     let samples: Vec<_> = train_data.iter().map(|p| p.sample.clone()).collect();
     let norm = ModelNorm::fit(&samples).context("normalisation stats of the train split")?;
 
+    // The scene-label targets (standardised over the train split) and their head.
+    let scene = if cfg.scene_loss_weight > 0.0 {
+        let raw = train_data
+            .iter()
+            .map(|p| {
+                crate::vision::scene_labels(&p.sample)
+                    .with_context(|| format!("{}: no lane to label", p.sample.clip_id))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let stats = crate::vision::SceneStats::fit(&raw)?;
+        Some(raw.iter().map(|l| stats.standardise(l)).collect::<Vec<_>>())
+    } else {
+        None
+    };
+    let mut scene_head = match scene {
+        Some(_) => Some(crate::vision::scene_head(cfg.seed, mcfg.paligemma.width, &device)?),
+        None => None,
+    };
     let mut model = initial_model(cfg, &device)?;
     let mut optim = optimizer(cfg);
     let mut state = TrainState { step: 0, best_eval_loss: None, best_step: None };
     let metrics = run.join("metrics.jsonl");
     if resume && let Some(dir) = checkpoint::latest(run)? {
         (model, optim, state) = checkpoint::restore(&dir, cfg, model, optim)?;
+        if let Some(head) = scene_head.take() {
+            scene_head = Some(crate::vision::load_head(head, &dir)?);
+        }
         // Metrics after the checkpoint belong to the lost part of the run.
         truncate_metrics(&metrics, state.step)?;
     } else {
@@ -358,18 +405,33 @@ pub fn train(
             )?;
             let loss_value = losses.flow.clone().into_scalar::<f32>() as f64;
             let meta_value = losses.meta.as_ref().map(|m| m.clone().into_scalar::<f32>() as f64);
-            let loss = match losses.meta {
+            let mut loss = match losses.meta {
                 Some(m) => losses.flow + m.mul_scalar(cfg.meta_loss_weight),
                 None => losses.flow,
             };
+            let mut scene_value = None;
+            if let (Some(head), Some(table), Some(prefix_out)) = (&scene_head, &scene, losses.prefix_out) {
+                let idx = batch_indices(train_data.len(), cfg.batch_size, cfg.seed, step);
+                let labels: Vec<f32> = idx.iter().flat_map(|&i| table[i]).collect();
+                let l = scene_loss(head, prefix_out, &batch, &labels, &device);
+                scene_value = Some(l.clone().into_scalar::<f32>() as f64);
+                loss = loss + l.mul_scalar(cfg.scene_loss_weight);
+            }
             anyhow::ensure!(
                 loss_value.is_finite(),
                 "step {step}: the training loss is {loss_value}; stopping (the last good checkpoint is kept under {})",
                 run.display()
             );
-            let mut grads = GradientsParams::from_grads(loss.backward(), &model);
+            let mut raw_grads = loss.backward();
+            let head_grads = scene_head.as_ref().map(|h| GradientsParams::from_module(&mut raw_grads, h));
+            let mut grads = GradientsParams::from_grads(raw_grads, &model);
             let grad_norm = clip_grad_norm(&model, &mut grads, cfg.grad_clip_norm);
             let lr = cfg.lr_at(step);
+            // The head is clipped on its own (it is not part of the policy).
+            if let (Some(head), Some(mut g)) = (scene_head.take(), head_grads) {
+                clip_grad_norm(&head, &mut g, cfg.grad_clip_norm);
+                scene_head = Some(optim.step(lr, head, g));
+            }
             if cfg.vision_lr_scale == 1.0 {
                 model = optim.step(lr, model, grads);
             } else {
@@ -382,7 +444,7 @@ pub fn train(
             let sps = batch.batch_size() as f64 / t.elapsed().as_secs_f64();
             append_jsonl(
                 &metrics,
-                &serde_json::json!({"step": state.step, "train/loss": loss_value, "train/meta_loss": meta_value, "lr": lr, "grad_norm": grad_norm, "samples_per_s": sps}),
+                &serde_json::json!({"step": state.step, "train/loss": loss_value, "train/meta_loss": meta_value, "train/scene_loss": scene_value, "lr": lr, "grad_norm": grad_norm, "samples_per_s": sps}),
             )?;
             bar.set_position(state.step as u64);
             bar.set_message(format!("{loss_value:.4}"));
@@ -398,7 +460,10 @@ pub fn train(
                 }
             }
             if state.step.is_multiple_of(cfg.save_every) || state.step == end || improved {
-                let dir = checkpoint::save(run, &model, &optim, state.step, &state, &cfg.to_toml(), norm)?;
+                let dir =
+                    checkpoint::save_with(run, &model, &optim, state.step, &state, &cfg.to_toml(), norm, |dir| {
+                        scene_head.as_ref().map_or(Ok(()), |h| crate::vision::save_head(h, dir))
+                    })?;
                 if improved {
                     checkpoint::mark_best(run, &dir)?;
                 }

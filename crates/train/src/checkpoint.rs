@@ -51,6 +51,22 @@ pub fn save(
     config_toml: &str,
     norm: &ModelNorm,
 ) -> Result<PathBuf> {
+    save_with(run, model, optim, step, state, config_toml, norm, |_| Ok(()))
+}
+
+/// `save`, with `extra` writing a trainer's own files into the checkpoint before it is renamed
+/// into place (vision pre-training: its regression head).
+#[allow(clippy::too_many_arguments)]
+pub fn save_with(
+    run: &Path,
+    model: &Pi05,
+    optim: &ModuleOptimizer,
+    step: usize,
+    state: &impl Serialize,
+    config_toml: &str,
+    norm: &ModelNorm,
+    extra: impl FnOnce(&Path) -> Result<()>,
+) -> Result<PathBuf> {
     let dir = run.join("checkpoints");
     std::fs::create_dir_all(&dir)?;
     let name = checkpoint_name(step);
@@ -60,6 +76,7 @@ pub fn save(
     }
     std::fs::create_dir_all(&tmp)?;
     write_files(&tmp, model, Some(optim), state, config_toml, norm)?;
+    extra(&tmp)?;
     let done = dir.join(&name);
     if done.exists() {
         std::fs::remove_dir_all(&done)?;

@@ -61,6 +61,10 @@ pub struct TrainConfig {
     /// The SigLIP tower's learning rate as a fraction of `lr` (warm-up and decay included).
     #[serde(default = "one")]
     pub vision_lr_scale: f64,
+    /// Weight of the scene-label loss of the backbone (`bc::scene_loss`: a linear head on the
+    /// last prompt token regresses `vision::scene_labels`); 0 turns it off (openpi's BC has none).
+    #[serde(default)]
+    pub scene_loss_weight: f64,
 }
 
 fn one() -> f64 {
@@ -107,6 +111,7 @@ impl TrainConfig {
             meta_loss_weight: 0.0,
             freeze_vision: false,
             vision_lr_scale: 1.0,
+            scene_loss_weight: 0.0,
         };
         Ok(match name {
             "debug" => {
@@ -148,6 +153,12 @@ impl TrainConfig {
         }
         if self.meta_loss_weight > 0.0 && self.flow_draws > 1 {
             return bad("meta_loss_weight needs flow_draws = 1");
+        }
+        if !(self.scene_loss_weight >= 0.0 && self.scene_loss_weight.is_finite()) {
+            return bad("scene_loss_weight must be a non-negative number");
+        }
+        if self.scene_loss_weight > 0.0 && self.flow_draws > 1 {
+            return bad("scene_loss_weight needs flow_draws = 1");
         }
         if !(self.vision_lr_scale > 0.0 && self.vision_lr_scale.is_finite()) {
             return bad("vision_lr_scale must be positive (freeze_vision = true stops the tower)");
@@ -217,7 +228,13 @@ pub fn layered<T: Serialize + serde::de::DeserializeOwned>(
             .map(|t: toml::Table| t["x"].clone())
             .unwrap_or(toml::Value::String(v.to_string()));
         let table = value.as_table_mut().expect("config is a table");
-        if !table.contains_key(k) {
+        // An optional key that is unset (`init_checkpoint`) is absent from the table: known iff
+        // the config accepts it.
+        let mut probe = table.clone();
+        probe.insert(k.to_string(), parsed.clone());
+        let unknown =
+            matches!(toml::Value::Table(probe).try_into::<T>(), Err(e) if e.to_string().contains("unknown field"));
+        if !table.contains_key(k) && unknown {
             return Err(format!(
                 "--set {k}: unknown key (known: {})",
                 table.keys().cloned().collect::<Vec<_>>().join(", ")
@@ -248,6 +265,9 @@ mod tests {
         let c = TrainConfig::resolve("tiny", Some(&file), &["lr=0.25".into(), "data=\"/d\"".into()]).unwrap();
         assert_eq!((c.steps, c.lr, c.data.to_str().unwrap()), (50, 0.25, "/d"));
         assert!(TrainConfig::resolve("tiny", None, &["nope=1".into()]).unwrap_err().contains("unknown key"));
+        // An optional key the preset leaves unset can be set.
+        let c2 = TrainConfig::resolve("tiny", None, &["init_checkpoint=\"/m.safetensors\"".into()]).unwrap();
+        assert_eq!(c2.init_checkpoint.as_deref(), Some(Path::new("/m.safetensors")));
         assert!(TrainConfig::resolve("tiny", None, &["lr=-1".into()]).is_err());
         // Round trip through the saved form.
         let back: TrainConfig = toml::from_str(&c.to_toml()).unwrap();

@@ -2,7 +2,7 @@
 //! from shards), `bc` (behavior cloning), `grpo` (Flow-GRPO), `rollout` (candidates, rewards and the
 //! flow-loss surrogate shared by GRPO and DPO), `dpo` (the Flow-DPO ablation) and `judge`
 //! (its preference judges and their on-disk cache), `checkpoint` (atomic checkpoints, exact resume, policy
-//! loading).
+//! loading), `vision` (pre-training the vision tower on scene labels).
 pub mod bc;
 pub mod checkpoint;
 pub mod config;
@@ -11,5 +11,6 @@ pub mod dpo;
 pub mod grpo;
 pub mod judge;
 pub mod rollout;
+pub mod vision;
 
 pub use config::TrainConfig;

@@ -56,12 +56,14 @@ fn two_steps_then_resume_to_four_equals_four_straight() {
 }
 
 /// The same with the from-scratch options: the meta-action loss and a frozen vision tower (full
-/// fine-tune, so freezing is what keeps SigLIP fixed), and with two flow draws per sample.
+/// fine-tune, so freezing is what keeps SigLIP fixed), two flow draws per sample, the tower's
+/// own learning rate, and the scene-label loss (its head resumes too).
 #[test]
 fn resume_is_exact_with_the_meta_loss_frozen_vision_and_flow_draws() {
     resume_is_exact(&["finetune=\"full\"", "meta_loss_weight=0.5", "freeze_vision=true"]);
     resume_is_exact(&["flow_draws=2", "state_token_init=\"random\""]);
     resume_is_exact(&["finetune=\"full\"", "vision_lr_scale=0.1"]);
+    resume_is_exact(&["finetune=\"full\"", "freeze_vision=true", "scene_loss_weight=0.5"]);
 }
 
 fn resume_is_exact(extra: &[&str]) {

@@ -1,6 +1,6 @@
 //! The BC losses on the `debug` preset: several flow draws on one prefix are the plain loss of
 //! the repeated batch; the meta-action head's loss has its closed form at uniform logits and
-//! trains the vision tower, not the expert.
+//! trains the vision tower, not the expert; the scene-label loss reads the backbone, never the expert.
 
 #[allow(dead_code)] // the fixtures the other post-training tests use
 mod common;
@@ -124,4 +124,35 @@ fn meta_words_name_where_the_car_goes_and_how_its_speed_changes() {
     // Just past each threshold.
     set(&mut s, -1.4, -0.41);
     assert_eq!(meta_words(&s), ["straight", "stop"]);
+}
+
+#[test]
+fn the_scene_loss_regresses_the_labels_from_the_backbone_and_never_trains_the_expert() {
+    let tmp = tempfile::tempdir().unwrap();
+    common::dataset(tmp.path());
+    let device = Device::flex().autodiff();
+    let m = model(&device);
+    let b = batch(&m, tmp.path());
+    let losses = batch_loss(&m, &b, 1, false, (1.5, 1.0), &mut step_rng(0, 4, 0), &device).unwrap();
+    let prefix_out = losses.prefix_out.expect("one draw keeps the prefix outputs");
+    let head = pidrive_train::vision::scene_head(0, m.cfg.paligemma.width, &device).unwrap();
+    // With a zero head the loss is the mean square of the targets.
+    let zero = pidrive_model::nn::Linear {
+        weight: burn::module::Param::from_tensor(head.weight.val().zeros_like()),
+        bias: None,
+        lora: None,
+    };
+    let labels: Vec<f32> = (0..b.batch_size() * 7).map(|i| (i % 5) as f32 - 2.0).collect();
+    let want = labels.iter().map(|v| v * v).sum::<f32>() / labels.len() as f32;
+    let at_zero = pidrive_train::bc::scene_loss(&zero, prefix_out.clone(), &b, &labels, &device).into_scalar::<f32>();
+    assert!((at_zero - want).abs() < 1e-5, "{at_zero} vs {want}");
+
+    let loss = pidrive_train::bc::scene_loss(&head, prefix_out, &b, &labels, &device);
+    let grads = GradientsParams::from_grads(loss.backward(), &m);
+    let mass2 = |p: &burn::module::Param<Tensor<2>>| {
+        grads.get::<2>(p.id).map_or(0.0, |g| g.abs().sum().into_scalar::<f32>() as f64)
+    };
+    assert!(mass2(&m.projector.weight) > 0.0 && mass2(&m.backbone.layers[0].q_proj.weight) > 0.0);
+    assert_eq!(mass2(&m.action_in_proj.weight), 0.0);
+    assert_eq!(mass2(&m.expert.layers[0].gate_proj.weight), 0.0);
 }

@@ -1,0 +1,433 @@
+//! Vision pre-training on scene labels: `pidrive train vision`.
+//!
+//! The paper starts BC from `pi05_base`, whose SigLIP tower comes from PaliGemma's web-scale
+//! pre-training and already reads roads and cars. A from-scratch `tiny` tower has no such start:
+//! trained by the flow loss alone it collapses to near-constant tokens within the warm-up, and
+//! frozen at its random init it keeps the image but BC does not learn to read it in 1,300 steps
+//! (docs/results/bc-camera-2026-12-12.md). This stage is our stand-in for that pre-training:
+//! the tower and the projector learn to regress what a front camera shows and the ego state does
+//! not — where the lane goes 10–60 m ahead and whether (and how far ahead) a vehicle is in it —
+//! from the image alone through a linear head on the mean of the image tokens. The head is
+//! discarded; the checkpoint is a whole π0.5 model in the LeRobot layout (the rest at its
+//! structural init), which BC takes as `init_checkpoint`.
+//!
+//! The labels come from each sample's scene context (`SceneContext::lane_reference`, or the
+//! route where a sample has none, and `agents`), in the ego frame at t0. Synthetic clips carry
+//! them; imported PhysicalAI-AV clips carry only what the importer derived (README).
+
+use crate::bc::{append_jsonl, clip_grad_norm, initial_model, optimizer_with, truncate_metrics};
+use crate::checkpoint::{self, TrainState};
+use crate::config::{TrainConfig, layered, warmup_cosine};
+use crate::data::{Prepared, batch_indices, load_split};
+use anyhow::{Context, Result};
+use burn::module::Module;
+use burn::optim::GradientsParams;
+use burn::prelude::*;
+use indicatif::{ProgressBar, ProgressStyle};
+use pidrive_core::geometry::Vec2;
+use pidrive_core::sample::Sample;
+use pidrive_model::nn::Linear;
+use pidrive_model::policy::ModelNorm;
+use pidrive_model::{Pi05, Weights};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// The regression targets, in this order.
+pub const SCENE_LABELS: [&str; 7] =
+    ["lane_y_10m", "lane_y_20m", "lane_y_30m", "lane_y_40m", "lane_y_60m", "lead_present", "lead_distance_m"];
+
+/// An agent (of any kind) counts as the lead when its centre is within this lateral distance of the lane's
+/// centre line and 0–`LEAD_RANGE_M` ahead along it.
+const LEAD_LATERAL_M: f64 = 2.0;
+/// Farther leads (and none) read as this distance.
+pub const LEAD_RANGE_M: f64 = 80.0;
+
+/// What the camera sees and the state does not: the lane centre's lateral offset (m, left
+/// positive) at 10, 20, 30, 40 and 60 m of arc ahead of the point nearest the ego, whether an
+/// agent is in the lane ahead at t0 (0/1), and the nearest one's distance along the lane (capped at
+/// `LEAD_RANGE_M`). The lane is `lane_reference`, else the route; `None` when neither has two
+/// points.
+pub fn scene_labels(sample: &Sample) -> Option<[f32; 7]> {
+    let scene = &sample.scene;
+    let lane = scene.lane_reference.as_ref().filter(|l| l.points.len() >= 2).unwrap_or(&scene.route);
+    if lane.points.len() < 2 {
+        return None;
+    }
+    let s0 = lane.project(Vec2::new(0.0, 0.0)).s_m;
+    let mut out = [0.0f32; 7];
+    for (o, ahead) in out.iter_mut().zip([10.0, 20.0, 30.0, 40.0, 60.0]) {
+        *o = lane.point_at(s0 + ahead).0.y as f32;
+    }
+    let lead = scene
+        .agents
+        .iter()
+        .filter_map(|a| {
+            let p = a.pose_at(0.0);
+            let proj = lane.project(p.position());
+            let ahead = proj.s_m - s0;
+            (ahead > 0.0 && ahead <= LEAD_RANGE_M && proj.d_m.abs() < LEAD_LATERAL_M).then_some(ahead)
+        })
+        .fold(None, |best: Option<f64>, d| Some(best.map_or(d, |b| b.min(d))));
+    out[5] = lead.is_some() as u8 as f32;
+    out[6] = lead.unwrap_or(LEAD_RANGE_M) as f32;
+    Some(out)
+}
+
+/// Per-label mean and standard deviation over the train split (the loss is on standardised labels).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SceneStats {
+    pub names: Vec<String>,
+    pub mean: Vec<f64>,
+    pub std: Vec<f64>,
+}
+
+impl SceneStats {
+    pub fn fit(labels: &[[f32; 7]]) -> Result<Self> {
+        anyhow::ensure!(labels.len() >= 2, "scene statistics need at least two labelled samples");
+        let n = labels.len() as f64;
+        let mean: Vec<f64> = (0..7).map(|j| labels.iter().map(|l| l[j] as f64).sum::<f64>() / n).collect();
+        let std = (0..7)
+            .map(|j| (labels.iter().map(|l| (l[j] as f64 - mean[j]).powi(2)).sum::<f64>() / n).sqrt().max(1e-3))
+            .collect();
+        Ok(Self { names: SCENE_LABELS.iter().map(|s| s.to_string()).collect(), mean, std })
+    }
+
+    pub fn standardise(&self, l: &[f32; 7]) -> [f32; 7] {
+        std::array::from_fn(|j| ((l[j] as f64 - self.mean[j]) / self.std[j]) as f32)
+    }
+}
+
+/// `pidrive train vision`'s configuration (preset → TOML file → `--set`, saved with every checkpoint).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VisionConfig {
+    /// Model preset; the whole model is written, only the tower and projector train.
+    pub preset: String,
+    pub data: PathBuf,
+    pub seed: u64,
+    pub steps: usize,
+    pub batch_size: usize,
+    pub lr: f64,
+    pub warmup_steps: usize,
+    pub final_lr_fraction: f64,
+    pub weight_decay: f64,
+    pub beta1: f64,
+    pub beta2: f64,
+    pub grad_clip_norm: f64,
+    pub eval_every: usize,
+    /// Validation batches per evaluation.
+    pub eval_batches: usize,
+    pub save_every: usize,
+    /// Weight of the image tokens' constant share in the loss (`constant_share`).
+    pub center_weight: f64,
+    /// The state-bin token rows of the written model (`TrainConfig::state_token_init`): BC from
+    /// this checkpoint keeps them.
+    pub state_token_init: String,
+}
+
+impl VisionConfig {
+    pub fn preset(name: &str) -> Result<Self, String> {
+        let bc = TrainConfig::preset(name)?;
+        let base = Self {
+            preset: name.into(),
+            data: bc.data,
+            seed: 0,
+            steps: 1500,
+            batch_size: 32,
+            lr: 1e-3,
+            warmup_steps: 100,
+            final_lr_fraction: 0.1,
+            weight_decay: 1e-4,
+            beta1: 0.9,
+            beta2: 0.95,
+            grad_clip_norm: 1.0,
+            eval_every: 250,
+            eval_batches: 4,
+            save_every: 500,
+            center_weight: 1.0,
+            state_token_init: bc.state_token_init,
+        };
+        Ok(match name {
+            "debug" => {
+                Self { steps: 4, batch_size: 2, warmup_steps: 1, eval_every: 2, eval_batches: 1, save_every: 2, ..base }
+            }
+            _ => base,
+        })
+    }
+
+    pub fn resolve(preset: &str, file: Option<&Path>, sets: &[String]) -> Result<Self, String> {
+        let cfg: Self = layered(&Self::preset(preset)?, file, sets)?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        let bc = self.model_start();
+        bc.validate()?;
+        if self.steps == 0 || self.batch_size == 0 || self.eval_every == 0 || self.save_every == 0 {
+            return Err("steps, batch_size, eval_every and save_every must be positive".into());
+        }
+        if !(self.lr > 0.0 && self.lr.is_finite()) {
+            return Err("lr must be positive".into());
+        }
+        if !(self.center_weight >= 0.0 && self.center_weight.is_finite()) {
+            return Err("center_weight must be a non-negative number".into());
+        }
+        Ok(())
+    }
+
+    /// The BC config whose `initial_model` this stage starts from.
+    fn model_start(&self) -> TrainConfig {
+        TrainConfig {
+            seed: self.seed,
+            state_token_init: self.state_token_init.clone(),
+            data: self.data.clone(),
+            ..TrainConfig::preset(&self.preset).expect("validated preset")
+        }
+    }
+
+    pub fn lr_at(&self, step: usize) -> f64 {
+        warmup_cosine(self.lr, self.warmup_steps, self.steps, self.final_lr_fraction, step)
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("config serialises")
+    }
+}
+
+/// The model and the regression head trained together.
+#[derive(Module, Debug)]
+pub struct ScenePretrainer {
+    pub model: Pi05,
+    /// `[N·W] → [7]` on the image tokens (a linear read-out per token position).
+    pub head: Linear,
+}
+
+impl ScenePretrainer {
+    /// Standardised label predictions `[B, 7]` from images `[B, 3, S, S]` in [−1, 1], and the
+    /// image tokens' constant share (`constant_share`).
+    pub fn forward(&self, images: Tensor<4>) -> (Tensor<2>, Tensor<1>) {
+        let tokens = self.model.projector.forward(self.model.vision.forward(images)); // [B, N, W]
+        let [b, n, w] = tokens.dims();
+        let share = constant_share(tokens.clone());
+        (self.head.forward(tokens.reshape([b, n * w])), share)
+    }
+}
+
+/// How much of the image tokens is the same for every image: the squared norm of their mean
+/// over the batch (per position and channel) over their mean squared norm, in [0, 1]. The
+/// backbone RMS-normalises each token, so a large shared part shrinks the part that tells
+/// images apart; the loss adds `center_weight` × this.
+pub fn constant_share(tokens: Tensor<3>) -> Tensor<1> {
+    let mean = tokens.clone().mean_dim(0); // [1, N, W]
+    mean.square().sum() / tokens.square().mean_dim(0).sum().add_scalar(1e-12)
+}
+
+/// A fresh linear head `[d_in] → [7]` (seeded; its parameter ids are its own).
+pub fn scene_head(seed: u64, d_in: usize, device: &Device) -> Result<Linear> {
+    Ok(Linear::new(&Weights::random(seed ^ 0x5ce7e, device).root().pp("scene_head"), d_in, 7, true)?)
+}
+
+/// Writes a scene head into a checkpoint directory (`scene_head.bpk`, for resume).
+pub fn save_head(head: &Linear, dir: &Path) -> Result<()> {
+    head.clone().save_file(dir.join("scene_head.bpk")).map_err(|e| anyhow::anyhow!("saving the scene head: {e:?}"))
+}
+
+/// Loads a checkpoint's scene head into `head` (same shape).
+pub fn load_head(head: Linear, dir: &Path) -> Result<Linear> {
+    head.try_load_file(dir.join("scene_head.bpk")).map_err(|e| anyhow::anyhow!("loading the scene head: {e:?}"))
+}
+
+/// Images `[B, 3, S, S]` in [−1, 1] and standardised labels `[B, 7]` of `indices`.
+fn batch(data: &[Prepared], labels: &[[f32; 7]], indices: &[usize], size: usize) -> (Vec<f32>, Vec<f32>) {
+    let mut images = Vec::with_capacity(indices.len() * 3 * size * size);
+    let mut y = Vec::with_capacity(indices.len() * 7);
+    for &i in indices {
+        let rgb = &data[i].rgb;
+        for c in 0..3 {
+            images.extend((0..size * size).map(|px| rgb[px * 3 + c] as f32 / 255.0 * 2.0 - 1.0));
+        }
+        y.extend_from_slice(&labels[i]);
+    }
+    (images, y)
+}
+
+fn tensors(images: Vec<f32>, y: Vec<f32>, size: usize, device: &Device) -> (Tensor<4>, Tensor<2>) {
+    let b = y.len() / 7;
+    (
+        Tensor::from_data(TensorData::new(images, [b, 3, size, size]), device),
+        Tensor::from_data(TensorData::new(y, [b, 7]), device),
+    )
+}
+
+/// Loads a split with its standardised labels (samples without a lane are skipped).
+fn labelled(dir: &Path, split: &str, size: usize, limit: Option<usize>) -> Result<(Vec<Prepared>, Vec<[f32; 7]>)> {
+    let mut data = load_split(dir, split, size, limit)?;
+    let mut labels = Vec::with_capacity(data.len());
+    data.retain(|p| match scene_labels(&p.sample) {
+        Some(l) => {
+            labels.push(l);
+            true
+        }
+        None => false,
+    });
+    anyhow::ensure!(!data.is_empty(), "no sample of split {split:?} has a lane or route to label");
+    Ok((data, labels))
+}
+
+/// Validation loss (mean squared error on standardised labels) and R² per label.
+fn evaluate(
+    p: &ScenePretrainer,
+    data: &[Prepared],
+    labels: &[[f32; 7]],
+    cfg: &VisionConfig,
+    device: &Device,
+) -> (f64, [f64; 7]) {
+    let size = p.model.cfg.vision.image_size;
+    let n = (cfg.eval_batches * cfg.batch_size).min(data.len());
+    let (mut pred, mut truth) = (Vec::with_capacity(n * 7), Vec::with_capacity(n * 7));
+    for chunk in (0..n).collect::<Vec<_>>().chunks(cfg.batch_size) {
+        let (images, y) = batch(data, labels, chunk, size);
+        let (images, _) = tensors(images, y.clone(), size, device);
+        pred.extend(p.forward(images).0.into_data().try_to_vec::<f32>().expect("f32 predictions"));
+        truth.extend(y);
+    }
+    let mse = pred.iter().zip(&truth).map(|(a, b)| ((a - b) as f64).powi(2)).sum::<f64>() / pred.len() as f64;
+    let r2 = std::array::from_fn(|j| {
+        let col = |v: &[f32]| v.iter().skip(j).step_by(7).map(|&x| x as f64).collect::<Vec<_>>();
+        let (p, t) = (col(&pred), col(&truth));
+        let m = t.iter().sum::<f64>() / t.len() as f64;
+        let ss_tot: f64 = t.iter().map(|x| (x - m).powi(2)).sum();
+        let ss_res: f64 = p.iter().zip(&t).map(|(a, b)| (a - b).powi(2)).sum();
+        if ss_tot > 0.0 { 1.0 - ss_res / ss_tot } else { f64::NAN }
+    });
+    (mse, r2)
+}
+
+/// The written model of a finished (or stopped) run: the whole π0.5 in the LeRobot layout, the
+/// `init_checkpoint` of BC.
+pub fn model_path(run: &Path) -> Result<PathBuf> {
+    let dir = checkpoint::latest(run)?.with_context(|| format!("{} has no checkpoint", run.display()))?;
+    Ok(dir.join("model.safetensors"))
+}
+
+/// Runs (or resumes) vision pre-training into `run`; `stop_after` ends early (tests).
+pub fn train(
+    cfg: &VisionConfig,
+    run: &Path,
+    resume: bool,
+    stop_after: Option<usize>,
+    show_progress: bool,
+) -> Result<crate::bc::TrainSummary> {
+    let started = Instant::now();
+    std::fs::create_dir_all(run)?;
+    let device = Device::flex().autodiff();
+    let start = cfg.model_start();
+    let size = start.model_config().vision.image_size;
+    let (train_data, raw_labels) = labelled(&cfg.data, "train", size, None)?;
+    let (val_data, val_raw) = labelled(&cfg.data, "val", size, Some(cfg.eval_batches * cfg.batch_size))?;
+    let stats = SceneStats::fit(&raw_labels)?;
+    let labels: Vec<[f32; 7]> = raw_labels.iter().map(|l| stats.standardise(l)).collect();
+    let val_labels: Vec<[f32; 7]> = val_raw.iter().map(|l| stats.standardise(l)).collect();
+    let samples: Vec<_> = train_data.iter().map(|p| p.sample.clone()).collect();
+    let norm = ModelNorm::fit(&samples).context("normalisation stats of the train split")?;
+
+    let model = initial_model(&start, &device)?;
+    let vc = &model.cfg.vision;
+    let head = scene_head(cfg.seed, (vc.image_size / vc.patch_size).pow(2) * model.cfg.paligemma.width, &device)?;
+    let mut p = ScenePretrainer { model, head };
+    let mut optim = optimizer_with(cfg.beta1, cfg.beta2, cfg.weight_decay);
+    let mut state = TrainState { step: 0, best_eval_loss: None, best_step: None };
+    let metrics = run.join("metrics.jsonl");
+    if resume && let Some(dir) = checkpoint::latest(run)? {
+        let (model, o, s) = checkpoint::restore(&dir, cfg, p.model, optim)?;
+        let head = load_head(p.head, &dir)?;
+        (p, optim, state) = (ScenePretrainer { model, head }, o, s);
+        truncate_metrics(&metrics, state.step)?;
+    } else {
+        let _ = std::fs::remove_file(&metrics);
+    }
+    std::fs::write(run.join("config.toml"), cfg.to_toml())?;
+    std::fs::write(run.join("scene_stats.json"), serde_json::to_string_pretty(&stats)?)?;
+
+    let end = stop_after.map_or(cfg.steps, |s| s.min(cfg.steps));
+    let bar = if show_progress { ProgressBar::new(cfg.steps as u64) } else { ProgressBar::hidden() };
+    bar.set_style(
+        ProgressStyle::with_template("vision {bar:40} {pos}/{len} steps  loss {msg}  eta {eta}").expect("template"),
+    );
+    bar.set_position(state.step as u64);
+    let mut last_loss = f64::NAN;
+    for step in state.step..end {
+        let t = Instant::now();
+        let idx = batch_indices(train_data.len(), cfg.batch_size, cfg.seed, step);
+        let (images, y) = batch(&train_data, &labels, &idx, size);
+        let (images, y) = tensors(images, y, size, &device);
+        let (pred, share) = p.forward(images);
+        let mse = (pred - y).square().mean();
+        let share_value = share.clone().into_scalar::<f32>() as f64;
+        let loss = mse.clone() + share.mul_scalar(cfg.center_weight);
+        let loss_value = mse.into_scalar::<f32>() as f64;
+        anyhow::ensure!(
+            loss_value.is_finite(),
+            "step {step}: the training loss is {loss_value}; stopping (the last good checkpoint is kept under {})",
+            run.display()
+        );
+        let mut grads = GradientsParams::from_grads(loss.backward(), &p);
+        let grad_norm = clip_grad_norm(&p, &mut grads, cfg.grad_clip_norm);
+        let lr = cfg.lr_at(step);
+        p = optim.step(lr, p, grads);
+        state.step = step + 1;
+        last_loss = loss_value;
+        let sps = idx.len() as f64 / t.elapsed().as_secs_f64();
+        append_jsonl(
+            &metrics,
+            &serde_json::json!({"step": state.step, "train/loss": loss_value, "train/constant_share": share_value, "lr": lr, "grad_norm": grad_norm, "samples_per_s": sps}),
+        )?;
+        bar.set_position(state.step as u64);
+        bar.set_message(format!("{loss_value:.4}"));
+        let mut improved = false;
+        if state.step.is_multiple_of(cfg.eval_every) || state.step == cfg.steps {
+            let (e, r2) = evaluate(&p.valid(), &val_data, &val_labels, cfg, &device.clone().without_autodiff());
+            let mut row = serde_json::json!({"step": state.step, "eval/loss": e});
+            for (name, v) in SCENE_LABELS.iter().zip(r2) {
+                row[format!("eval/r2/{name}")] = serde_json::json!(v);
+            }
+            append_jsonl(&metrics, &row)?;
+            if state.best_eval_loss.is_none_or(|b| e < b) {
+                state.best_eval_loss = Some(e);
+                state.best_step = Some(state.step);
+                improved = true;
+            }
+        }
+        if state.step.is_multiple_of(cfg.save_every) || state.step == end || improved {
+            let dir = checkpoint::save_with(run, &p.model, &optim, state.step, &state, &cfg.to_toml(), &norm, |dir| {
+                save_head(&p.head, dir)
+            })?;
+            if improved {
+                checkpoint::mark_best(run, &dir)?;
+            }
+        }
+    }
+    bar.finish();
+    Ok(crate::bc::TrainSummary {
+        steps: state.step,
+        final_train_loss: last_loss,
+        best_eval_loss: state.best_eval_loss,
+        wall_s: started.elapsed().as_secs_f64(),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn constant_share_is_one_for_identical_images_and_zero_for_centred_ones() {
+        let device = Device::flex();
+        let same = Tensor::<3>::from_data(TensorData::new(vec![0.5f32, -2.0, 0.5, -2.0], [2, 1, 2]), &device);
+        assert!((constant_share(same).into_scalar::<f32>() - 1.0).abs() < 1e-6);
+        let centred = Tensor::<3>::from_data(TensorData::new(vec![1.0f32, -3.0, -1.0, 3.0], [2, 1, 2]), &device);
+        assert!(constant_share(centred).into_scalar::<f32>().abs() < 1e-6);
+    }
+}

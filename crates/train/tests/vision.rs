@@ -1,0 +1,92 @@
+//! Vision pre-training on scene labels (`debug` preset): the labels, exact resume, and BC
+//! starting from the pre-trained tower.
+
+#[allow(dead_code)] // this test uses only the data set
+mod common;
+
+use burn::prelude::*;
+use pidrive_core::geometry::{Polyline, Pose2, Vec2};
+use pidrive_core::scene::{AgentKind, AgentTrack};
+use pidrive_sim::{Camera, SynthConfig, synthesize};
+use pidrive_train::TrainConfig;
+use pidrive_train::checkpoint::latest;
+use pidrive_train::vision::{LEAD_RANGE_M, VisionConfig, model_path, scene_labels, train};
+use std::path::Path;
+
+fn agent(x: f64, y: f64) -> AgentTrack {
+    AgentTrack { id: 7, kind: AgentKind::Vehicle, length_m: 4.5, width_m: 1.8, poses: vec![Pose2::new(x, y, 0.0); 65] }
+}
+
+#[test]
+fn scene_labels_read_the_lane_ahead_and_the_lead() {
+    let cfg = SynthConfig { camera: Camera::new(32, 32, 70.0), ..Default::default() };
+    let mut sample = synthesize(5, "s", "train", &cfg).unwrap().0;
+    // A straight lane from 20 m behind, a car 25 m ahead in it and one beside it.
+    sample.scene.lane_reference = Some(Polyline::new((0..40).map(|i| Vec2::new(i as f64 * 4.0 - 20.0, 0.0)).collect()));
+    sample.scene.agents = vec![agent(25.0, 0.4), agent(12.0, 3.5), agent(-10.0, 0.0)];
+    let l = scene_labels(&sample).unwrap();
+    assert!(l[..5].iter().all(|y| y.abs() < 1e-9), "{l:?}");
+    assert_eq!(l[5], 1.0);
+    assert!((l[6] - 25.0).abs() < 1e-4, "{l:?}");
+    // A lane bending left (y = x²/200): offsets grow with the distance ahead; no lead.
+    sample.scene.lane_reference = Some(Polyline::new(
+        (0..100).map(|i| Vec2::new(i as f64 - 20.0, (i as f64 - 20.0).max(0.0).powi(2) / 200.0)).collect(),
+    ));
+    sample.scene.agents = vec![agent(30.0, -4.0)];
+    let l = scene_labels(&sample).unwrap();
+    assert!(l[0] > 0.0 && l.windows(2).take(4).all(|w| w[1] > w[0]), "{l:?}");
+    assert!((l[1] - 2.0).abs() < 0.1, "y at 20 m of arc ≈ 20²/200: {l:?}");
+    assert_eq!((l[5], l[6]), (0.0, LEAD_RANGE_M as f32));
+}
+
+fn config(data: &Path) -> VisionConfig {
+    let sets = [format!("data=\"{}\"", data.display()), "save_every=1".into()];
+    VisionConfig::resolve("debug", None, &sets).unwrap()
+}
+
+fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data().try_to_vec::<f32>().unwrap()
+}
+
+#[test]
+fn resume_is_exact_and_bc_starts_from_the_pretrained_tower() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    common::dataset(&data);
+    let cfg = config(&data);
+    let (straight, split) = (tmp.path().join("straight"), tmp.path().join("split"));
+    let a = train(&cfg, &straight, false, None, false).unwrap();
+    assert_eq!(train(&cfg, &split, false, Some(2), false).unwrap().steps, 2);
+    let b = train(&cfg, &split, true, None, false).unwrap();
+    assert_eq!((a.steps, b.steps, a.final_train_loss), (4, 4, b.final_train_loss));
+    let file = |run: &Path, name: &str| std::fs::read(latest(run).unwrap().unwrap().join(name)).unwrap();
+    for name in ["model.safetensors", "scene_head.bpk"] {
+        assert!(file(&straight, name) == file(&split, name), "resumed {name} differs from the straight run's");
+    }
+    let evals = std::fs::read_to_string(straight.join("metrics.jsonl")).unwrap();
+    assert!(evals.contains("eval/r2/lane_y_40m"), "{evals}");
+
+    // BC from the written model: the tower and projector are the pre-trained ones, the backbone is
+    // the structural init the pre-training started from (it gets no gradient there).
+    let device = Device::flex();
+    let mut bc = TrainConfig::resolve("debug", None, &[format!("data=\"{}\"", data.display())]).unwrap();
+    bc.finetune = "full".into();
+    let scratch = pidrive_train::bc::initial_model(&bc, &device).unwrap();
+    bc.init_checkpoint = Some(model_path(&straight).unwrap());
+    bc.freeze_vision = true;
+    let started = pidrive_train::bc::initial_model(&bc, &device).unwrap();
+    let trained = pidrive_train::checkpoint::load_policy(&straight, &device).unwrap().model;
+    assert_eq!(values(started.vision.position_embedding.val()), values(trained.vision.position_embedding.val()));
+    assert_eq!(values(started.projector.weight.val()), values(trained.projector.weight.val()));
+    assert_ne!(
+        values(started.vision.position_embedding.val()),
+        values(scratch.vision.position_embedding.val()),
+        "pre-training did not move the tower"
+    );
+    assert_eq!(
+        values(started.backbone.layers[0].q_proj.weight.val()),
+        values(scratch.backbone.layers[0].q_proj.weight.val()),
+        "the backbone moved during vision pre-training"
+    );
+    assert_eq!(values(started.embed_tokens.val()), values(scratch.embed_tokens.val()), "state-bin rows differ");
+}
