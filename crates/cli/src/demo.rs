@@ -12,7 +12,6 @@ pub struct DemoPlan {
     pub val: usize,
     pub test: usize,
     pub image: u32,
-    pub vision_steps: usize,
     pub bc_steps: usize,
     pub grpo_steps: usize,
     pub dpo_steps: usize,
@@ -28,7 +27,6 @@ impl DemoPlan {
                 val: 32,
                 test: 200,
                 image: 64,
-                vision_steps: 20,
                 bc_steps: 60,
                 grpo_steps: 4,
                 dpo_steps: 4,
@@ -41,7 +39,6 @@ impl DemoPlan {
                 val: 200,
                 test: 200,
                 image: 64,
-                vision_steps: VISION_STEPS,
                 bc_steps: 1300,
                 grpo_steps: GRPO_STEPS,
                 dpo_steps: DPO_STEPS,
@@ -62,8 +59,6 @@ fn data_matches(dir: &Path, plan: &DemoPlan, seed: u64) -> bool {
         && m.generator["config"]["camera"]["width"] == plan.image
 }
 
-/// The full demo's vision pre-training length (≈ 4 min on two cores).
-const VISION_STEPS: usize = 1000;
 /// The full demo's GRPO length (≈ 5 min on two cores).
 const GRPO_STEPS: usize = 60;
 /// The full demo's DPO length per variant (≈ 2 min each).
@@ -126,49 +121,18 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
             false,
         )?;
     }
-    let data_arg = format!("data={:?}", data.display().to_string());
-    // The stand-in for pi05_base's pre-trained SigLIP: the tower learns to read the lane ahead
-    // and the lead from the image (`pidrive_train::vision`).
-    let vision = out.join("vision");
-    let vision_started = std::time::Instant::now();
-    let vision_sets = vec![
-        data_arg.clone(),
-        format!("steps={}", plan.vision_steps),
-        format!("seed={seed}"),
-        format!("eval_every={}", (plan.vision_steps / 4).max(1)),
-        format!("save_every={}", (plan.vision_steps / 4).max(1)),
-    ];
-    let vcfg = pidrive_train::vision::VisionConfig::resolve("tiny", None, &vision_sets).map_err(anyhow::Error::msg)?;
     let bc = out.join("bc");
-    if finished(&vision, plan.vision_steps, &vcfg.to_toml())? {
-        eprintln!("[demo] reusing the finished vision pre-training in {}", vision.display());
-    } else {
-        let resume = vision.join("latest").exists();
-        eprintln!(
-            "[demo] vision pre-training on scene labels, {} steps{}",
-            plan.vision_steps,
-            if resume { " (resuming)" } else { "" }
-        );
-        pidrive_train::vision::train(&vcfg, &vision, resume, None, true)?;
-        // Every later stage started from another tower.
-        for stale in ["bc", "grpo", "dpo", "dpo_anchored"] {
-            if out.join(stale).exists() {
-                std::fs::remove_dir_all(out.join(stale))?;
-            }
-        }
-    }
-    pidrive_viz::plot_losses(&vision.join("metrics.jsonl"), &vision)?;
-    let vision_wall = vision_started.elapsed().as_secs_f64();
     let bc_started = std::time::Instant::now();
+    let data_arg = format!("data={:?}", data.display().to_string());
     let sets = vec![
         data_arg,
         format!("steps={}", plan.bc_steps),
         format!("seed={seed}"),
         "eval_every=100".into(),
         "save_every=200".into(),
-        format!("init_checkpoint={:?}", pidrive_train::vision::model_path(&vision)?.display().to_string()),
-        // Trained by the flow loss, SigLIP's output collapses to near-constant tokens within
-        // 100 steps (docs/results/bc-camera-2026-12-12.md); the pre-trained tower stays as it is.
+        // From scratch, training collapses SigLIP's output to near-constant tokens within
+        // 100 steps; frozen at its init it keeps the image's variation, trains 20% faster
+        // and gave a better policy (docs/results/bc-camera-2026-12-12.md).
         "freeze_vision=true".into(),
     ];
     let cfg = pidrive_train::TrainConfig::resolve("tiny", None, &sets).map_err(anyhow::Error::msg)?;
@@ -273,12 +237,11 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
     // The report: both tables, all figures (paths relative to OUT).
     let eval_md = std::fs::read_to_string(out.join("eval/REPORT.md"))?.replace("](figure2_", "](eval/figure2_");
     let mut md = format!(
-        "# π-Drive demo report\n\nCommand: `pidrive demo{}` · {} · total wall time {:.1} min (vision pre-training {:.1} min, \
-         BC {:.1} min, GRPO {:.1} min, DPO {:.1} min) on {} cores.\n\n\
+        "# π-Drive demo report\n\nCommand: `pidrive demo{}` · {} · total wall time {:.1} min (BC stage {:.1} min, \
+         GRPO {:.1} min, DPO {:.1} min) on {} cores.\n\n\
          Data: the embedded synthetic world, {} train / {} val / {} test clips at {} px (seed {seed}). \
-         Model: the `tiny` π0.5 preset, its SigLIP tower and projector first pre-trained for {} \
-         steps to read the lane ahead and the lead vehicle from the image (`pidrive train vision`), \
-         then trained by behavior cloning for {} steps (number-coded state tokens, SigLIP frozen), then Flow-GRPO \
+         Model: the `tiny` π0.5 preset trained by behavior cloning for {} steps (number-coded state \
+         tokens, SigLIP frozen at its init), then Flow-GRPO \
          for {} steps from it; the DPO ablation for {} steps from the same BC checkpoint with the \
          built-in safety judge, naive (`dpo`, λ = 0) and with the imitation anchor (`dpo_anchored`, \
          λ = {DPO_ANCHOR}). Post-trained rows are each run's best-by-validation-reward checkpoint.\n\n",
@@ -291,7 +254,6 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
             .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
             .unwrap_or_default(),
         started.elapsed().as_secs_f64() / 60.0,
-        vision_wall / 60.0,
         bc_wall / 60.0,
         grpo_wall / 60.0,
         dpo_wall / 60.0,
@@ -300,7 +262,6 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
         plan.val,
         plan.test,
         plan.image,
-        plan.vision_steps,
         plan.bc_steps,
         plan.grpo_steps,
         plan.dpo_steps

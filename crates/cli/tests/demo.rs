@@ -66,12 +66,7 @@ fn quick_demo_writes_the_report_contract() {
         .unwrap();
     assert!(again.status.success());
     let log = String::from_utf8_lossy(&again.stderr);
-    for stage in [
-        "reusing the data set",
-        "reusing the finished vision pre-training",
-        "reusing the finished BC run",
-        "reusing the finished GRPO run",
-    ] {
+    for stage in ["reusing the data set", "reusing the finished BC run", "reusing the finished GRPO run"] {
         assert!(log.contains(stage), "{stage:?} not in {log}");
     }
     assert!(

@@ -119,7 +119,8 @@ pub struct VisionConfig {
     /// Validation batches per evaluation.
     pub eval_batches: usize,
     pub save_every: usize,
-    /// Weight of the image tokens' constant share in the loss (`constant_share`).
+    /// Weight of the image tokens' constant share in the loss (`constant_share`); 0 by default
+    /// (1.0 gave worse labels and a worse BC policy, docs/results/bc-vision-2026-12-13.md).
     pub center_weight: f64,
     /// The state-bin token rows of the written model (`TrainConfig::state_token_init`): BC from
     /// this checkpoint keeps them.
@@ -133,7 +134,7 @@ impl VisionConfig {
             preset: name.into(),
             data: bc.data,
             seed: 0,
-            steps: 1500,
+            steps: 1000,
             batch_size: 32,
             lr: 1e-3,
             warmup_steps: 100,
@@ -145,7 +146,7 @@ impl VisionConfig {
             eval_every: 250,
             eval_batches: 4,
             save_every: 500,
-            center_weight: 1.0,
+            center_weight: 0.0,
             state_token_init: bc.state_token_init,
         };
         Ok(match name {
@@ -218,7 +219,7 @@ impl ScenePretrainer {
 /// How much of the image tokens is the same for every image: the squared norm of their mean
 /// over the batch (per position and channel) over their mean squared norm, in [0, 1]. The
 /// backbone RMS-normalises each token, so a large shared part shrinks the part that tells
-/// images apart; the loss adds `center_weight` × this.
+/// images apart; the loss adds `center_weight` × this (it is logged either way).
 pub fn constant_share(tokens: Tensor<3>) -> Tensor<1> {
     let mean = tokens.clone().mean_dim(0); // [1, N, W]
     mean.square().sum() / tokens.square().mean_dim(0).sum().add_scalar(1e-12)
