@@ -135,10 +135,12 @@ pub fn group_advantages(rewards: &[f64], group: usize, eps: f64) -> Vec<f64> {
 }
 
 /// K flow draws (t, ε) per candidate, fixed for a whole update: old, new and reference policy
-/// are all evaluated on these.
+/// are all evaluated on these. The draws are i.i.d., so a caller may read the `candidates · k`
+/// rows in either order: GRPO/DPO read them candidate-major, BC's extra draws
+/// (`bc::all_draws`, `candidates` = the batch) draw-major.
 #[derive(Clone, Debug)]
 pub struct FlowDraws {
-    /// Per draw (candidate-major, K per candidate), `H·D` values.
+    /// Per draw (`candidates · k` rows, in sampling order), `H·D` values.
     pub noise: Vec<f32>,
     pub t: Vec<f32>,
     pub k: usize,
