@@ -6,14 +6,17 @@
 //! frozen at its random init it keeps the image but BC does not learn to read it in 1,300 steps
 //! (docs/results/bc-camera-2026-12-12.md). This stage is our stand-in for that pre-training:
 //! the tower and the projector learn to regress what a front camera shows and the ego state does
-//! not — where the lane goes 10–60 m ahead and whether (and how far ahead) a vehicle is in it —
-//! from the image alone through a linear head on the mean of the image tokens. The head is
-//! discarded; the checkpoint is a whole π0.5 model in the LeRobot layout (the rest at its
-//! structural init), which BC takes as `init_checkpoint`.
+//! not — where the lane goes 10–60 m ahead and whether (and how far ahead) an agent is in it —
+//! from the image alone, through a linear read-out of all image tokens (one per position: a
+//! read-out of the mean token learned almost nothing). The head is discarded; the checkpoint is
+//! a whole π0.5 model in the LeRobot layout (the rest at BC's from-scratch init), which BC takes
+//! as `init_checkpoint`. What it did: docs/results/bc-vision-2026-12-13.md.
 //!
 //! The labels come from each sample's scene context (`SceneContext::lane_reference`, or the
 //! route where a sample has none, and `agents`), in the ego frame at t0. Synthetic clips carry
-//! them; imported PhysicalAI-AV clips carry only what the importer derived (README).
+//! a real lane and real agents. Imported PhysicalAI-AV clips have neither (no maps, no obstacle
+//! labels yet): their route is the realised path, so there the lane labels are the ego's own
+//! future and the lead is always absent — use a pre-trained SigLIP (`init_checkpoint`) instead.
 
 use crate::bc::{append_jsonl, clip_grad_norm, initial_model, optimizer_with, truncate_metrics};
 use crate::checkpoint::{self, TrainState};
@@ -37,16 +40,16 @@ use std::time::Instant;
 pub const SCENE_LABELS: [&str; 7] =
     ["lane_y_10m", "lane_y_20m", "lane_y_30m", "lane_y_40m", "lane_y_60m", "lead_present", "lead_distance_m"];
 
-/// An agent (of any kind) counts as the lead when its centre is within this lateral distance of the lane's
-/// centre line and 0–`LEAD_RANGE_M` ahead along it.
+/// An agent (of any kind) counts as the lead when its centre is within this lateral distance of
+/// the lane's centre line and 0–`LEAD_RANGE_M` ahead along it.
 const LEAD_LATERAL_M: f64 = 2.0;
 /// Farther leads (and none) read as this distance.
 pub const LEAD_RANGE_M: f64 = 80.0;
 
 /// What the camera sees and the state does not: the lane centre's lateral offset (m, left
 /// positive) at 10, 20, 30, 40 and 60 m of arc ahead of the point nearest the ego, whether an
-/// agent is in the lane ahead at t0 (0/1), and the nearest one's distance along the lane (capped at
-/// `LEAD_RANGE_M`). The lane is `lane_reference`, else the route; `None` when neither has two
+/// agent is in the lane ahead at t0 (0/1), and the nearest one's distance along the lane (capped
+/// at `LEAD_RANGE_M`). The lane is `lane_reference`, else the route; `None` when neither has two
 /// points.
 pub fn scene_labels(sample: &Sample) -> Option<[f32; 7]> {
     let scene = &sample.scene;
@@ -164,8 +167,8 @@ impl VisionConfig {
     }
 
     pub fn validate(&self) -> Result<(), String> {
-        let bc = self.model_start();
-        bc.validate()?;
+        TrainConfig::preset(&self.preset)?;
+        self.model_start().validate()?;
         if self.steps == 0 || self.batch_size == 0 || self.eval_every == 0 || self.save_every == 0 {
             return Err("steps, batch_size, eval_every and save_every must be positive".into());
         }
@@ -262,7 +265,7 @@ fn tensors(images: Vec<f32>, y: Vec<f32>, size: usize, device: &Device) -> (Tens
     )
 }
 
-/// Loads a split with its standardised labels (samples without a lane are skipped).
+/// Loads a split with its raw labels (samples without a lane or route are skipped).
 fn labelled(dir: &Path, split: &str, size: usize, limit: Option<usize>) -> Result<(Vec<Prepared>, Vec<[f32; 7]>)> {
     let mut data = load_split(dir, split, size, limit)?;
     let mut labels = Vec::with_capacity(data.len());

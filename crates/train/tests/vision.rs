@@ -39,6 +39,16 @@ fn scene_labels_read_the_lane_ahead_and_the_lead() {
     assert_eq!((l[5], l[6]), (0.0, LEAD_RANGE_M as f32));
 }
 
+#[test]
+fn a_bad_config_is_an_error_not_a_panic() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("v.toml");
+    std::fs::write(&file, "preset = \"nope\"\n").unwrap();
+    assert!(VisionConfig::resolve("tiny", Some(&file), &[]).is_err());
+    assert!(VisionConfig::resolve("tiny", None, &["nope=1".into()]).unwrap_err().contains("unknown key"));
+    assert!(VisionConfig::resolve("tiny", None, &["center_weight=-1".into()]).is_err());
+}
+
 fn config(data: &Path) -> VisionConfig {
     let sets = [format!("data=\"{}\"", data.display()), "save_every=1".into()];
     VisionConfig::resolve("debug", None, &sets).unwrap()
