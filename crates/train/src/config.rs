@@ -209,8 +209,9 @@ pub fn warmup_cosine(lr: f64, warmup: usize, steps: usize, final_fraction: f64, 
 }
 
 /// `base`, then the keys of an optional TOML file, then `key=value` overrides (values in TOML
-/// syntax; a bare word is a string). Unknown keys are errors, listing the known ones. Every
-/// training config (BC, GRPO, DPO) resolves through this.
+/// syntax; a bare word is a string). Unknown keys are errors, listing the known ones (every
+/// config type is `deny_unknown_fields`, which is how an unset optional key is told apart).
+/// Every training config (BC, vision, GRPO, DPO) resolves through this.
 pub fn layered<T: Serialize + serde::de::DeserializeOwned>(
     base: &T,
     file: Option<&Path>,
