@@ -152,6 +152,16 @@ pub struct PolicyInput<'a> {
     pub command: Command,
 }
 
+/// Appends an RGB8 image (`H·W·3`, row-major) to `out` as the model reads it: channel-major,
+/// in [−1, 1]. Every place that feeds images to the model (evaluation, the server, training,
+/// vision pre-training) goes through here.
+pub fn push_chw(rgb: &[u8], out: &mut Vec<f32>) {
+    let n = rgb.len() / 3;
+    for c in 0..3 {
+        out.extend((0..n).map(|px| rgb[px * 3 + c] as f32 / 255.0 * 2.0 - 1.0));
+    }
+}
+
 /// Model inputs for a batch: images to `[B, 3, S, S]` in [−1, 1], the prompt (command and
 /// binned state) through the built-in vocabulary. Evaluation and the server both build their
 /// observations here.
@@ -167,11 +177,7 @@ pub fn observation(
     let (mut tokens, mut mask) = (Vec::new(), Vec::new());
     for input in inputs {
         anyhow::ensure!(input.rgb.len() == s * s * 3, "image is not {s}×{s} RGB ({} bytes)", input.rgb.len());
-        for ch in 0..3 {
-            for px in 0..s * s {
-                images.push(input.rgb[px * 3 + ch] as f32 / 255.0 * 2.0 - 1.0);
-            }
-        }
+        push_chw(input.rgb, &mut images);
         let t = tokenizer.encode_padded(&prompt_for_state(&input.state, input.command, norm), model.cfg.max_tokens)?;
         tokens.push(t.ids);
         mask.push(t.mask);

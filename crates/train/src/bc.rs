@@ -369,7 +369,7 @@ pub fn train(
     };
 
     // Batches are assembled one step ahead on a second thread.
-    let (tx, rx) = std::sync::mpsc::sync_channel::<Result<(usize, HostBatch)>>(2);
+    let (tx, rx) = std::sync::mpsc::sync_channel::<Result<(usize, Vec<usize>, HostBatch)>>(2);
     let mut last_loss = f64::NAN;
     std::thread::scope(|scope| -> Result<()> {
         let (data, mcfg, norm, opts, tokenizer) = (&train_data, &mcfg, &norm, &opts, &tokenizer);
@@ -386,13 +386,13 @@ pub fn train(
                     opts,
                     &mut step_rng(cfg.seed, TRAIN_STREAM, step as u64),
                 );
-                if tx.send(b.map(|b| (step, b))).is_err() {
+                if tx.send(b.map(|b| (step, idx, b))).is_err() {
                     break;
                 }
             }
         });
         for _ in state.step..end {
-            let (step, batch) = rx.recv().context("data thread ended early")??;
+            let (step, idx, batch) = rx.recv().context("data thread ended early")??;
             let t = Instant::now();
             let losses = batch_loss(
                 &model,
@@ -411,7 +411,6 @@ pub fn train(
             };
             let mut scene_value = None;
             if let (Some(head), Some(table), Some(prefix_out)) = (&scene_head, &scene, losses.prefix_out) {
-                let idx = batch_indices(train_data.len(), cfg.batch_size, cfg.seed, step);
                 let labels: Vec<f32> = idx.iter().flat_map(|&i| table[i]).collect();
                 let l = scene_loss(head, prefix_out, &batch, &labels, &device);
                 scene_value = Some(l.clone().into_scalar::<f32>() as f64);

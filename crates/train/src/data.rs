@@ -13,7 +13,7 @@ use burn::prelude::*;
 use pidrive_core::sample::Sample;
 use pidrive_core::scene::Command;
 use pidrive_data::SplitReader;
-pub use pidrive_model::policy::{ModelNorm, decode_png, prompt_for, resize_rgb};
+pub use pidrive_model::policy::{ModelNorm, decode_png, prompt_for, push_chw, resize_rgb};
 use pidrive_model::prompt::Tokenizer;
 use pidrive_model::{Observation, Pi05Config};
 use rand::seq::SliceRandom;
@@ -173,11 +173,11 @@ pub fn assemble(
     for &i in indices {
         let p = &data[i];
         anyhow::ensure!(p.rgb.len() == s * s * 3, "{}: image is not {s}×{s}", p.sample.clip_id);
-        // CHW in [−1, 1].
-        for c in 0..3 {
-            for px in 0..s * s {
-                images.push(if opts.blank_images { -1.0 } else { p.rgb[px * 3 + c] as f32 / 255.0 * 2.0 - 1.0 });
-            }
+        // CHW in [−1, 1]; a blanked camera is black.
+        if opts.blank_images {
+            images.extend(std::iter::repeat_n(-1.0, 3 * s * s));
+        } else {
+            push_chw(&p.rgb, &mut images);
         }
         let dropped = opts.drop_all_commands || rng.random_bool(opts.command_dropout);
         let command = if dropped { Command::Drive } else { p.sample.command };

@@ -21,7 +21,7 @@
 use crate::bc::{append_jsonl, clip_grad_norm, initial_model, optimizer_with, truncate_metrics};
 use crate::checkpoint::{self, TrainState};
 use crate::config::{TrainConfig, layered, warmup_cosine};
-use crate::data::{Prepared, batch_indices, load_split};
+use crate::data::{Prepared, batch_indices, load_split, push_chw};
 use anyhow::{Context, Result};
 use burn::module::Module;
 use burn::optim::GradientsParams;
@@ -243,26 +243,18 @@ pub fn load_head(head: Linear, dir: &Path) -> Result<Linear> {
     head.try_load_file(dir.join("scene_head.bpk")).map_err(|e| anyhow::anyhow!("loading the scene head: {e:?}"))
 }
 
-/// Images `[B, 3, S, S]` in [−1, 1] and standardised labels `[B, 7]` of `indices`.
-fn batch(data: &[Prepared], labels: &[[f32; 7]], indices: &[usize], size: usize) -> (Vec<f32>, Vec<f32>) {
-    let mut images = Vec::with_capacity(indices.len() * 3 * size * size);
-    let mut y = Vec::with_capacity(indices.len() * 7);
+/// The images of `indices`, `[B, 3, S, S]` in [−1, 1].
+fn images(data: &[Prepared], indices: &[usize], size: usize, device: &Device) -> Tensor<4> {
+    let mut out = Vec::with_capacity(indices.len() * 3 * size * size);
     for &i in indices {
-        let rgb = &data[i].rgb;
-        for c in 0..3 {
-            images.extend((0..size * size).map(|px| rgb[px * 3 + c] as f32 / 255.0 * 2.0 - 1.0));
-        }
-        y.extend_from_slice(&labels[i]);
+        push_chw(&data[i].rgb, &mut out);
     }
-    (images, y)
+    Tensor::from_data(TensorData::new(out, [indices.len(), 3, size, size]), device)
 }
 
-fn tensors(images: Vec<f32>, y: Vec<f32>, size: usize, device: &Device) -> (Tensor<4>, Tensor<2>) {
-    let b = y.len() / 7;
-    (
-        Tensor::from_data(TensorData::new(images, [b, 3, size, size]), device),
-        Tensor::from_data(TensorData::new(y, [b, 7]), device),
-    )
+/// The standardised labels of `indices`, flattened `[B·7]`.
+fn label_rows(labels: &[[f32; 7]], indices: &[usize]) -> Vec<f32> {
+    indices.iter().flat_map(|&i| labels[i]).collect()
 }
 
 /// Loads a split with its raw labels (samples without a lane or route are skipped).
@@ -292,10 +284,9 @@ fn evaluate(
     let n = (cfg.eval_batches * cfg.batch_size).min(data.len());
     let (mut pred, mut truth) = (Vec::with_capacity(n * 7), Vec::with_capacity(n * 7));
     for chunk in (0..n).collect::<Vec<_>>().chunks(cfg.batch_size) {
-        let (images, y) = batch(data, labels, chunk, size);
-        let (images, _) = tensors(images, y.clone(), size, device);
-        pred.extend(p.forward(images).0.into_data().try_to_vec::<f32>().expect("f32 predictions"));
-        truth.extend(y);
+        let (out, _) = p.forward(images(data, chunk, size, device));
+        pred.extend(out.into_data().try_to_vec::<f32>().expect("f32 predictions"));
+        truth.extend(label_rows(labels, chunk));
     }
     let mse = pred.iter().zip(&truth).map(|(a, b)| ((a - b) as f64).powi(2)).sum::<f64>() / pred.len() as f64;
     let r2 = std::array::from_fn(|j| {
@@ -365,9 +356,8 @@ pub fn train(
     for step in state.step..end {
         let t = Instant::now();
         let idx = batch_indices(train_data.len(), cfg.batch_size, cfg.seed, step);
-        let (images, y) = batch(&train_data, &labels, &idx, size);
-        let (images, y) = tensors(images, y, size, &device);
-        let (pred, share) = p.forward(images);
+        let y = Tensor::<2>::from_data(TensorData::new(label_rows(&labels, &idx), [idx.len(), 7]), &device);
+        let (pred, share) = p.forward(images(&train_data, &idx, size, &device));
         let mse = (pred - y).square().mean();
         let share_value = share.clone().into_scalar::<f32>() as f64;
         let loss = mse.clone() + share.mul_scalar(cfg.center_weight);
