@@ -66,10 +66,11 @@ def good(policy, reply, horizon):
 rng = np.random.default_rng(0)
 policy = client()
 meta = policy.get_server_metadata()
-for k in ["preset", "action_space", "dt_s", "horizon", "commands", "state_fields", "norm_stats_id", "image_size"]:
+for k in ["preset", "action_space", "dt_s", "horizon", "commands", "state_fields", "norm_stats_id", "image_size", "noise_scale"]:
     check(f"metadata has {k}", k in meta, str(meta))
 horizon = meta["horizon"]
 check("metadata values", horizon == 64 and meta["dt_s"] == 0.1 and "turn left" in meta["commands"], str(meta))
+check("metadata noise_scale is the default 1", meta["noise_scale"] == 1.0, str(meta))
 check("state fields", meta["state_fields"] == ["speed_mps", "accel_mps2", "curvature_per_m", "yaw_rate_radps"])
 
 commands = meta["commands"]

@@ -15,7 +15,7 @@ fn main() -> anyhow::Result<()> {
     let policy = if args[1] == "random" {
         let model =
             pidrive_model::Pi05::new(&pidrive_model::Pi05Config::tiny(), &pidrive_model::Weights::random(0, &device))?;
-        pidrive_model::policy::Policy { model, norm: pidrive_model::policy::ModelNorm::nominal(), dir: "random".into() }
+        pidrive_model::policy::Policy::new(model, pidrive_model::policy::ModelNorm::nominal(), "random".into())
     } else {
         load_policy(std::path::Path::new(&args[1]), &device)?
     };

@@ -1,8 +1,11 @@
 //! `pidrive demo`: the main job on the embedded synthetic data — synthesise (or reuse) the data,
-//! train BC, post-train Flow-GRPO and the Flow-DPO ablation (naive and anchored, safety judge)
-//! from it (each stage reused when already finished), evaluate on the 200 test clips beside the
-//! baselines, drive every model closed-loop on the benchmark routes, and write `OUT/REPORT.md`,
-//! `OUT/report.json` (with a `closed_loop` section keyed like `models`) and the figures.
+//! pre-train the vision tower on scene labels (the stand-in for pi05_base's SigLIP), train BC
+//! from it, post-train Flow-GRPO and the Flow-DPO ablation (naive and anchored, safety judge)
+//! from BC (each stage reused when already finished), evaluate on the 200 test clips beside the
+//! baselines — sampling at noise scale 1 (`models`) and deterministically at 0
+//! (`deterministic.models`) — drive every model closed-loop on the benchmark routes at noise
+//! scale 0, and write `OUT/REPORT.md`, `OUT/report.json` (with a `closed_loop` section keyed like
+//! `models`) and the figures.
 
 use anyhow::{Context, Result};
 use std::path::{Path, PathBuf};
@@ -12,7 +15,14 @@ pub struct DemoPlan {
     pub val: usize,
     pub test: usize,
     pub image: u32,
+    pub vision_steps: usize,
+    pub vision_batch: usize,
     pub bc_steps: usize,
+    pub bc_batch: usize,
+    /// BC's warm-up, evaluation and checkpoint intervals (steps).
+    pub bc_warmup: usize,
+    pub bc_eval_every: usize,
+    pub bc_save_every: usize,
     pub grpo_steps: usize,
     pub dpo_steps: usize,
     pub drive_routes: usize,
@@ -27,7 +37,13 @@ impl DemoPlan {
                 val: 32,
                 test: 200,
                 image: 64,
+                vision_steps: 8,
+                vision_batch: 8,
                 bc_steps: 60,
+                bc_batch: 8,
+                bc_warmup: 5,
+                bc_eval_every: 20,
+                bc_save_every: 20,
                 grpo_steps: 4,
                 dpo_steps: 4,
                 drive_routes: 3,
@@ -39,7 +55,13 @@ impl DemoPlan {
                 val: 200,
                 test: 200,
                 image: 64,
-                bc_steps: 1300,
+                vision_steps: 1000,
+                vision_batch: 32,
+                bc_steps: 3300,
+                bc_batch: 8,
+                bc_warmup: 200,
+                bc_eval_every: 200,
+                bc_save_every: 400,
                 grpo_steps: GRPO_STEPS,
                 dpo_steps: DPO_STEPS,
                 drive_routes: 18,
@@ -65,6 +87,9 @@ const GRPO_STEPS: usize = 60;
 const DPO_STEPS: usize = 40;
 /// λ of the anchored DPO variant.
 const DPO_ANCHOR: f64 = 1.0;
+/// The second evaluation's and closed-loop driving's sampling temperature: a driving stack
+/// wants one deterministic plan per frame.
+const DRIVE_NOISE_SCALE: f32 = 0.0;
 
 /// Whether a stage's run has finished `steps` steps with exactly `config_toml`. A run trained
 /// with another config (an older demo, a changed recipe) can be neither reused nor resumed: it
@@ -121,21 +146,62 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
             false,
         )?;
     }
+    let data_arg = format!("data={:?}", data.display().to_string());
+    // Vision pre-training: SigLIP and the projector learn to read the lane ahead and the lead
+    // from the image (scene labels); a from-scratch tower trained by BC alone collapses to
+    // near-constant tokens (docs/results/bc-camera-2026-12-12.md, bc-vision-2026-12-13.md).
+    let vision = out.join("vision");
+    let vision_started = std::time::Instant::now();
+    let every = (plan.vision_steps / 4).max(1);
+    let vsets = vec![
+        data_arg.clone(),
+        format!("seed={seed}"),
+        format!("steps={}", plan.vision_steps),
+        format!("batch_size={}", plan.vision_batch),
+        format!("warmup_steps={}", (plan.vision_steps / 10).max(1)),
+        format!("eval_every={every}"),
+        format!("save_every={}", (plan.vision_steps / 2).max(1)),
+    ];
+    let vcfg = pidrive_train::vision::VisionConfig::resolve("tiny", None, &vsets).map_err(anyhow::Error::msg)?;
+    let vision_fresh = !finished(&vision, plan.vision_steps, &vcfg.to_toml())?;
+    if vision_fresh {
+        let resume = vision.join("latest").exists();
+        eprintln!(
+            "[demo] vision pre-training on scene labels, {} steps × {}{}",
+            plan.vision_steps,
+            plan.vision_batch,
+            if resume { " (resuming)" } else { "" }
+        );
+        pidrive_train::vision::train(&vcfg, &vision, resume, None, true)?;
+    } else {
+        eprintln!("[demo] reusing the finished vision pre-training in {}", vision.display());
+    }
+    let vision_wall = vision_started.elapsed().as_secs_f64();
+
     let bc = out.join("bc");
     let bc_started = std::time::Instant::now();
-    let data_arg = format!("data={:?}", data.display().to_string());
     let sets = vec![
         data_arg,
         format!("steps={}", plan.bc_steps),
+        format!("batch_size={}", plan.bc_batch),
         format!("seed={seed}"),
-        "eval_every=100".into(),
-        "save_every=200".into(),
-        // From scratch, training collapses SigLIP's output to near-constant tokens within
-        // 100 steps; frozen at its init it keeps the image's variation, trains 20% faster
-        // and gave a better policy (docs/results/bc-camera-2026-12-12.md).
+        format!("warmup_steps={}", plan.bc_warmup),
+        format!("eval_every={}", plan.bc_eval_every),
+        // 16 × 8 validation clips: best-by-eval must not be the luck of 32 clips.
+        "eval_batches=16".into(),
+        format!("save_every={}", plan.bc_save_every),
+        // The pre-trained tower stays frozen; the scene loss (a head on the backbone's last
+        // prompt token regressing the same labels) makes the backbone gather what the image
+        // shows, so the policy drives partly from the camera (bc-vision-2026-12-13.md).
         "freeze_vision=true".into(),
+        format!("init_checkpoint={:?}", pidrive_train::vision::model_path(&vision)?.display().to_string()),
+        "scene_loss_weight=1.0".into(),
     ];
     let cfg = pidrive_train::TrainConfig::resolve("tiny", None, &sets).map_err(anyhow::Error::msg)?;
+    if vision_fresh && bc.exists() {
+        // Trained from an older tower: stale, whatever its config says.
+        std::fs::remove_dir_all(&bc)?;
+    }
     if finished(&bc, plan.bc_steps, &cfg.to_toml())? {
         eprintln!("[demo] reusing the finished BC run in {}", bc.display());
     } else {
@@ -215,9 +281,19 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
         drop_commands: true,
         save_trajectories: false,
         batch: 16,
+        noise_scale: 1.0,
     };
     let report = crate::eval_cmd::run(&args)?;
-    eprintln!("[demo] closed-loop driving on {} routes", plan.drive_routes);
+    // The same policies integrating their ODE from the prior's mean: one deterministic chunk per
+    // clip, without the spread a single draw pays for (SPEC §5's protocol is the run above).
+    eprintln!("[demo] evaluating on the test split at noise scale 0 (deterministic)");
+    let det_args = crate::eval_cmd::EvalArgs {
+        out: out.join("eval_deterministic"),
+        noise_scale: DRIVE_NOISE_SCALE,
+        ..args.clone()
+    };
+    let det_report = crate::eval_cmd::run(&det_args)?;
+    eprintln!("[demo] closed-loop driving on {} routes (noise scale {DRIVE_NOISE_SCALE})", plan.drive_routes);
     let drive_args = crate::drive_cmd::DriveArgs {
         models: args.models.clone(),
         routes: plan.drive_routes,
@@ -226,22 +302,29 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
         duration: plan.drive_duration_s,
         animate: 2,
         out: out.join("drive"),
+        noise_scale: DRIVE_NOISE_SCALE,
     };
     let drive_started = std::time::Instant::now();
     let drive_report = crate::drive_cmd::run(&drive_args)?;
     let drive_wall = drive_started.elapsed().as_secs_f64();
     let mut json = serde_json::to_value(&report)?;
+    json["deterministic"] = serde_json::to_value(&det_report)?;
     json["closed_loop"] = serde_json::to_value(&drive_report.closed_loop)?;
     json["closed_loop_config"] = serde_json::to_value(&drive_report.config)?;
+    json["closed_loop_noise_scale"] = serde_json::to_value(drive_report.noise_scale)?;
     std::fs::write(out.join("report.json"), serde_json::to_string_pretty(&json)?)?;
     // The report: both tables, all figures (paths relative to OUT).
     let eval_md = std::fs::read_to_string(out.join("eval/REPORT.md"))?.replace("](figure2_", "](eval/figure2_");
+    let det_md = std::fs::read_to_string(out.join("eval_deterministic/REPORT.md"))?
+        .replace("](figure2_", "](eval_deterministic/figure2_");
     let mut md = format!(
-        "# π-Drive demo report\n\nCommand: `pidrive demo{}` · {} · total wall time {:.1} min (BC stage {:.1} min, \
-         GRPO {:.1} min, DPO {:.1} min) on {} cores.\n\n\
+        "# π-Drive demo report\n\nCommand: `pidrive demo{}` · {} · total wall time {:.1} min (vision pre-training \
+         {:.1} min, BC stage {:.1} min, GRPO {:.1} min, DPO {:.1} min) on {} cores.\n\n\
          Data: the embedded synthetic world, {} train / {} val / {} test clips at {} px (seed {seed}). \
-         Model: the `tiny` π0.5 preset trained by behavior cloning for {} steps (number-coded state \
-         tokens, SigLIP frozen at its init), then Flow-GRPO \
+         Model: the `tiny` π0.5 preset; SigLIP and the projector pre-trained for {} steps × {} to \
+         regress scene labels from the image (lane ahead, lead vehicle), then behavior cloning \
+         for {} steps × {} from it (number-coded state tokens, the pre-trained SigLIP frozen, \
+         scene loss on the backbone's last prompt token), then Flow-GRPO \
          for {} steps from it; the DPO ablation for {} steps from the same BC checkpoint with the \
          built-in safety judge, naive (`dpo`, λ = 0) and with the imitation anchor (`dpo_anchored`, \
          λ = {DPO_ANCHOR}). Post-trained rows are each run's best-by-validation-reward checkpoint.\n\n",
@@ -254,6 +337,7 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
             .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
             .unwrap_or_default(),
         started.elapsed().as_secs_f64() / 60.0,
+        vision_wall / 60.0,
         bc_wall / 60.0,
         grpo_wall / 60.0,
         dpo_wall / 60.0,
@@ -262,11 +346,16 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
         plan.val,
         plan.test,
         plan.image,
+        plan.vision_steps,
+        plan.vision_batch,
         plan.bc_steps,
+        plan.bc_batch,
         plan.grpo_steps,
         plan.dpo_steps
     );
     md.push_str(&eval_md);
+    md.push_str("\n## The same models, deterministic (noise scale 0)\n\n");
+    md.push_str(&det_md);
     let drive_md = std::fs::read_to_string(out.join("drive/REPORT.md"))?;
     md.push_str(&format!(
         "\n**Closed loop** ({:.1} min): {drive_md}\nAnimations (camera beside top-down): {}\n",

@@ -33,6 +33,9 @@ pub struct DriveArgs {
     pub animate: usize,
     #[arg(long)]
     pub out: PathBuf,
+    /// Sampling temperature of every policy (as `pidrive eval --noise-scale`).
+    #[arg(long, default_value_t = 1.0)]
+    pub noise_scale: f32,
 }
 
 /// `report.json` of a closed-loop run.
@@ -41,6 +44,8 @@ pub struct DriveReport {
     pub config: DriveConfig,
     pub routes: Vec<serde_json::Value>,
     pub closed_loop: BTreeMap<String, ClosedLoopSummary>,
+    /// The policies' sampling temperature (`--noise-scale`).
+    pub noise_scale: f32,
 }
 
 pub fn run(args: &DriveArgs) -> Result<DriveReport> {
@@ -61,7 +66,9 @@ pub fn run(args: &DriveArgs) -> Result<DriveReport> {
     for spec in &args.models {
         let (name, path) =
             spec.split_once('=').with_context(|| format!("--model {spec:?}: expected NAME=CHECKPOINT"))?;
-        policies.push((name.to_string(), load_policy(std::path::Path::new(path), &device)?));
+        let mut policy = load_policy(std::path::Path::new(path), &device)?;
+        policy.noise_scale = crate::eval_cmd::noise_scale(args.noise_scale)?;
+        policies.push((name.to_string(), policy));
     }
     let mut drivers: Vec<(String, Driver)> =
         vec![("expert".into(), Driver::Expert), ("constant_velocity".into(), Driver::ConstantVelocity)];
@@ -130,6 +137,7 @@ pub fn run(args: &DriveArgs) -> Result<DriveReport> {
             })
             .collect(),
         closed_loop: rows.iter().cloned().collect(),
+        noise_scale: args.noise_scale,
     };
     std::fs::write(args.out.join("report.json"), serde_json::to_string_pretty(&report)?)?;
     let mut md = std::fs::File::create(args.out.join("REPORT.md"))?;
@@ -137,12 +145,13 @@ pub fn run(args: &DriveArgs) -> Result<DriveReport> {
         md,
         "Closed-loop driving on {} synthetic routes (seed {}), replanning at {} Hz, goal = the expert's progress in \
          {} s after take-over, budget {:.0} s. Driving score = route completion × Bench2Drive multipliers \
-         (vehicle collision 0.6, static 0.65, off-road 0.65, timeout 0.7).\n",
+         (vehicle collision 0.6, static 0.65, off-road 0.65, timeout 0.7). Policies sample at noise scale {}.\n",
         cfg.routes,
         cfg.seed,
         cfg.rate_hz,
         cfg.duration_s,
-        cfg.duration_s * cfg.time_factor
+        cfg.duration_s * cfg.time_factor,
+        args.noise_scale
     )?;
     write!(md, "{}", markdown(&rows))?;
     Ok(report)

@@ -39,6 +39,16 @@ pub struct EvalArgs {
     /// Also write every predicted path (`trajectories.jsonl`: model, clip_id, x, y, heading).
     #[arg(long)]
     pub save_trajectories: bool,
+    /// Sampling temperature of every policy: the flow starts from this × the seeded standard
+    /// normal draw (1: the model's own distribution; 0: one deterministic chunk per clip).
+    #[arg(long, default_value_t = 1.0)]
+    pub noise_scale: f32,
+}
+
+/// A `--noise-scale` value, checked: finite and not negative.
+pub fn noise_scale(x: f32) -> Result<f32> {
+    anyhow::ensure!(x.is_finite() && x >= 0.0, "--noise-scale must be a finite number ≥ 0, got {x}");
+    Ok(x)
 }
 
 fn prepare(samples: &[Sample], size: usize) -> Result<Vec<EvalClip>> {
@@ -75,6 +85,7 @@ pub fn run(args: &EvalArgs) -> Result<Report> {
         samples.truncate(l);
     }
     anyhow::ensure!(!samples.is_empty(), "no clips in {} split {}", args.data.display(), args.split);
+    let scale = noise_scale(args.noise_scale)?;
     let device = Device::flex();
     let mut rows: Vec<(String, Vec<ClipResult>)> = Vec::new();
     let mut summaries = BTreeMap::new();
@@ -84,7 +95,8 @@ pub fn run(args: &EvalArgs) -> Result<Report> {
     for spec in &args.models {
         let (name, path) =
             spec.split_once('=').with_context(|| format!("--model {spec:?}: expected NAME=CHECKPOINT"))?;
-        let policy = load_policy(Path::new(path), &device).with_context(|| format!("model {name}"))?;
+        let mut policy = load_policy(Path::new(path), &device).with_context(|| format!("model {name}"))?;
+        policy.noise_scale = scale;
         let clips = prepare(&samples, policy.model.cfg.vision.image_size)?;
         let mut variants = vec![(name.to_string(), Ablation::default())];
         if args.blank_camera {
@@ -123,6 +135,7 @@ pub fn run(args: &EvalArgs) -> Result<Report> {
         seed: args.seed,
         split: args.split.clone(),
         samples: args.samples,
+        noise_scale: scale,
         models: summaries,
     };
     std::fs::write(args.out.join("report.json"), serde_json::to_string_pretty(&report)?)?;
@@ -163,4 +176,17 @@ pub fn run(args: &EvalArgs) -> Result<Report> {
     }
     std::fs::write(args.out.join("REPORT.md"), &md)?;
     Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn a_noise_scale_must_be_finite_and_not_negative() {
+        assert_eq!(super::noise_scale(0.0).unwrap(), 0.0);
+        assert_eq!(super::noise_scale(0.5).unwrap(), 0.5);
+        for bad in [-0.1, f32::NAN, f32::INFINITY] {
+            let err = super::noise_scale(bad).unwrap_err().to_string();
+            assert!(err.contains("--noise-scale must be a finite number ≥ 0"), "{err}");
+        }
+    }
 }

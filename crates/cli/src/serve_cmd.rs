@@ -18,20 +18,26 @@ pub struct ModelSource {
     /// Serve an untrained model of this preset (random weights, nominal norm stats): benchmarks only.
     #[arg(long)]
     pub random_init: Option<String>,
+    /// Sampling temperature (as `pidrive eval --noise-scale`): 1 samples the model's own
+    /// distribution, 0 answers every observation with one deterministic chunk.
+    #[arg(long, default_value_t = 1.0)]
+    pub noise_scale: f32,
 }
 
 impl ModelSource {
     pub fn engine(&self) -> Result<PolicyEngine> {
         let device = Device::flex();
         if let Some(path) = &self.checkpoint {
-            let policy = load_policy(path, &device).with_context(|| format!("loading {}", path.display()))?;
+            let mut policy = load_policy(path, &device).with_context(|| format!("loading {}", path.display()))?;
+            policy.noise_scale = crate::eval_cmd::noise_scale(self.noise_scale)?;
             let checkpoint = Some(policy.dir.display().to_string());
             return Ok(PolicyEngine { policy, device, checkpoint });
         }
         let preset = self.random_init.as_deref().expect("clap requires one of the two");
         let cfg = Pi05Config::preset(preset)?;
         let model = Pi05::new(&cfg, &Weights::random_all(0, &device))?;
-        let policy = Policy { model, norm: ModelNorm::nominal(), dir: PathBuf::new() };
+        let mut policy = Policy::new(model, ModelNorm::nominal(), PathBuf::new());
+        policy.noise_scale = crate::eval_cmd::noise_scale(self.noise_scale)?;
         Ok(PolicyEngine { policy, device, checkpoint: None })
     }
 }

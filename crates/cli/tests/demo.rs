@@ -55,6 +55,15 @@ fn quick_demo_writes_the_report_contract() {
         }
     }
     assert_eq!(report["closed_loop"]["expert"]["driving_score"], 1.0);
+    // The deterministic evaluation (noise scale 0) has the same models and keys.
+    assert_eq!(report["noise_scale"], 1.0);
+    assert_eq!(report["deterministic"]["noise_scale"], 0.0);
+    assert_eq!(report["closed_loop_noise_scale"], 0.0);
+    for name in ["bc", "grpo", "dpo", "dpo_anchored", "bc (blank camera)", "bc (no command)"] {
+        assert!(report["deterministic"]["models"][name]["ade_mean"].is_number(), "deterministic {name}");
+    }
+    assert!(out.join("eval_deterministic/per_clip.csv").exists());
+    assert!(out.join("vision/latest").exists(), "the vision pre-training run");
     // The sanity row: the ground truth against itself.
     assert_eq!(report["models"]["ground_truth"]["ade_mean"], 0.0);
     // The BC checkpoint directory is loadable by --checkpoint.
@@ -66,7 +75,12 @@ fn quick_demo_writes_the_report_contract() {
         .unwrap();
     assert!(again.status.success());
     let log = String::from_utf8_lossy(&again.stderr);
-    for stage in ["reusing the data set", "reusing the finished BC run", "reusing the finished GRPO run"] {
+    for stage in [
+        "reusing the data set",
+        "reusing the finished vision pre-training",
+        "reusing the finished BC run",
+        "reusing the finished GRPO run",
+    ] {
         assert!(log.contains(stage), "{stage:?} not in {log}");
     }
     assert!(

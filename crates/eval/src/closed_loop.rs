@@ -471,7 +471,6 @@ fn plan_batch(
 ) -> Result<Vec<Vec<[f64; 2]>>> {
     let cfg = &policy.model.cfg;
     let (h, d) = (cfg.action_horizon, cfg.action_dim);
-    let b = rgb.len();
     let inputs: Vec<PolicyInput> = rgb
         .iter()
         .zip(states)
@@ -481,9 +480,7 @@ fn plan_batch(
     let obs = pidrive_model::policy::observation(&inputs, &policy.model, &policy.norm, device)?;
     // Noise per (route, tick): every model sees the same draws.
     let noise: Vec<f32> = routes.iter().flat_map(|&r| clip_noise(seed ^ 0xC105_ED10, r, tick, h * d)).collect();
-    let noise = Tensor::<3>::from_data(TensorData::new(noise, [b, h, d]), device);
-    let actions: Vec<f32> = policy.model.sample_actions(&obs, noise, cfg.num_steps).try_into_vec_as()?;
-    Ok(actions.chunks(h * d).map(|row| policy.norm.unnormalise_actions(row)).collect())
+    policy.sample(&obs, noise, device)
 }
 
 pub fn summarise(results: &[RouteResult], infer_ms: f64, rate_hz: f64) -> ClosedLoopSummary {

@@ -127,12 +127,11 @@ pub fn sample_policy(
             let chunk: Vec<&EvalClip> = clips[start..(start + batch).min(clips.len())].iter().collect();
             let obs = observation(&chunk, &policy.model, &policy.norm, ablation, device)?;
             let noise: Vec<f32> = (0..chunk.len()).flat_map(|i| clip_noise(seed, start + i, sample_k, h * d)).collect();
-            let noise = Tensor::<3>::from_data(TensorData::new(noise, [chunk.len(), h, d]), device);
             let t = Instant::now();
-            let actions: Vec<f32> = policy.model.sample_actions(&obs, noise, cfg.num_steps).try_into_vec_as()?;
+            let actions = policy.sample(&obs, noise, device)?;
             model_s += t.elapsed().as_secs_f64();
-            for (i, row) in actions.chunks(h * d).enumerate() {
-                out[start + i].push(policy.norm.unnormalise_actions(row));
+            for (i, chunk) in actions.into_iter().enumerate() {
+                out[start + i].push(chunk);
             }
         }
     }
@@ -296,6 +295,8 @@ pub struct Report {
     pub seed: u64,
     pub split: String,
     pub samples: usize,
+    /// The policies' sampling temperature (`Policy::noise_scale`; 1 = their own distribution).
+    pub noise_scale: f32,
     pub models: BTreeMap<String, ModelSummary>,
 }
 
@@ -305,8 +306,15 @@ fn f(x: f64) -> String {
 
 /// Table 1, Table 2 and the sub-scores as Markdown.
 pub fn markdown(report: &Report, order: &[String]) -> String {
+    let temperature = if report.noise_scale == 1.0 {
+        String::new()
+    } else if report.noise_scale == 0.0 {
+        " at noise scale 0 (the ODE from the prior's mean: deterministic)".into()
+    } else {
+        format!(" at noise scale {}", report.noise_scale)
+    };
     let mut s = format!(
-        "Open-loop evaluation on {} `{}` clips, one sampled rollout per model and clip, seed {}.\n\n",
+        "Open-loop evaluation on {} `{}` clips, one sampled rollout per model and clip{temperature}, seed {}.\n\n",
         report.n_clips, report.split, report.seed
     );
     s.push_str("**Table 1: displacement error (m)**\n\n| model | m.ADE | md.ADE | m.FDE | md.FDE | L2@1s | L2@2s | L2@3s |\n|---|---:|---:|---:|---:|---:|---:|---:|\n");

@@ -10,11 +10,11 @@ use pidrive_sim::{ScenarioKind, SynthConfig, synthesize};
 fn debug_policy(device: &Device) -> Policy {
     let cfg = SynthConfig { camera: pidrive_sim::Camera::new(32, 32, 70.0), ..Default::default() };
     let samples: Vec<_> = (0..4).map(|i| synthesize(500 + i, "c", "train", &cfg).unwrap().0).collect();
-    Policy {
-        model: Pi05::new(&Pi05Config::debug(), &Weights::random(3, device)).unwrap(),
-        norm: ModelNorm::fit(&samples).unwrap(),
-        dir: Default::default(),
-    }
+    Policy::new(
+        Pi05::new(&Pi05Config::debug(), &Weights::random(3, device)).unwrap(),
+        ModelNorm::fit(&samples).unwrap(),
+        Default::default(),
+    )
 }
 
 #[test]

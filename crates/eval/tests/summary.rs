@@ -46,8 +46,14 @@ fn summary_by_hand() {
     assert_eq!(s.turn_clips, 3);
     assert!((s.turn_command_accuracy - 2.0 / 3.0).abs() < 1e-12);
     assert_eq!((s.collision_rate, s.infer_hz), (0.25, 25.0));
-    let report =
-        Report { n_clips: 4, seed: 0, split: "test".into(), samples: 1, models: [("m".to_string(), s)].into() };
+    let report = Report {
+        n_clips: 4,
+        seed: 0,
+        split: "test".into(),
+        samples: 1,
+        noise_scale: 1.0,
+        models: [("m".to_string(), s)].into(),
+    };
     let md = markdown(&report, &["m".to_string()]);
     assert!(md.contains("| m | 3.00 | 2.50 | 6.00 | 5.00 | 0.10 | 0.20 | 0.30 |"), "{md}");
     assert!(md.contains("66.7%"));

@@ -210,11 +210,38 @@ pub fn resolve(path: &Path) -> anyhow::Result<PathBuf> {
     anyhow::bail!("{} holds no checkpoint (no model.safetensors, best/ or latest)", path.display())
 }
 
-/// A trained policy for inference: the model, its normalisation stats, where it came from.
+/// A trained policy for inference: the model, its normalisation stats, where it came from, and
+/// how it samples.
 pub struct Policy {
     pub model: Pi05,
     pub norm: ModelNorm,
     pub dir: PathBuf,
+    /// The sampling temperature: the flow integrates from `noise_scale · ε`, ε ~ N(0, I). 1 (the
+    /// default) draws from the model's own distribution, as π0.5 does; 0 integrates the learned
+    /// ODE from the prior's mean, one deterministic chunk per observation; in between narrows
+    /// the draws (Glow's reduced-temperature sampling). Evaluation, closed-loop driving and the
+    /// server choose it; training and RL rollouts always sample at 1.
+    pub noise_scale: f32,
+}
+
+impl Policy {
+    /// A policy that samples at temperature 1.
+    pub fn new(model: Pi05, norm: ModelNorm, dir: PathBuf) -> Self {
+        Self { model, norm, dir, noise_scale: 1.0 }
+    }
+
+    /// One `[a m/s², κ 1/m]` chunk per observation: the sampler from `noise_scale · noise`
+    /// (`noise`: standard normals, `[B·H·D]` row-major), un-normalised to physical units.
+    pub fn sample(&self, obs: &Observation, noise: Vec<f32>, device: &Device) -> anyhow::Result<Vec<Vec<[f64; 2]>>> {
+        let cfg = &self.model.cfg;
+        let (h, d) = (cfg.action_horizon, cfg.action_dim);
+        let b = noise.len() / (h * d);
+        anyhow::ensure!(b * h * d == noise.len(), "noise of {} values is not B × {h} × {d}", noise.len());
+        let scaled: Vec<f32> = noise.into_iter().map(|x| x * self.noise_scale).collect();
+        let noise = Tensor::<3>::from_data(TensorData::new(scaled, [b, h, d]), device);
+        let actions: Vec<f32> = self.model.sample_actions(obs, noise, cfg.num_steps).try_into_vec_as()?;
+        Ok(actions.chunks(h * d).map(|row| self.norm.unnormalise_actions(row)).collect())
+    }
 }
 
 /// Writes the three files `load_policy` reads (weights in the LeRobot layout, config, stats).
@@ -233,5 +260,5 @@ pub fn load_policy(path: &Path, device: &Device) -> anyhow::Result<Policy> {
     let cfg: Pi05Config = serde_json::from_str(&read("model_config.json")?)?;
     let norm: ModelNorm = serde_json::from_str(&read("norm_stats.json")?)?;
     let model = Pi05::new(&cfg, &Weights::from_file(&dir.join("model.safetensors"), device)?)?;
-    Ok(Policy { model, norm, dir })
+    Ok(Policy::new(model, norm, dir))
 }

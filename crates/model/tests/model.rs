@@ -263,3 +263,48 @@ fn the_flow_loss_on_a_shared_prefix_equals_the_full_forward_values_and_gradients
     let gdiff = (g_full - g_shared).abs().max().into_scalar::<f32>();
     assert!(gscale > 0.0 && gdiff <= 1e-4 * gscale, "backbone gradients differ by {gdiff} (scale {gscale})");
 }
+
+#[test]
+fn the_noise_scale_multiplies_the_draw_and_zero_makes_sampling_deterministic() {
+    use pidrive_model::policy::{ModelNorm, Policy};
+    let device = Device::flex();
+    let mut policy = Policy::new(model(&device), ModelNorm::nominal(), Default::default());
+    let cfg = policy.model.cfg.clone();
+    let obs = observation(&cfg, &device, 1);
+    let (h, d) = (cfg.action_horizon, cfg.action_dim);
+    let a: Vec<f32> = (0..2 * h * d).map(|i| ((i * 7919) % 13) as f32 / 6.0 - 1.0).collect();
+    let b: Vec<f32> = a.iter().map(|x| 0.3 - 0.5 * x).collect();
+    // The model's own sampler from the given noise (the same seeded weights), un-normalised.
+    let reference = model(&device);
+    let direct = |noise: Vec<f32>| -> Vec<Vec<[f64; 2]>> {
+        let t = Tensor::<3>::from_data(TensorData::new(noise, [2, h, d]), &device);
+        let out: Vec<f32> = reference.sample_actions(&obs, t, cfg.num_steps).try_into_vec_as().unwrap();
+        out.chunks(h * d).map(|row| ModelNorm::nominal().unnormalise_actions(row)).collect()
+    };
+    let max_diff = |x: &[Vec<[f64; 2]>], y: &[Vec<[f64; 2]>]| {
+        x.iter()
+            .flatten()
+            .zip(y.iter().flatten())
+            .map(|(p, q)| (p[0] - q[0]).abs().max((p[1] - q[1]).abs()))
+            .fold(0.0, f64::max)
+    };
+
+    assert!(
+        max_diff(&policy.sample(&obs, a.clone(), &device).unwrap(), &direct(a.clone())) < 1e-9,
+        "scale 1 is the sampler"
+    );
+    assert!(
+        max_diff(&policy.sample(&obs, a.clone(), &device).unwrap(), &policy.sample(&obs, b.clone(), &device).unwrap())
+            > 1e-3,
+        "different draws, different chunks"
+    );
+    policy.noise_scale = 0.5;
+    let half: Vec<f32> = a.iter().map(|x| 0.5 * x).collect();
+    assert!(max_diff(&policy.sample(&obs, a.clone(), &device).unwrap(), &direct(half)) < 1e-9);
+    policy.noise_scale = 0.0;
+    let za = policy.sample(&obs, a.clone(), &device).unwrap();
+    assert_eq!(za, policy.sample(&obs, b, &device).unwrap(), "at noise scale 0 the draw does not matter");
+    assert!(max_diff(&za, &direct(vec![0.0; 2 * h * d])) < 1e-9, "…it is the ODE from zero noise");
+    let err = policy.sample(&obs, a[..h * d + 1].to_vec(), &device).unwrap_err().to_string();
+    assert!(err.contains("is not B ×"), "{err}");
+}

@@ -40,6 +40,7 @@ impl Engine for PolicyEngine {
             action_horizon: cfg.action_horizon,
             action_dim: cfg.action_dim,
             num_steps: cfg.num_steps,
+            noise_scale: self.policy.noise_scale,
             parameters: cfg.param_counts().total(),
             norm_stats_id: self.policy.norm.id(),
             checkpoint: self.checkpoint.clone(),
@@ -53,8 +54,6 @@ impl Engine for PolicyEngine {
             batch.iter().map(|r| PolicyInput { rgb: &r.rgb, state: r.state, command: r.command }).collect();
         let obs = policy::observation(&inputs, model, &self.policy.norm, &self.device)?;
         let noise: Vec<f32> = seeds.iter().flat_map(|&s| request_noise(s, h * d)).collect();
-        let noise = Tensor::<3>::from_data(TensorData::new(noise, [batch.len(), h, d]), &self.device);
-        let actions: Vec<f32> = model.sample_actions(&obs, noise, model.cfg.num_steps).try_into_vec_as()?;
-        Ok(actions.chunks(h * d).map(|row| self.policy.norm.unnormalise_actions(row)).collect())
+        self.policy.sample(&obs, noise, &self.device)
     }
 }

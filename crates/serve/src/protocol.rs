@@ -197,6 +197,8 @@ pub struct ModelInfo {
     pub action_horizon: usize,
     pub action_dim: usize,
     pub num_steps: usize,
+    /// The sampling temperature (`Policy::noise_scale`).
+    pub noise_scale: f32,
     pub parameters: usize,
     pub norm_stats_id: String,
     /// The checkpoint directory, or `None` for random weights.
@@ -234,6 +236,7 @@ pub fn metadata(info: &ModelInfo, limits: &Limits) -> Value {
         (Value::from("state_key"), Value::from(STATE_KEY)),
         (Value::from("prompt_key"), Value::from(PROMPT_KEY)),
         (Value::from("num_steps"), Value::from(info.num_steps as u64)),
+        (Value::from("noise_scale"), Value::F64(info.noise_scale as f64)),
         (Value::from("parameters"), Value::from(info.parameters as u64)),
         (Value::from("random_weights"), Value::Boolean(info.checkpoint.is_none())),
         (Value::from("checkpoint"), info.checkpoint.as_deref().map_or(Value::Nil, Value::from)),

@@ -22,6 +22,7 @@ impl Engine for Fake {
             action_horizon: 64,
             action_dim: 2,
             num_steps: 1,
+            noise_scale: 1.0,
             parameters: 0,
             norm_stats_id: "0".into(),
             checkpoint: None,
@@ -131,7 +132,7 @@ fn batched_inference_gives_each_request_its_own_draw() {
     let cfg = pidrive_model::Pi05Config::debug();
     let model = pidrive_model::Pi05::new(&cfg, &pidrive_model::Weights::random_all(3, &device)).unwrap();
     let norm = pidrive_model::policy::ModelNorm::nominal();
-    let policy = pidrive_model::policy::Policy { model, norm, dir: Default::default() };
+    let policy = pidrive_model::policy::Policy::new(model, norm, Default::default());
     let mut engine = PolicyEngine { policy, device, checkpoint: None };
     let s = cfg.vision.image_size;
     let req = |shade: u8, command| InferRequest {

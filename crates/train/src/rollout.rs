@@ -215,7 +215,7 @@ pub fn evaluate_model(
     seed: u64,
     device: &Device,
 ) -> Result<ModelSummary> {
-    let policy = Policy { model: model.valid(), norm: norm.clone(), dir: Default::default() };
+    let policy = Policy::new(model.valid(), norm.clone(), Default::default());
     let (_, summary) =
         evaluate(&Predictor::Policy { policy: &policy, ablation: Ablation::default() }, clips, seed, 1, 16, device)?;
     Ok(summary)
