@@ -272,6 +272,7 @@ pub fn eval_loss(
         time_beta: (cfg.time_beta_alpha, cfg.time_beta_beta),
         blank_images: false,
         drop_all_commands: false,
+        color_jitter: false,
     };
     let (mut total, mut n) = (0.0, 0usize);
     for k in 0..cfg.eval_batches {
@@ -366,6 +367,7 @@ pub fn train(
         time_beta: (cfg.time_beta_alpha, cfg.time_beta_beta),
         blank_images: false,
         drop_all_commands: false,
+        color_jitter: cfg.color_jitter,
     };
 
     // Batches are assembled one step ahead on a second thread.

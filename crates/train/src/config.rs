@@ -65,6 +65,11 @@ pub struct TrainConfig {
     /// last prompt token regresses `vision::scene_labels`); 0 turns it off (openpi's BC has none).
     #[serde(default)]
     pub scene_loss_weight: f64,
+    /// Photometric augmentation of the training images (`data::color_jitter`: brightness ±30%,
+    /// contrast ±40%, saturation ±50%, openpi's ColorJitter ranges); nothing geometric, because
+    /// where the lane is in the image is what the trajectory depends on. Off by default.
+    #[serde(default)]
+    pub color_jitter: bool,
 }
 
 fn one() -> f64 {
@@ -112,6 +117,7 @@ impl TrainConfig {
             freeze_vision: false,
             vision_lr_scale: 1.0,
             scene_loss_weight: 0.0,
+            color_jitter: false,
         };
         Ok(match name {
             "debug" => {

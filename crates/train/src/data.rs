@@ -135,6 +135,43 @@ pub struct BatchOptions {
     pub blank_images: bool,
     /// Replace every command by `drive` (the no-command ablation).
     pub drop_all_commands: bool,
+    /// Jitter each image's colours (`color_jitter`), drawing from the batch's RNG.
+    pub color_jitter: bool,
+}
+
+/// Brightness, contrast and saturation ranges of `color_jitter` (openpi's training augmentation
+/// of its camera images, augmax `ColorJitter(brightness=0.3, contrast=0.4, saturation=0.5)`).
+pub const JITTER: [f32; 3] = [0.3, 0.4, 0.5];
+
+/// Photometric jitter of one CHW image in [−1, 1], in place: in [0, 1], brightness × b, then
+/// contrast about the image's mean grey × c, then saturation about each pixel's grey × s, clamped.
+/// `b = c = s = 1` leaves the image as it was.
+pub fn jitter_with(chw: &mut [f32], b: f32, c: f32, s: f32) {
+    let n = chw.len() / 3;
+    let grey = |x: &[f32], i: usize| 0.299 * x[i] + 0.587 * x[n + i] + 0.114 * x[2 * n + i];
+    for v in chw.iter_mut() {
+        *v = ((*v + 1.0) * 0.5 * b).clamp(0.0, 1.0);
+    }
+    let mean = (0..n).map(|i| grey(chw, i)).sum::<f32>() / n.max(1) as f32;
+    for v in chw.iter_mut() {
+        *v = (mean + (*v - mean) * c).clamp(0.0, 1.0);
+    }
+    for i in 0..n {
+        let g = grey(chw, i);
+        for ch in 0..3 {
+            let v = &mut chw[ch * n + i];
+            *v = (g + (*v - g) * s).clamp(0.0, 1.0);
+        }
+    }
+    for v in chw.iter_mut() {
+        *v = *v * 2.0 - 1.0;
+    }
+}
+
+/// `jitter_with` at factors drawn uniformly from 1 ± `JITTER`.
+pub fn color_jitter(chw: &mut [f32], rng: &mut ChaCha8Rng) {
+    let [b, c, s] = JITTER.map(|r| rng.random_range(1.0 - r..=1.0 + r));
+    jitter_with(chw, b, c, s);
 }
 
 /// The RNG of one step of one stream (train, eval) — the only source of randomness.
@@ -178,6 +215,10 @@ pub fn assemble(
             images.extend(std::iter::repeat_n(-1.0, 3 * s * s));
         } else {
             push_chw(&p.rgb, &mut images);
+            if opts.color_jitter {
+                let start = images.len() - 3 * s * s;
+                color_jitter(&mut images[start..], rng);
+            }
         }
         let dropped = opts.drop_all_commands || rng.random_bool(opts.command_dropout);
         let command = if dropped { Command::Drive } else { p.sample.command };

@@ -301,6 +301,7 @@ impl Trainer {
             time_beta: (cfg.time_beta_alpha, cfg.time_beta_beta),
             blank_images: false,
             drop_all_commands: false,
+            color_jitter: false,
         };
         let mut rng = step_rng(cfg.seed, SCENE_STREAM, step as u64);
         let host = assemble(&self.train, &idx, &self.model.cfg, &self.norm, &BuiltinVocab::new(), &opts, &mut rng)?;

@@ -17,8 +17,13 @@ fn batch(model: &Pi05, data: &std::path::Path) -> HostBatch {
     let prepared = load_split(data, "train", model.cfg.vision.image_size, None).unwrap();
     let samples: Vec<_> = prepared.iter().map(|p| p.sample.clone()).collect();
     let norm = ModelNorm::fit(&samples).unwrap();
-    let opts =
-        BatchOptions { command_dropout: 0.0, time_beta: (1.5, 1.0), blank_images: false, drop_all_commands: false };
+    let opts = BatchOptions {
+        command_dropout: 0.0,
+        time_beta: (1.5, 1.0),
+        blank_images: false,
+        drop_all_commands: false,
+        color_jitter: false,
+    };
     assemble(&prepared, &[0, 1, 2], &model.cfg, &norm, &BuiltinVocab::new(), &opts, &mut step_rng(0, 9, 0)).unwrap()
 }
 
@@ -155,4 +160,53 @@ fn the_scene_loss_regresses_the_labels_from_the_backbone_and_never_trains_the_ex
     assert!(mass2(&m.projector.weight) > 0.0 && mass2(&m.backbone.layers[0].q_proj.weight) > 0.0);
     assert_eq!(mass2(&m.action_in_proj.weight), 0.0);
     assert_eq!(mass2(&m.expert.layers[0].gate_proj.weight), 0.0);
+}
+
+#[test]
+fn color_jitter_changes_only_the_colours_and_is_identity_at_unit_factors() {
+    use pidrive_train::data::{color_jitter, jitter_with};
+    // A 2 × 2 image, CHW in [−1, 1]: red, green, blue, grey.
+    let image: Vec<f32> = vec![1.0, -1.0, -1.0, 0.0, -1.0, 1.0, -1.0, 0.0, -1.0, -1.0, 1.0, 0.0];
+    let mut same = image.clone();
+    jitter_with(&mut same, 1.0, 1.0, 1.0);
+    for (a, b) in same.iter().zip(&image) {
+        assert!((a - b).abs() < 1e-6, "unit factors changed {b} to {a}");
+    }
+    // Saturation 0 makes every pixel its grey; brightness 0.5 halves every value in [0, 1].
+    let mut grey = image.clone();
+    jitter_with(&mut grey, 1.0, 1.0, 0.0);
+    for px in 0..4 {
+        assert!((grey[px] - grey[4 + px]).abs() < 1e-6 && (grey[px] - grey[8 + px]).abs() < 1e-6);
+    }
+    let mut dark = image.clone();
+    jitter_with(&mut dark, 0.5, 1.0, 1.0);
+    for (d, x) in dark.iter().zip(&image) {
+        assert!(((d + 1.0) / 2.0 - 0.5 * (x + 1.0) / 2.0).abs() < 1e-6);
+    }
+    // Random factors stay in range, and a BC batch with jitter keeps everything but the image.
+    let mut rng = step_rng(0, 1, 0);
+    let mut jittered = image.clone();
+    color_jitter(&mut jittered, &mut rng);
+    assert!(jittered.iter().all(|v| (-1.0..=1.0).contains(v)) && jittered != image);
+
+    let tmp = tempfile::tempdir().unwrap();
+    common::dataset(tmp.path());
+    let device = Device::flex();
+    let model = model(&device);
+    let prepared = load_split(tmp.path(), "train", model.cfg.vision.image_size, None).unwrap();
+    let samples: Vec<_> = prepared.iter().map(|p| p.sample.clone()).collect();
+    let norm = ModelNorm::fit(&samples).unwrap();
+    let opts = |color_jitter| BatchOptions {
+        command_dropout: 0.0,
+        time_beta: (1.5, 1.0),
+        blank_images: false,
+        drop_all_commands: false,
+        color_jitter,
+    };
+    let make = |o: &BatchOptions| {
+        assemble(&prepared, &[0, 1], &model.cfg, &norm, &BuiltinVocab::new(), o, &mut step_rng(0, 9, 0)).unwrap()
+    };
+    let (plain, aug) = (make(&opts(false)), make(&opts(true)));
+    assert_ne!(plain.images, aug.images);
+    assert_eq!((plain.tokens, plain.actions), (aug.tokens, aug.actions));
 }
