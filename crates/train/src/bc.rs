@@ -3,7 +3,9 @@
 
 use crate::checkpoint::{self, TrainState};
 use crate::config::TrainConfig;
-use crate::data::{BatchOptions, HostBatch, ModelNorm, Prepared, assemble, batch_indices, load_split, step_rng};
+use crate::data::{
+    BatchOptions, HostBatch, ModelNorm, Prepared, assemble, batch_indices, load_split, shards, step_rng,
+};
 use anyhow::{Context, Result};
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
@@ -182,6 +184,160 @@ pub fn take_grads<M: Module>(module: &M, grads: &mut GradientsParams) -> Gradien
     let mut take = Take { from: grads, to: GradientsParams::new() };
     module.visit(&mut take);
     take.to
+}
+
+/// Sums gradient sets of one module — the data-parallel replicas' — onto `device`: the reduce
+/// of an all-reduce, done on the owner of the weights.
+pub fn sum_grads<M: Module>(module: &M, sets: Vec<GradientsParams>, device: &Device) -> GradientsParams {
+    struct Sum<'a> {
+        sets: Vec<GradientsParams>,
+        out: GradientsParams,
+        device: &'a Device,
+    }
+    impl ModuleVisitor for Sum<'_> {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            let mut acc: Option<Tensor<D>> = None;
+            for g in self.sets.iter_mut() {
+                if let Some(t) = g.remove::<D>(param.id) {
+                    let t = t.to_device(self.device);
+                    acc = Some(match acc {
+                        Some(a) => a + t,
+                        None => t,
+                    });
+                }
+            }
+            if let Some(a) = acc {
+                self.out.register(param.id, a);
+            }
+        }
+    }
+    let mut sum = Sum { sets, out: GradientsParams::new(), device };
+    module.visit(&mut sum);
+    sum.out
+}
+
+/// One replica's share of a step: its losses and gradients, weighted by its share of the batch
+/// so that the replicas' sum is the whole batch's.
+pub struct ShardGrads {
+    pub flow: f64,
+    pub meta: Option<f64>,
+    pub scene: Option<f64>,
+    pub model: GradientsParams,
+    pub head: Option<GradientsParams>,
+}
+
+/// Forward and backward of one replica on its shard: the flow loss, plus the meta-action and
+/// scene losses when configured (`labels`: the shard's standardised scene labels), times `weight`.
+#[allow(clippy::too_many_arguments)]
+pub fn shard_grads(
+    model: &Pi05,
+    head: Option<&Linear>,
+    batch: &HostBatch,
+    labels: Option<&[f32]>,
+    weight: f64,
+    cfg: &TrainConfig,
+    step: usize,
+    device: &Device,
+) -> Result<ShardGrads> {
+    let losses = batch_loss(
+        model,
+        batch,
+        cfg.flow_draws,
+        cfg.meta_loss_weight > 0.0,
+        (cfg.time_beta_alpha, cfg.time_beta_beta),
+        &mut step_rng(cfg.seed, DRAWS_STREAM, step as u64),
+        device,
+    )?;
+    let flow = losses.flow.clone().into_scalar::<f32>() as f64;
+    let meta = losses.meta.as_ref().map(|m| m.clone().into_scalar::<f32>() as f64);
+    let mut loss = match losses.meta {
+        Some(m) => losses.flow + m.mul_scalar(cfg.meta_loss_weight),
+        None => losses.flow,
+    };
+    let mut scene = None;
+    if let (Some(head), Some(labels), Some(prefix_out)) = (head, labels, losses.prefix_out) {
+        let l = scene_loss(head, prefix_out, batch, labels, device);
+        scene = Some(l.clone().into_scalar::<f32>() as f64);
+        loss = loss + l.mul_scalar(cfg.scene_loss_weight);
+    }
+    if weight != 1.0 {
+        loss = loss.mul_scalar(weight);
+    }
+    let mut raw = loss.backward();
+    let head_grads = head.map(|h| GradientsParams::from_module(&mut raw, h));
+    Ok(ShardGrads {
+        flow: flow * weight,
+        meta: meta.map(|m| m * weight),
+        scene: scene.map(|s| s * weight),
+        model: GradientsParams::from_grads(raw, model),
+        head: head_grads,
+    })
+}
+
+/// One step's gradients over `cfg.data_parallel` replicas: the batch cut into shards, each
+/// replica (`fork`ed onto its device) run in its own thread, the gradients summed onto `device`.
+/// One replica is the plain single-device step.
+pub fn step_grads(
+    model: &Pi05,
+    head: Option<&Linear>,
+    batch: &HostBatch,
+    labels: Option<&[f32]>,
+    cfg: &TrainConfig,
+    step: usize,
+    device: &Device,
+) -> Result<ShardGrads> {
+    let n = batch.batch_size();
+    let parts = shards(n, cfg.data_parallel);
+    if parts.len() == 1 {
+        return shard_grads(model, head, batch, labels, 1.0, cfg, step, device);
+    }
+    // burn has one CPU device; with a multi-GPU backend replica k would live on GPU k.
+    let devices = vec![device.clone(); parts.len()];
+    let label_dim = labels.map_or(0, |l| l.len() / n.max(1));
+    let outs: Vec<ShardGrads> = std::thread::scope(|s| {
+        let handles: Vec<_> = parts
+            .iter()
+            .zip(&devices)
+            .map(|(r, dev)| {
+                let replica = model.clone().fork(dev);
+                let replica_head = head.map(|h| h.clone().fork(dev));
+                let shard = batch.rows(r.clone());
+                let shard_labels = labels.map(|l| l[r.start * label_dim..r.end * label_dim].to_vec());
+                let weight = r.len() as f64 / n as f64;
+                s.spawn(move || {
+                    shard_grads(
+                        &replica,
+                        replica_head.as_ref(),
+                        &shard,
+                        shard_labels.as_deref(),
+                        weight,
+                        cfg,
+                        step,
+                        dev,
+                    )
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().map_err(|_| anyhow::anyhow!("a data-parallel replica panicked"))?)
+            .collect::<Result<Vec<ShardGrads>>>()
+    })?;
+    let sum = |f: fn(&ShardGrads) -> Option<f64>| outs.iter().map(f).sum::<Option<f64>>();
+    let (flow, meta, scene) = (outs.iter().map(|o| o.flow).sum(), sum(|o| o.meta), sum(|o| o.scene));
+    let mut model_sets = Vec::with_capacity(outs.len());
+    let mut head_sets = Vec::with_capacity(outs.len());
+    for o in outs {
+        model_sets.push(o.model);
+        head_sets.extend(o.head);
+    }
+    Ok(ShardGrads {
+        flow,
+        meta,
+        scene,
+        model: sum_grads(model, model_sets, device),
+        head: head.map(|h| sum_grads(h, head_sets, device)),
+    })
 }
 
 /// Clips the gradients to `max_norm` (global) and returns the norm before clipping.
@@ -396,36 +552,15 @@ pub fn train(
         for _ in state.step..end {
             let (step, idx, batch) = rx.recv().context("data thread ended early")??;
             let t = Instant::now();
-            let losses = batch_loss(
-                &model,
-                &batch,
-                cfg.flow_draws,
-                cfg.meta_loss_weight > 0.0,
-                (cfg.time_beta_alpha, cfg.time_beta_beta),
-                &mut step_rng(cfg.seed, DRAWS_STREAM, step as u64),
-                &device,
-            )?;
-            let loss_value = losses.flow.clone().into_scalar::<f32>() as f64;
-            let meta_value = losses.meta.as_ref().map(|m| m.clone().into_scalar::<f32>() as f64);
-            let mut loss = match losses.meta {
-                Some(m) => losses.flow + m.mul_scalar(cfg.meta_loss_weight),
-                None => losses.flow,
-            };
-            let mut scene_value = None;
-            if let (Some(head), Some(table), Some(prefix_out)) = (&scene_head, &scene, losses.prefix_out) {
-                let labels: Vec<f32> = idx.iter().flat_map(|&i| table[i]).collect();
-                let l = scene_loss(head, prefix_out, &batch, &labels, &device);
-                scene_value = Some(l.clone().into_scalar::<f32>() as f64);
-                loss = loss + l.mul_scalar(cfg.scene_loss_weight);
-            }
+            let labels: Option<Vec<f32>> = scene.as_ref().map(|table| idx.iter().flat_map(|&i| table[i]).collect());
+            let out = step_grads(&model, scene_head.as_ref(), &batch, labels.as_deref(), cfg, step, &device)?;
+            let (loss_value, meta_value, scene_value) = (out.flow, out.meta, out.scene);
             anyhow::ensure!(
                 loss_value.is_finite(),
                 "step {step}: the training loss is {loss_value}; stopping (the last good checkpoint is kept under {})",
                 run.display()
             );
-            let mut raw_grads = loss.backward();
-            let head_grads = scene_head.as_ref().map(|h| GradientsParams::from_module(&mut raw_grads, h));
-            let mut grads = GradientsParams::from_grads(raw_grads, &model);
+            let (mut grads, head_grads) = (out.model, out.head);
             let grad_norm = clip_grad_norm(&model, &mut grads, cfg.grad_clip_norm);
             let lr = cfg.lr_at(step);
             // The head is clipped on its own (it is not part of the policy).

@@ -70,6 +70,16 @@ pub struct TrainConfig {
     /// where the lane is in the image is what the trajectory depends on. Off by default.
     #[serde(default)]
     pub color_jitter: bool,
+    /// Data-parallel replicas (`bc::train`): each step's batch is cut into this many shards, each
+    /// replica runs forward and backward on its own in its own thread, and their gradients are
+    /// summed onto the main model before one optimiser step — the same update as the whole
+    /// batch on one device. On CPU every replica shares burn's one Flex device.
+    #[serde(default = "one_usize")]
+    pub data_parallel: usize,
+}
+
+fn one_usize() -> usize {
+    1
 }
 
 fn one() -> f64 {
@@ -118,6 +128,7 @@ impl TrainConfig {
             vision_lr_scale: 1.0,
             scene_loss_weight: 0.0,
             color_jitter: false,
+            data_parallel: 1,
         };
         Ok(match name {
             "debug" => {
@@ -165,6 +176,12 @@ impl TrainConfig {
         }
         if self.scene_loss_weight > 0.0 && self.flow_draws > 1 {
             return bad("scene_loss_weight needs flow_draws = 1");
+        }
+        if self.data_parallel == 0 || self.data_parallel > self.batch_size {
+            return bad("data_parallel must be between 1 and batch_size");
+        }
+        if self.data_parallel > 1 && self.flow_draws > 1 {
+            return bad("data_parallel > 1 needs flow_draws = 1");
         }
         if !(self.vision_lr_scale > 0.0 && self.vision_lr_scale.is_finite()) {
             return bad("vision_lr_scale must be positive (freeze_vision = true stops the tower)");

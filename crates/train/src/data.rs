@@ -70,6 +70,25 @@ impl HostBatch {
         self.time.len()
     }
 
+    /// The rows `r` of the batch: one data-parallel replica's shard.
+    pub fn rows(&self, r: std::ops::Range<usize>) -> HostBatch {
+        let img = 3 * self.image_size * self.image_size;
+        let hd = self.horizon * self.action_dim;
+        HostBatch {
+            images: self.images[r.start * img..r.end * img].to_vec(),
+            image_size: self.image_size,
+            tokens: self.tokens[r.clone()].to_vec(),
+            token_mask: self.token_mask[r.clone()].to_vec(),
+            actions: self.actions[r.start * hd..r.end * hd].to_vec(),
+            noise: self.noise[r.start * hd..r.end * hd].to_vec(),
+            time: self.time[r.clone()].to_vec(),
+            horizon: self.horizon,
+            action_dim: self.action_dim,
+            commands: self.commands[r.clone()].to_vec(),
+            meta_words: self.meta_words[r].to_vec(),
+        }
+    }
+
     pub fn observation(&self, device: &Device) -> Observation {
         let (b, s) = (self.batch_size(), self.image_size);
         Observation {
@@ -172,6 +191,20 @@ pub fn jitter_with(chw: &mut [f32], b: f32, c: f32, s: f32) {
 pub fn color_jitter(chw: &mut [f32], rng: &mut ChaCha8Rng) {
     let [b, c, s] = JITTER.map(|r| rng.random_range(1.0 - r..=1.0 + r));
     jitter_with(chw, b, c, s);
+}
+
+/// `n` rows cut into `k` contiguous shards, as even as possible (the first ones one row longer).
+pub fn shards(n: usize, k: usize) -> Vec<std::ops::Range<usize>> {
+    let k = k.clamp(1, n.max(1));
+    let (base, extra) = (n / k, n % k);
+    let mut start = 0;
+    (0..k)
+        .map(|i| {
+            let len = base + usize::from(i < extra);
+            start += len;
+            start - len..start
+        })
+        .collect()
 }
 
 /// The RNG of one step of one stream (train, eval) — the only source of randomness.

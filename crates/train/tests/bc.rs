@@ -57,13 +57,15 @@ fn two_steps_then_resume_to_four_equals_four_straight() {
 
 /// The same with the from-scratch options: the meta-action loss and a frozen vision tower (full
 /// fine-tune, so freezing is what keeps SigLIP fixed), two flow draws per sample, the tower's
-/// own learning rate, and the scene-label loss (its head resumes too).
+/// own learning rate, the scene-label loss (its head resumes too), and two data-parallel
+/// replicas with colour-jittered images.
 #[test]
 fn resume_is_exact_with_the_meta_loss_frozen_vision_and_flow_draws() {
     resume_is_exact(&["finetune=\"full\"", "meta_loss_weight=0.5", "freeze_vision=true"]);
     resume_is_exact(&["flow_draws=2", "state_token_init=\"random\""]);
     resume_is_exact(&["finetune=\"full\"", "vision_lr_scale=0.1"]);
     resume_is_exact(&["finetune=\"full\"", "freeze_vision=true", "scene_loss_weight=0.5"]);
+    resume_is_exact(&["data_parallel=2", "color_jitter=true"]);
 }
 
 fn resume_is_exact(extra: &[&str]) {
@@ -194,4 +196,47 @@ fn vision_lr_scale_scales_the_towers_first_step_and_nothing_else() {
     let ratio = norm(&vision_tenth) / norm(&vision_full);
     assert!((ratio - 0.1).abs() < 1e-2, "tower step ratio {ratio}, want 0.1");
     assert_eq!(projector_full, projector_tenth, "the projector's step must not depend on the tower's rate");
+}
+
+/// Data-parallel replicas compute the whole batch's update: 4 steps of batch 4 on two replicas
+/// (two shards of 2, each forward and backward in its own thread, gradients summed onto the main
+/// model) end at the weights of 4 single-device steps, to float tolerance — with the scene-label
+/// loss and its head, whose gradients are summed too.
+#[test]
+fn two_data_parallel_replicas_take_the_single_device_steps() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    dataset(&data);
+    let base = ["batch_size=4", "finetune=\"full\"", "scene_loss_weight=0.5"];
+    let run = |name: &str, extra: &str| {
+        let mut sets: Vec<&str> = base.to_vec();
+        sets.push(extra);
+        let out = tmp.path().join(name);
+        let summary = train(&config_with(&data, &sets), &out, false, None, false).unwrap();
+        (out, summary)
+    };
+    let (one, a) = run("one", "data_parallel=1");
+    let (two, b) = run("two", "data_parallel=2");
+    assert_eq!((a.steps, b.steps), (4, 4));
+    let tensors = |run: &Path| {
+        let path = latest(run).unwrap().unwrap().join("model.safetensors");
+        pidrive_model::weights::read_safetensors(&path).unwrap().into_iter().map(|(k, v)| (k, v.1)).collect::<Vec<_>>()
+    };
+    let (ta, tb) = (tensors(&one), tensors(&two));
+    assert_eq!(ta.len(), tb.len());
+    let (mut worst, mut moved) = (0.0f32, 0usize);
+    for ((ka, va), (kb, vb)) in ta.iter().zip(&tb) {
+        assert_eq!(ka, kb);
+        for (x, y) in va.iter().zip(vb) {
+            worst = worst.max((x - y).abs() / x.abs().max(1e-2));
+        }
+        moved += usize::from(va != vb);
+    }
+    assert!(worst < 1e-3, "data-parallel weights differ from single-device by {worst} (relative)");
+    let rel = ((a.final_train_loss - b.final_train_loss) / a.final_train_loss).abs();
+    assert!(rel < 1e-4, "losses {} vs {}", a.final_train_loss, b.final_train_loss);
+    eprintln!("largest relative weight difference {worst:e}; {moved} tensors not bit-identical");
+    let sets = ["batch_size=2".to_string(), "data_parallel=3".to_string()];
+    let err = TrainConfig::resolve("debug", None, &sets).unwrap_err();
+    assert!(err.contains("data_parallel must be between 1 and batch_size"), "{err}");
 }
