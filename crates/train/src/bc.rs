@@ -423,13 +423,7 @@ pub fn eval_loss(
     device: &Device,
 ) -> Result<f64> {
     let mcfg = &model.cfg;
-    let opts = BatchOptions {
-        command_dropout: 0.0,
-        time_beta: (cfg.time_beta_alpha, cfg.time_beta_beta),
-        blank_images: false,
-        drop_all_commands: false,
-        color_jitter: false,
-    };
+    let opts = BatchOptions::plain((cfg.time_beta_alpha, cfg.time_beta_beta));
     let (mut total, mut n) = (0.0, 0usize);
     for k in 0..cfg.eval_batches {
         let idx: Vec<usize> = (0..cfg.batch_size).map(|i| (k * cfg.batch_size + i) % val.len()).collect();
@@ -520,10 +514,8 @@ pub fn train(
     bar.set_position(state.step as u64);
     let opts = BatchOptions {
         command_dropout: cfg.command_dropout,
-        time_beta: (cfg.time_beta_alpha, cfg.time_beta_beta),
-        blank_images: false,
-        drop_all_commands: false,
         color_jitter: cfg.color_jitter,
+        ..BatchOptions::plain((cfg.time_beta_alpha, cfg.time_beta_beta))
     };
 
     // Batches are assembled one step ahead on a second thread.

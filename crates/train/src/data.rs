@@ -158,6 +158,14 @@ pub struct BatchOptions {
     pub color_jitter: bool,
 }
 
+impl BatchOptions {
+    /// Batches as they are: no command dropout, no ablation, no augmentation — evaluation's and
+    /// post-training's; trainers override the fields they use.
+    pub fn plain(time_beta: (f64, f64)) -> Self {
+        Self { command_dropout: 0.0, time_beta, blank_images: false, drop_all_commands: false, color_jitter: false }
+    }
+}
+
 /// Brightness, contrast and saturation ranges of `color_jitter` (openpi's training augmentation
 /// of its camera images, augmax `ColorJitter(brightness=0.3, contrast=0.4, saturation=0.5)`).
 pub const JITTER: [f32; 3] = [0.3, 0.4, 0.5];

@@ -238,13 +238,7 @@ impl Run {
     fn scenes(&self, step: usize) -> Result<(Vec<usize>, HostBatch)> {
         let cfg = &self.cfg;
         let idx = batch_indices(self.train.len(), cfg.scenes_per_step, cfg.seed ^ 0x0064_706f, step);
-        let opts = BatchOptions {
-            command_dropout: 0.0,
-            time_beta: (cfg.time_beta_alpha, cfg.time_beta_beta),
-            blank_images: false,
-            drop_all_commands: false,
-            color_jitter: false,
-        };
+        let opts = BatchOptions::plain((cfg.time_beta_alpha, cfg.time_beta_beta));
         let mut rng = step_rng(cfg.seed, SCENE_STREAM, step as u64);
         let host = assemble(&self.train, &idx, &self.model.cfg, &self.norm, &BuiltinVocab::new(), &opts, &mut rng)?;
         Ok((idx, host))

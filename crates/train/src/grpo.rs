@@ -298,10 +298,7 @@ impl Trainer {
         let idx = batch_indices(self.train.len(), cfg.scenes_per_step, cfg.seed ^ 0x6772_706f, step);
         let opts = BatchOptions {
             command_dropout: cfg.command_dropout,
-            time_beta: (cfg.time_beta_alpha, cfg.time_beta_beta),
-            blank_images: false,
-            drop_all_commands: false,
-            color_jitter: false,
+            ..BatchOptions::plain((cfg.time_beta_alpha, cfg.time_beta_beta))
         };
         let mut rng = step_rng(cfg.seed, SCENE_STREAM, step as u64);
         let host = assemble(&self.train, &idx, &self.model.cfg, &self.norm, &BuiltinVocab::new(), &opts, &mut rng)?;

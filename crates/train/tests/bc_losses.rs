@@ -17,13 +17,7 @@ fn batch(model: &Pi05, data: &std::path::Path) -> HostBatch {
     let prepared = load_split(data, "train", model.cfg.vision.image_size, None).unwrap();
     let samples: Vec<_> = prepared.iter().map(|p| p.sample.clone()).collect();
     let norm = ModelNorm::fit(&samples).unwrap();
-    let opts = BatchOptions {
-        command_dropout: 0.0,
-        time_beta: (1.5, 1.0),
-        blank_images: false,
-        drop_all_commands: false,
-        color_jitter: false,
-    };
+    let opts = BatchOptions::plain((1.5, 1.0));
     assemble(&prepared, &[0, 1, 2], &model.cfg, &norm, &BuiltinVocab::new(), &opts, &mut step_rng(0, 9, 0)).unwrap()
 }
 
@@ -196,13 +190,7 @@ fn color_jitter_changes_only_the_colours_and_is_identity_at_unit_factors() {
     let prepared = load_split(tmp.path(), "train", model.cfg.vision.image_size, None).unwrap();
     let samples: Vec<_> = prepared.iter().map(|p| p.sample.clone()).collect();
     let norm = ModelNorm::fit(&samples).unwrap();
-    let opts = |color_jitter| BatchOptions {
-        command_dropout: 0.0,
-        time_beta: (1.5, 1.0),
-        blank_images: false,
-        drop_all_commands: false,
-        color_jitter,
-    };
+    let opts = |color_jitter| BatchOptions { color_jitter, ..BatchOptions::plain((1.5, 1.0)) };
     let make = |o: &BatchOptions| {
         assemble(&prepared, &[0, 1], &model.cfg, &norm, &BuiltinVocab::new(), o, &mut step_rng(0, 9, 0)).unwrap()
     };

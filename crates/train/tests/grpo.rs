@@ -23,13 +23,7 @@ fn at_the_old_policy_the_ratio_is_exactly_one_and_at_the_reference_the_kl_is_zer
     let tmp = tempfile::tempdir().unwrap();
     let (data, bc) = fixture(tmp.path());
     let trainer = Trainer::new(&config(&data, &bc, &[])).unwrap();
-    let opts = BatchOptions {
-        command_dropout: 0.0,
-        time_beta: (1.5, 1.0),
-        blank_images: false,
-        drop_all_commands: false,
-        color_jitter: false,
-    };
+    let opts = BatchOptions::plain((1.5, 1.0));
     let host = assemble(
         &trainer.train,
         &[0, 1],
