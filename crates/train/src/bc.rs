@@ -1,11 +1,13 @@
 //! Behavior cloning (paper §3.1): the flow-matching loss on driving chunks, AdamW with warm-up and
-//! cosine decay, global gradient-norm clipping, periodic eval loss, atomic checkpoints, exact resume.
+//! cosine decay, global gradient-norm clipping, an optional weight average (`ema`), periodic eval
+//! loss, atomic checkpoints, exact resume.
 
 use crate::checkpoint::{self, TrainState};
 use crate::config::TrainConfig;
 use crate::data::{
     BatchOptions, HostBatch, ModelNorm, Prepared, assemble, batch_indices, load_split, shards, step_rng,
 };
+use crate::ema::Ema;
 use anyhow::{Context, Result};
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
@@ -503,6 +505,15 @@ pub fn train(
     } else {
         let _ = std::fs::remove_file(&metrics);
     }
+    // The weight average starts at the (restored) model; a resume reloads it.
+    let mut ema = (cfg.ema_decay > 0.0).then(|| Ema::new(&model, cfg.ema_decay));
+    if let (Some(e), Some(dir)) = (ema.as_mut(), resume.then(|| checkpoint::latest(run)).transpose()?.flatten()) {
+        e.model = e
+            .model
+            .clone()
+            .try_load_file(dir.join("ema.bpk"))
+            .map_err(|err| anyhow::anyhow!("loading the weight average {}/ema.bpk: {err:?}", dir.display()))?;
+    }
     std::fs::write(run.join("config.toml"), cfg.to_toml())?;
     std::fs::write(run.join("norm_stats.json"), serde_json::to_string_pretty(&norm)?)?;
 
@@ -567,6 +578,9 @@ pub fn train(
                 model = optim.step(lr * cfg.vision_lr_scale, model, vision);
                 model = optim.step(lr, model, grads);
             }
+            if let Some(e) = ema.as_mut() {
+                e.update(&model, step);
+            }
             state.step = step + 1;
             last_loss = loss_value;
             let sps = batch.batch_size() as f64 / t.elapsed().as_secs_f64();
@@ -578,8 +592,10 @@ pub fn train(
             bar.set_message(format!("{loss_value:.4}"));
             let eval_now = state.step.is_multiple_of(cfg.eval_every) || state.step == cfg.steps;
             let mut improved = false;
+            // The policy: the weight average when there is one.
+            let policy = || ema.as_ref().map_or_else(|| model.valid(), |e| e.model.clone());
             if eval_now {
-                let e = eval_loss(&model.valid(), &val_data, cfg, norm, tokenizer, &device.clone().without_autodiff())?;
+                let e = eval_loss(&policy(), &val_data, cfg, norm, tokenizer, &device.clone().without_autodiff())?;
                 append_jsonl(&metrics, &serde_json::json!({"step": state.step, "eval/loss": e}))?;
                 if state.best_eval_loss.is_none_or(|b| e < b) {
                     state.best_eval_loss = Some(e);
@@ -588,10 +604,26 @@ pub fn train(
                 }
             }
             if state.step.is_multiple_of(cfg.save_every) || state.step == end || improved {
-                let dir =
-                    checkpoint::save_with(run, &model, &optim, state.step, &state, &cfg.to_toml(), norm, |dir| {
+                let (toml_text, policy) = (cfg.to_toml(), policy());
+                let dir = checkpoint::save_policy(
+                    run,
+                    &model,
+                    &policy,
+                    &optim,
+                    state.step,
+                    &state,
+                    &toml_text,
+                    norm,
+                    |dir| {
+                        if let Some(e) = &ema {
+                            e.model
+                                .clone()
+                                .save_file(dir.join("ema.bpk"))
+                                .map_err(|err| anyhow::anyhow!("saving the weight average: {err:?}"))?;
+                        }
                         scene_head.as_ref().map_or(Ok(()), |h| crate::vision::save_head(h, dir))
-                    })?;
+                    },
+                )?;
                 if improved {
                     checkpoint::mark_best(run, &dir)?;
                 }

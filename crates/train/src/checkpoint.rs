@@ -2,8 +2,10 @@
 //!
 //! ```text
 //! RUN/config.toml  RUN/metrics.jsonl  RUN/norm_stats.json
-//! RUN/checkpoints/step-NNNNNN/   model.safetensors  (LeRobot layout, LoRA merged: for inference/interop)
+//! RUN/checkpoints/step-NNNNNN/   model.safetensors  (LeRobot layout, LoRA merged: for inference/interop;
+//!                                                    with BC's `ema_decay` the weight average)
 //!                                model.bpk, optim.bpk (burn records with stable param ids: exact resume)
+//!                                ema.bpk            (BC with `ema_decay`: the average, to resume it)
 //!                                state.json, config.toml, model_config.json, norm_stats.json
 //! RUN/latest                     text: the newest complete checkpoint's path, relative to RUN
 //! RUN/best/                      the best-by-eval checkpoint (same files)
@@ -67,6 +69,23 @@ pub fn save_with(
     norm: &ModelNorm,
     extra: impl FnOnce(&Path) -> Result<()>,
 ) -> Result<PathBuf> {
+    save_policy(run, model, model, optim, step, state, config_toml, norm, extra)
+}
+
+/// `save_with`, exporting `policy` (BC's weight average, `ema::Ema`) as `model.safetensors`
+/// while `model.bpk` keeps the training weights `model` that a resume continues from.
+#[allow(clippy::too_many_arguments)]
+pub fn save_policy(
+    run: &Path,
+    model: &Pi05,
+    policy: &Pi05,
+    optim: &ModuleOptimizer,
+    step: usize,
+    state: &impl Serialize,
+    config_toml: &str,
+    norm: &ModelNorm,
+    extra: impl FnOnce(&Path) -> Result<()>,
+) -> Result<PathBuf> {
     let dir = run.join("checkpoints");
     std::fs::create_dir_all(&dir)?;
     let name = checkpoint_name(step);
@@ -75,7 +94,7 @@ pub fn save_with(
         std::fs::remove_dir_all(&tmp)?;
     }
     std::fs::create_dir_all(&tmp)?;
-    write_files(&tmp, model, Some(optim), state, config_toml, norm)?;
+    write_files(&tmp, model, policy, Some(optim), state, config_toml, norm)?;
     extra(&tmp)?;
     let done = dir.join(&name);
     if done.exists() {
@@ -86,15 +105,17 @@ pub fn save_with(
     Ok(done)
 }
 
+#[allow(clippy::too_many_arguments)]
 fn write_files(
     dir: &Path,
     model: &Pi05,
+    policy: &Pi05,
     optim: Option<&ModuleOptimizer>,
     state: &impl Serialize,
     config_toml: &str,
     norm: &ModelNorm,
 ) -> Result<()> {
-    model.export().save(&dir.join("model.safetensors"))?;
+    policy.export().save(&dir.join("model.safetensors"))?;
     model.clone().save_file(dir.join("model.bpk")).map_err(|e| anyhow::anyhow!("saving model record: {e:?}"))?;
     if let Some(o) = optim {
         o.save(dir.join("optim.bpk")).map_err(|e| anyhow::anyhow!("saving optimiser: {e:?}"))?;

@@ -76,6 +76,11 @@ pub struct TrainConfig {
     /// batch on one device. On CPU every replica shares burn's one Flex device.
     #[serde(default = "one_usize")]
     pub data_parallel: usize,
+    /// Exponential moving average of the trained weights (`ema::Ema`, openpi's `ema_decay`):
+    /// when above 0 the average is what is evaluated, picked as best and exported as the
+    /// policy; 0 turns it off.
+    #[serde(default)]
+    pub ema_decay: f64,
 }
 
 fn one_usize() -> usize {
@@ -129,6 +134,7 @@ impl TrainConfig {
             scene_loss_weight: 0.0,
             color_jitter: false,
             data_parallel: 1,
+            ema_decay: 0.0,
         };
         Ok(match name {
             "debug" => {
@@ -182,6 +188,9 @@ impl TrainConfig {
         }
         if self.data_parallel > 1 && self.flow_draws > 1 {
             return bad("data_parallel > 1 needs flow_draws = 1");
+        }
+        if !(0.0..1.0).contains(&self.ema_decay) {
+            return bad("ema_decay must be in [0, 1) (0 turns the average off)");
         }
         if !(self.vision_lr_scale > 0.0 && self.vision_lr_scale.is_finite()) {
             return bad("vision_lr_scale must be positive (freeze_vision = true stops the tower)");

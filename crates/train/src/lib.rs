@@ -2,12 +2,14 @@
 //! from shards), `bc` (behavior cloning), `grpo` (Flow-GRPO), `rollout` (candidates, rewards and the
 //! flow-loss surrogate shared by GRPO and DPO), `dpo` (the Flow-DPO ablation) and `judge`
 //! (its preference judges and their on-disk cache), `checkpoint` (atomic checkpoints, exact resume, policy
-//! loading), `vision` (pre-training the vision tower on scene labels).
+//! loading), `vision` (pre-training the vision tower on scene labels), `ema` (the moving average
+//! of the trained weights).
 pub mod bc;
 pub mod checkpoint;
 pub mod config;
 pub mod data;
 pub mod dpo;
+pub mod ema;
 pub mod grpo;
 pub mod judge;
 pub mod rollout;

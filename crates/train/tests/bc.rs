@@ -58,7 +58,8 @@ fn two_steps_then_resume_to_four_equals_four_straight() {
 /// The same with the from-scratch options: the meta-action loss and a frozen vision tower (full
 /// fine-tune, so freezing is what keeps SigLIP fixed), two flow draws per sample, the tower's
 /// own learning rate, the scene-label loss (its head resumes too), and two data-parallel
-/// replicas with colour-jittered images.
+/// replicas with colour-jittered images, and the weight average (exported, and resumed from
+/// its own record).
 #[test]
 fn resume_is_exact_with_the_meta_loss_frozen_vision_and_flow_draws() {
     resume_is_exact(&["finetune=\"full\"", "meta_loss_weight=0.5", "freeze_vision=true"]);
@@ -66,6 +67,7 @@ fn resume_is_exact_with_the_meta_loss_frozen_vision_and_flow_draws() {
     resume_is_exact(&["finetune=\"full\"", "vision_lr_scale=0.1"]);
     resume_is_exact(&["finetune=\"full\"", "freeze_vision=true", "scene_loss_weight=0.5"]);
     resume_is_exact(&["data_parallel=2", "color_jitter=true"]);
+    resume_is_exact(&["ema_decay=0.9"]);
 }
 
 fn resume_is_exact(extra: &[&str]) {
@@ -239,4 +241,33 @@ fn two_data_parallel_replicas_take_the_single_device_steps() {
     let sets = ["batch_size=2".to_string(), "data_parallel=3".to_string()];
     let err = TrainConfig::resolve("debug", None, &sets).unwrap_err();
     assert!(err.contains("data_parallel must be between 1 and batch_size"), "{err}");
+}
+
+/// The weight average changes what a run exports, not how it trains: with `ema_decay` the raw
+/// training record (`model.bpk`) and the losses are those of the run without it, while the
+/// exported policy (`model.safetensors`, what eval and GRPO load) is the average.
+#[test]
+fn the_weight_average_is_exported_and_leaves_training_alone() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    dataset(&data);
+    let run = |name: &str, ema: &str| {
+        let out = tmp.path().join(name);
+        let summary = train(&config_with(&data, &["finetune=\"full\"", ema]), &out, false, None, false).unwrap();
+        let dir = latest(&out).unwrap().unwrap();
+        (dir, summary)
+    };
+    let (plain, a) = run("plain", "ema_decay=0");
+    let (avg, b) = run("avg", "ema_decay=0.5");
+    assert_eq!(a.final_train_loss, b.final_train_loss, "the average must not change training");
+    let read = |dir: &Path, f: &str| std::fs::read(dir.join(f)).unwrap();
+    assert_eq!(read(&plain, "model.bpk"), read(&avg, "model.bpk"), "the training weights differ");
+    assert!(avg.join("ema.bpk").exists() && !plain.join("ema.bpk").exists());
+    let tensors = |dir: &Path| pidrive_model::weights::read_safetensors(&dir.join("model.safetensors")).unwrap();
+    let (trained, averaged) = (tensors(&plain), tensors(&avg));
+    let key = "action_out_proj.weight";
+    assert_ne!(trained[key].1, averaged[key].1, "the export is not the average");
+    // The policy loads and is the average.
+    let policy = load_policy(&avg, &burn::prelude::Device::flex()).unwrap();
+    assert_eq!(policy.model.export().tensors[key].1, averaged[key].1);
 }
