@@ -28,6 +28,11 @@ pub enum BenchCommand {
         /// Skip the training step (the full-size model on a 24 GB machine).
         #[arg(long)]
         inference_only: bool,
+        /// Data-parallel replicas for the training step (`pidrive train bc`'s `data_parallel`):
+        /// the batch is cut into this many shards, each replica's forward and backward runs in
+        /// its own thread, the gradients are summed before the one AdamW step.
+        #[arg(long, default_value_t = 1)]
+        replicas: usize,
     },
     /// `pidrive serve` end to end over loopback: p50/p99 latency and throughput at 1, 4, 16 clients.
     Serve(crate::bench_serve::ServeBenchArgs),
@@ -47,6 +52,53 @@ fn observation(cfg: &Pi05Config, b: usize, device: &Device) -> Observation {
     }
 }
 
+/// Rows `r` of an observation.
+fn rows(obs: &Observation, r: std::ops::Range<usize>) -> Observation {
+    Observation {
+        images: obs.images.iter().map(|t| t.clone().narrow(0, r.start, r.len())).collect(),
+        image_masks: obs.image_masks.iter().map(|m| m[r.clone()].to_vec()).collect(),
+        tokens: obs.tokens[r.clone()].to_vec(),
+        token_mask: obs.token_mask[r].to_vec(),
+    }
+}
+
+/// The training step's gradients on `k` data-parallel replicas, as `bc::step_grads` computes
+/// them: shards of the batch, one forked replica per thread, each loss weighted by its shard's
+/// share, the gradient sets summed onto `device`.
+fn replica_grads(
+    model: &Pi05,
+    obs: &Observation,
+    actions: &Tensor<3>,
+    noise: &Tensor<3>,
+    k: usize,
+    device: &Device,
+) -> Result<GradientsParams> {
+    let n = obs.batch_size();
+    let sets = std::thread::scope(|s| {
+        let handles: Vec<_> = pidrive_train::data::shards(n, k)
+            .into_iter()
+            .map(|r| {
+                let replica = model.clone().fork(device);
+                let (o, a, e) = (
+                    rows(obs, r.clone()),
+                    actions.clone().narrow(0, r.start, r.len()),
+                    noise.clone().narrow(0, r.start, r.len()),
+                );
+                let weight = r.len() as f64 / n as f64;
+                s.spawn(move || {
+                    let loss = replica.compute_loss(&o, a, e, &vec![0.5; r.len()]).mean().mul_scalar(weight);
+                    GradientsParams::from_grads(loss.backward(), &replica)
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().map_err(|_| anyhow::anyhow!("a replica panicked")))
+            .collect::<Result<Vec<_>>>()
+    })?;
+    Ok(pidrive_train::bc::sum_grads(model, sets, device))
+}
+
 fn median_ms(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
     v[v.len() / 2]
@@ -55,10 +107,11 @@ fn median_ms(mut v: Vec<f64>) -> f64 {
 pub fn run(cmd: BenchCommand) -> Result<()> {
     match cmd {
         BenchCommand::Serve(args) => crate::bench_serve::run(&args)?,
-        BenchCommand::Model { preset, batch, iters, finetune, inference_only } => {
+        BenchCommand::Model { preset, batch, iters, finetune, inference_only, replicas } => {
+            anyhow::ensure!((1..=batch).contains(&replicas), "--replicas must be between 1 and --batch");
             let cfg = Pi05Config::preset(&preset)?;
             let mode = crate::model_cmd::parse_finetune(&finetune)?;
-            let mut result = serde_json::json!({ "impl": "pidrive-burn-flex", "preset": preset, "finetune": finetune, "batch": batch, "threads": std::thread::available_parallelism().map_or(1, |n| n.get()) });
+            let mut result = serde_json::json!({ "impl": "pidrive-burn-flex", "preset": preset, "finetune": finetune, "batch": batch, "replicas": replicas, "threads": std::thread::available_parallelism().map_or(1, |n| n.get()) });
             // Inference: batch 1, the preset's steps, prefix cached.
             let plain = Device::flex();
             plain.seed(0);
@@ -103,8 +156,12 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
                         &device,
                     );
                     let t = Instant::now();
-                    let loss = model.compute_loss(&obs, actions, noise, &vec![0.5; batch]).mean();
-                    let grads = GradientsParams::from_grads(loss.backward(), &model);
+                    let grads = if replicas == 1 {
+                        let loss = model.compute_loss(&obs, actions, noise, &vec![0.5; batch]).mean();
+                        GradientsParams::from_grads(loss.backward(), &model)
+                    } else {
+                        replica_grads(&model, &obs, &actions, &noise, replicas, &device)?
+                    };
                     model = optim.step(1e-4, model, grads);
                     let _: Vec<f32> = model.action_out_proj.weight.val().try_into_vec_as()?;
                     if i > 0 {

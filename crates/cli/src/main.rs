@@ -11,6 +11,12 @@ mod serve_cmd;
 mod synth;
 
 use anyhow::{Context, Result, bail};
+
+/// mimalloc instead of glibc's malloc: burn's CPU backend allocates a fresh buffer for nearly
+/// every op, and glibc returned those pages to the kernel and faulted them back in (page faults
+/// were 8% of tiny inference); benches/results/2026-12-13-model.md has before and after.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 

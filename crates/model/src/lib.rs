@@ -1,9 +1,10 @@
 //! π0.5 on burn (SPEC §3): `config` (presets), `vision` (SigLIP), `gemma` (decoder layers),
 //! `pi05` (the joint model: embed_prefix, compute_loss, prefix_cache, denoise_step,
-//! sample_actions), `nn` (blocks), `weights` (LeRobot checkpoint layout), `prompt` (tokenizers).
+//! sample_actions), `nn` (blocks), `kernels` (vectorised host softmax and GELU for inference), `weights` (LeRobot checkpoint layout), `prompt` (tokenizers).
 pub mod config;
 pub mod finetune;
 pub mod gemma;
+pub mod kernels;
 pub mod nn;
 pub mod parity;
 pub mod pi05;

@@ -6,7 +6,6 @@
 use crate::weights::{Export, Init, Vb, WeightsError};
 use burn::module::{Module, Param};
 use burn::prelude::*;
-use burn::tensor::activation;
 
 /// Low-rank adapter of a linear layer: y += (x·A)·B·(α/r), A `[in, r]`, B `[r, out]` (B starts at
 /// zero, so an adapted model starts equal to its base).
@@ -121,12 +120,6 @@ pub fn expand_last<const D: usize>(v: Tensor<1>) -> Tensor<D> {
     v.reshape(shape)
 }
 
-/// `x · rsqrt(mean(x²) + eps)` over the last dimension.
-fn rms_normalise(x: Tensor<3>, eps: f64) -> Tensor<3> {
-    let var = x.clone().square().mean_dim(2);
-    x * (var + eps).sqrt().recip()
-}
-
 /// Gemma's RMSNorm, plain (`·(1 + w)`, the backbone) or adaptive (the expert: a dense layer of
 /// the flow-time condition gives scale, shift and gate; `·(1 + scale) + shift`, and the gate
 /// multiplies the residual branch). Key layout: `weight` or `dense.{weight,bias}`.
@@ -156,7 +149,6 @@ impl RmsNorm {
     /// Returns the normalised input and, when adaptive, the gate `[B, 1, d]`.
     /// `cond` is `[B, cond_dim]`.
     pub fn forward(&self, x: Tensor<3>, cond: Option<&Tensor<2>>) -> (Tensor<3>, Option<Tensor<3>>) {
-        let normed = rms_normalise(x, self.eps);
         match (&self.dense, cond) {
             (Some(dense), Some(cond)) => {
                 let m = dense.forward(cond.clone()).unsqueeze_dim::<3>(1); // [B, 1, 3d]
@@ -164,11 +156,11 @@ impl RmsNorm {
                 let gate = parts.pop().unwrap();
                 let shift = parts.pop().unwrap();
                 let scale = parts.pop().unwrap();
-                (normed * (scale + 1.0) + shift, Some(gate))
+                (crate::kernels::rms_modulate(x, self.eps, &scale, Some(&shift)), Some(gate))
             }
             _ => {
-                let w = self.weight.as_ref().expect("plain RMSNorm has a weight").val();
-                (normed * (expand_last::<3>(w) + 1.0), None)
+                let w = expand_last::<3>(self.weight.as_ref().expect("plain RMSNorm has a weight").val());
+                (crate::kernels::rms_modulate(x, self.eps, &w, None), None)
             }
         }
     }
@@ -192,11 +184,10 @@ pub fn gated_residual(x: Tensor<3>, y: Tensor<3>, gate: Option<Tensor<3>>) -> Te
 
 /// PyTorch's `gelu(approximate="tanh")`, 0.5·x·(1 + tanh(√(2/π)·(x + 0.044715·x³))), written
 /// as the identical x·σ(2·√(2/π)·(x + 0.044715·x³)) = x / (1 + exp(−2z)): one `exp` instead of
-/// burn's `powf(3)` + `tanh` (scalar libm calls that were 40% of CPU inference time).
+/// burn's `powf(3)` + `tanh` (scalar libm calls that were 40% of CPU inference time); on the
+/// inference device one vectorised pass (`kernels::gelu_tanh`).
 pub fn gelu_tanh<const D: usize>(x: Tensor<D>) -> Tensor<D> {
-    const TWO_SQRT_2_OVER_PI: f64 = 2.0 * 0.797_884_560_802_865_4;
-    let inner = x.clone() * (x.clone() * x.clone() * 0.044715 + 1.0) * TWO_SQRT_2_OVER_PI;
-    x / (inner.neg().exp() + 1.0)
+    crate::kernels::gelu_tanh(x)
 }
 
 /// RoPE tables (HF `GemmaRotaryEmbedding`): for integer positions `[B, S]`, `cos` and `sin` of
@@ -225,11 +216,10 @@ pub fn rope_tables(positions: &[Vec<i64>], head_dim: usize, device: &Device) -> 
     (cos, sin)
 }
 
-/// `x·cos + rotate_half(x)·sin`, `x` `[B, N, S, Dh]`.
+/// `x·cos + rotate_half(x)·sin`, `x` `[B, N, S, Dh]` (one pass on the inference device,
+/// `kernels::rope`).
 pub fn apply_rope(x: Tensor<4>, cos: &Tensor<4>, sin: &Tensor<4>) -> Tensor<4> {
-    let halves = x.clone().chunk(2, 3);
-    let rotated = Tensor::cat(vec![halves[1].clone().neg(), halves[0].clone()], 3);
-    x * cos.clone() + rotated * sin.clone()
+    crate::kernels::rope(x, cos, sin)
 }
 
 /// The additive mask value of openpi (`OPENPI_ATTENTION_MASK_VALUE`); finite, so a fully masked
@@ -237,20 +227,18 @@ pub fn apply_rope(x: Tensor<4>, cos: &Tensor<4>, sin: &Tensor<4>) -> Tensor<4> {
 pub const MASK_VALUE: f32 = -2.381_976_4e38;
 
 /// Scaled dot-product attention with an additive bias, softmax in f32 (HF `eager_attention_forward`).
-/// q `[B, Nh, Sq, Dh]`, k/v `[B, Nkv, Sk, Dh]` (repeated to Nh), bias `[B, 1, Sq, Sk]`.
+/// q `[B, Nh, Sq, Dh]`, k/v `[B, Nkv, Sk, Dh]`, bias `[B, 1, Sq, Sk]`. Grouped-query attention
+/// without repeating k and v: the `Nh/Nkv` query heads of a group are stacked into one
+/// `[rep·Sq, Dh]` matrix per kv head (a view, heads of a group being adjacent), so each group is
+/// one matmul against its shared keys and values.
 pub fn attention(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>, bias: &Tensor<4>, scale: f64) -> Tensor<4> {
-    let [b, nh, _, dh] = q.dims();
+    let [b, nh, sq, dh] = q.dims();
     let [_, nkv, sk, _] = k.dims();
-    let (k, v) = if nkv == nh {
-        (k, v)
-    } else {
-        let rep = nh / nkv;
-        let grow = |t: Tensor<4>| t.unsqueeze_dim::<5>(2).expand([b, nkv, rep, sk, dh]).reshape([b, nh, sk, dh]);
-        (grow(k), grow(v))
-    };
+    let rep = nh / nkv;
     // burn's fused `module::attention` measured slower here (64 vs 56 ms tiny inference).
-    let scores = q.matmul(k.swap_dims(2, 3)).mul_scalar(scale) + bias.clone();
-    activation::softmax(scores, 3).matmul(v)
+    let scores = q.reshape([b, nkv, rep * sq, dh]).matmul(k.swap_dims(2, 3)).reshape([b, nh, sq, sk]);
+    let probs = crate::kernels::attention_probs(scores, bias, scale);
+    probs.reshape([b, nkv, rep * sq, sk]).matmul(v).reshape([b, nh, sq, dh])
 }
 
 /// Additive bias `[B, 1, Sq, Sk]` from a boolean "may attend" matrix (row-major `[B][Sq][Sk]`).

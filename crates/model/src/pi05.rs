@@ -60,6 +60,19 @@ pub struct PrefixCache {
     pub keys: Vec<Tensor<4>>,
     pub values: Vec<Tensor<4>>,
     pub pad: Vec<Vec<bool>>,
+    /// What every denoising step over this prefix shares (the suffix's mask bias and RoPE
+    /// tables), built by the first step.
+    suffix: std::sync::OnceLock<SuffixFrame>,
+}
+
+/// The step-invariant inputs of `denoise_step` for a horizon of `horizon` actions: the additive
+/// bias `[B, 1, H, L + H]` and the suffix positions' RoPE tables `[B, 1, H, Dh]`.
+#[derive(Clone)]
+struct SuffixFrame {
+    horizon: usize,
+    bias: Tensor<4>,
+    cos: Tensor<4>,
+    sin: Tensor<4>,
 }
 
 impl PrefixCache {
@@ -75,7 +88,32 @@ impl PrefixCache {
             keys: self.keys.iter().map(|k| k.clone().select(0, idx.clone())).collect(),
             values: self.values.iter().map(|v| v.clone().select(0, idx.clone())).collect(),
             pad: rows.iter().map(|&r| self.pad[r].clone()).collect(),
+            suffix: std::sync::OnceLock::new(),
         }
+    }
+
+    /// Suffix rows see the valid prefix and the whole suffix block; their positions continue
+    /// after the valid prefix tokens.
+    fn suffix_frame(&self, horizon: usize, head_dim: usize, device: &Device) -> SuffixFrame {
+        let (b, lp) = (self.pad.len(), self.pad[0].len());
+        let mut allowed = Vec::with_capacity(b * horizon * (lp + horizon));
+        for row in &self.pad {
+            for _ in 0..horizon {
+                allowed.extend_from_slice(row);
+                allowed.extend(std::iter::repeat_n(true, horizon));
+            }
+        }
+        let bias = mask_bias(&allowed, b, horizon, lp + horizon, device);
+        let pos: Vec<Vec<i64>> = self
+            .pad
+            .iter()
+            .map(|row| {
+                let offset = row.iter().filter(|v| **v).count() as i64;
+                (0..horizon as i64).map(|i| offset + i).collect()
+            })
+            .collect();
+        let (cos, sin) = rope_tables(&pos, head_dim, device);
+        SuffixFrame { horizon, bias, cos, sin }
     }
 }
 
@@ -386,7 +424,7 @@ impl Pi05 {
             keys.push(k);
             values.push(p.v);
         }
-        PrefixCache { keys, values, pad: prefix.pad }
+        PrefixCache { keys, values, pad: prefix.pad, suffix: std::sync::OnceLock::new() }
     }
 
     /// One denoising step on the cached prefix: the velocity at `x_t`, `[B, H, D]`.
@@ -394,34 +432,25 @@ impl Pi05 {
         let cond = self.time_condition(t);
         let mut h = self.action_in_proj.forward(x_t);
         let [b, hz, _] = h.dims();
-        let lp = cache.pad[0].len();
         let hd = self.cfg.action_expert.head_dim;
         let nhd = self.cfg.action_expert.num_heads * hd;
-        // Suffix rows see the valid prefix and the whole suffix block.
-        let mut allowed = Vec::with_capacity(b * hz * (lp + hz));
-        for row in &cache.pad {
-            for _ in 0..hz {
-                allowed.extend_from_slice(row);
-                allowed.extend(std::iter::repeat_n(true, hz));
+        let built;
+        let frame = match cache.suffix.get() {
+            Some(f) if f.horizon == hz => f,
+            Some(_) => {
+                built = cache.suffix_frame(hz, hd, &self.device());
+                &built
             }
-        }
-        let bias = mask_bias(&allowed, b, hz, lp + hz, &self.device());
-        let pos: Vec<Vec<i64>> = cache
-            .pad
-            .iter()
-            .map(|row| {
-                let offset = row.iter().filter(|v| **v).count() as i64;
-                (0..hz as i64).map(|i| offset + i).collect()
-            })
-            .collect();
-        let (cos, sin) = rope_tables(&pos, hd, &self.device());
+            None => cache.suffix.get_or_init(|| cache.suffix_frame(hz, hd, &self.device())),
+        };
+        let (bias, cos, sin) = (&frame.bias, &frame.cos, &frame.sin);
         let scale = (hd as f64).powf(-0.5);
         for (i, layer) in self.expert.layers.iter().enumerate() {
             let s = layer.qkv(&h, Some(&cond));
-            let q = apply_rope(s.q, &cos, &sin);
-            let k = Tensor::cat(vec![cache.keys[i].clone(), apply_rope(s.k, &cos, &sin)], 2);
+            let q = apply_rope(s.q, cos, sin);
+            let k = Tensor::cat(vec![cache.keys[i].clone(), apply_rope(s.k, cos, sin)], 2);
             let v = Tensor::cat(vec![cache.values[i].clone(), s.v], 2);
-            let att = attention(q, k, v, &bias, scale).swap_dims(1, 2).reshape([b, hz, nhd]);
+            let att = attention(q, k, v, bias, scale).swap_dims(1, 2).reshape([b, hz, nhd]);
             h = layer.finish(h, att, s.gate, Some(&cond));
         }
         self.action_out_proj.forward(self.expert.norm.forward(h, Some(&cond)).0)

@@ -8,7 +8,6 @@ use crate::nn::{LayerNorm, Linear, gelu_tanh};
 use crate::weights::{Export, Init, Vb, WeightsError};
 use burn::module::{Module, Param};
 use burn::prelude::*;
-use burn::tensor::activation;
 
 #[derive(Module, Debug)]
 pub struct SiglipLayer {
@@ -52,7 +51,7 @@ impl SiglipLayer {
             split(self.v_proj.forward(h)),
         );
         let scores = q.matmul(k.swap_dims(2, 3)).mul_scalar((dh as f64).powf(-0.5));
-        let att = activation::softmax(scores, 3).matmul(v).swap_dims(1, 2).reshape([b, n, c]);
+        let att = crate::kernels::softmax_last(scores).matmul(v).swap_dims(1, 2).reshape([b, n, c]);
         let x = x + self.out_proj.forward(att);
         let h = self.fc2.forward(gelu_tanh(self.fc1.forward(self.layer_norm2.forward(x.clone()))));
         x + h

@@ -1,0 +1,362 @@
+//! Host kernels for inference on the CPU: softmax and tanh-GELU written as loops the compiler
+//! vectorises, run in place on a tensor's buffer.
+//!
+//! burn-flex computes `exp` one element at a time through libm (`__expf_fma` was 18% of `tiny`
+//! inference and 13% of a training step), and every elementwise op of a decomposed GELU
+//! allocates a tensor of its own. On a tensor without autodiff whose buffer it owns, Flex hands
+//! the buffer out and takes it back without a copy (`into_data` / `from_data`), so these kernels
+//! cost one pass over the data. On an autodiff device — training, GRPO, DPO — the functions fall
+//! back to burn's differentiable ops, so gradients are untouched.
+
+use burn::prelude::*;
+use burn::tensor::{DType, activation};
+
+/// `exp(x)` for f32, branch-free (Cephes `expf`: x = n·ln2 + r, |r| ≤ ln2/2, a degree-6
+/// polynomial in r, 2ⁿ from the exponent bits); relative error ≲ 2e-7 over the finite range,
+/// 0 below −87.3 (where the true value is below f32's normal range), saturating at 88.
+/// No integer arithmetic that could overflow and no branches, so loops over it vectorise.
+#[inline(always)]
+pub fn exp_f32(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    // 1.5·2²³: adding it rounds to the nearest integer n, which then sits in the low mantissa
+    // bits (`bits(v) = 0x4B40_0000 + n`), so 2ⁿ's exponent field is one subtraction away.
+    const ROUND: f32 = 12_582_912.0;
+    let xc = x.clamp(-87.0, 88.0);
+    let v = xc * LOG2E + ROUND;
+    let n = v - ROUND;
+    let r = xc - n * LN2_HI - n * LN2_LO;
+    let p = 1.987_569_1e-4;
+    let p = p * r + 1.398_199_9e-3;
+    let p = p * r + 8.333_452e-3;
+    let p = p * r + 4.166_579_6e-2;
+    let p = p * r + 1.666_666_5e-1;
+    let p = p * r + 0.5;
+    let y = p * r * r + r + 1.0;
+    let scale = f32::from_bits(v.to_bits().wrapping_sub(0x4B40_0000 - 127) << 23);
+    if x < -87.3 { 0.0 } else { y * scale }
+}
+
+/// Lanes of the explicit reductions (max, sum): eight partial results, so that the compiler
+/// vectorises them without reassociating floats itself.
+const LANES: usize = 8;
+
+#[inline(always)]
+fn row_max(row: &[f32]) -> f32 {
+    let mut acc = [f32::NEG_INFINITY; LANES];
+    let mut chunks = row.chunks_exact(LANES);
+    for c in &mut chunks {
+        for (a, v) in acc.iter_mut().zip(c) {
+            *a = if *v > *a { *v } else { *a };
+        }
+    }
+    let mut m = chunks.remainder().iter().fold(f32::NEG_INFINITY, |m, &v| if v > m { v } else { m });
+    for a in acc {
+        m = if a > m { a } else { m };
+    }
+    m
+}
+
+/// `row ← exp(row − max)`, returning the sum: a plain map loop (which the loop vectoriser
+/// takes) and then a lane-wise sum.
+#[inline(always)]
+fn exp_shift_sum(row: &mut [f32], max: f32) -> f32 {
+    for v in row.iter_mut() {
+        *v = exp_f32(*v - max);
+    }
+    let mut acc = [0.0f32; LANES];
+    let mut chunks = row.chunks_exact(LANES);
+    for c in &mut chunks {
+        for (a, v) in acc.iter_mut().zip(c) {
+            *a += *v;
+        }
+    }
+    chunks.remainder().iter().sum::<f32>() + acc.iter().sum::<f32>()
+}
+
+/// Softmax of one row in place.
+#[inline(always)]
+fn softmax_row(row: &mut [f32]) {
+    let max = row_max(row);
+    let inv = 1.0 / exp_shift_sum(row, max);
+    for v in row.iter_mut() {
+        *v *= inv;
+    }
+}
+
+/// `scores·scale + bias` then softmax over the last dimension, each row in place. `bias` is one
+/// `[Sq·Sk]` block per batch row, shared by that row's heads.
+#[inline(always)]
+fn scaled_masked_softmax_body(buf: &mut [f32], bias: &[f32], batch: usize, sk: usize, scale: f32) {
+    let per_batch = buf.len() / batch;
+    let block = bias.len() / batch;
+    for (b, chunk) in buf.chunks_exact_mut(per_batch).enumerate() {
+        let bias = &bias[b * block..(b + 1) * block];
+        for head in chunk.chunks_exact_mut(block) {
+            for (row, brow) in head.chunks_exact_mut(sk).zip(bias.chunks_exact(sk)) {
+                for (v, m) in row.iter_mut().zip(brow) {
+                    *v = *v * scale + m;
+                }
+                softmax_row(row);
+            }
+        }
+    }
+}
+
+#[inline(always)]
+fn softmax_rows_body(buf: &mut [f32], n: usize) {
+    buf.chunks_exact_mut(n).for_each(softmax_row);
+}
+
+/// `x·σ(2·√(2/π)·(x + 0.044715·x³))` = PyTorch's tanh-GELU, in place.
+#[inline(always)]
+fn gelu_tanh_body(buf: &mut [f32]) {
+    const TWO_SQRT_2_OVER_PI: f32 = 2.0 * 0.797_884_6;
+    for v in buf.iter_mut() {
+        let x = *v;
+        let z = x * (x * x * 0.044715 + 1.0) * TWO_SQRT_2_OVER_PI;
+        *v = x / (exp_f32(-z) + 1.0);
+    }
+}
+
+/// `x·rsqrt(mean(x²) + eps)` per row of `d`, then `·(1 + scale) + shift` with the row's batch
+/// entry of `scale`/`shift` (`[B·d]` each, or one shared `[d]`; `shift` may be absent), in place.
+#[inline(always)]
+fn rms_modulate_body(buf: &mut [f32], d: usize, eps: f32, scale: &[f32], shift: Option<&[f32]>, batch: usize) {
+    let per_batch = buf.len() / batch;
+    let shared = scale.len() == d;
+    for (b, chunk) in buf.chunks_exact_mut(per_batch).enumerate() {
+        let at = if shared { 0 } else { b * d };
+        let sc = &scale[at..at + d];
+        let sh = shift.map(|s| &s[at..at + d]);
+        for row in chunk.chunks_exact_mut(d) {
+            let mut acc = [0.0f32; LANES];
+            let mut chunks = row.chunks_exact(LANES);
+            for c in &mut chunks {
+                for (a, v) in acc.iter_mut().zip(c) {
+                    *a += v * v;
+                }
+            }
+            let ss = chunks.remainder().iter().map(|v| v * v).sum::<f32>() + acc.iter().sum::<f32>();
+            let r = 1.0 / (ss / d as f32 + eps).sqrt();
+            match sh {
+                Some(sh) => {
+                    for ((v, s), h) in row.iter_mut().zip(sc).zip(sh) {
+                        *v = *v * r * (s + 1.0) + h;
+                    }
+                }
+                None => {
+                    for (v, s) in row.iter_mut().zip(sc) {
+                        *v = *v * r * (s + 1.0);
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// RoPE rows of `dh` in place against per-position tables (`[S·Dh]` per batch row).
+#[inline(always)]
+fn rope_body(buf: &mut [f32], cos: &[f32], sin: &[f32], n: usize, s: usize, dh: usize) {
+    let half = dh / 2;
+    let mut tmp = vec![0f32; dh];
+    for (bi, chunk) in buf.chunks_exact_mut(n * s * dh).enumerate() {
+        let (c, sn) = (&cos[bi * s * dh..(bi + 1) * s * dh], &sin[bi * s * dh..(bi + 1) * s * dh]);
+        for head in chunk.chunks_exact_mut(s * dh) {
+            for ((row, cr), sr) in head.chunks_exact_mut(dh).zip(c.chunks_exact(dh)).zip(sn.chunks_exact(dh)) {
+                tmp.copy_from_slice(row);
+                let (lo, hi) = row.split_at_mut(half);
+                let (tlo, thi) = tmp.split_at(half);
+                let (clo, chi) = cr.split_at(half);
+                let (slo, shi) = sr.split_at(half);
+                for i in 0..half {
+                    lo[i] = tlo[i] * clo[i] - thi[i] * slo[i];
+                    hi[i] = thi[i] * chi[i] + tlo[i] * shi[i];
+                }
+            }
+        }
+    }
+}
+
+/// Each kernel body compiled twice — for the baseline x86-64 target and with AVX2 — and the
+/// AVX2 build chosen at run time where the CPU has it; elsewhere the portable build.
+macro_rules! multiversion {
+    ($name:ident, $avx:ident, $body:ident, ($($arg:ident: $ty:ty),*)) => {
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx2")]
+        fn $avx($($arg: $ty),*) {
+            $body($($arg),*)
+        }
+
+        fn $name($($arg: $ty),*) {
+            #[cfg(target_arch = "x86_64")]
+            if std::arch::is_x86_feature_detected!("avx2") {
+                // SAFETY: the CPU supports AVX2, the only feature `$avx` is compiled for.
+                return unsafe { $avx($($arg),*) };
+            }
+            $body($($arg),*)
+        }
+    };
+}
+
+multiversion!(scaled_masked_softmax_rows, scaled_masked_softmax_avx2, scaled_masked_softmax_body, (buf: &mut [f32], bias: &[f32], batch: usize, sk: usize, scale: f32));
+multiversion!(softmax_rows, softmax_rows_avx2, softmax_rows_body, (buf: &mut [f32], n: usize));
+multiversion!(gelu_tanh_in_place, gelu_tanh_avx2, gelu_tanh_body, (buf: &mut [f32]));
+multiversion!(rms_modulate_rows, rms_modulate_avx2, rms_modulate_body, (buf: &mut [f32], d: usize, eps: f32, scale: &[f32], shift: Option<&[f32]>, batch: usize));
+multiversion!(rope_rows, rope_avx2, rope_body, (buf: &mut [f32], cos: &[f32], sin: &[f32], n: usize, s: usize, dh: usize));
+
+/// Whether `t` can take the host path: f32, no autodiff.
+fn host<const D: usize>(t: &Tensor<D>) -> bool {
+    !t.is_autodiff() && t.dtype() == DType::F32
+}
+
+/// Runs `f` on `t`'s f32 buffer (taken without a copy when `t` owns it) and rewraps it.
+fn with_buffer<const D: usize>(t: Tensor<D>, f: impl FnOnce(&mut [f32])) -> Tensor<D> {
+    let device = t.device();
+    let mut data = t.into_data();
+    f(data.as_mut_slice::<f32>().expect("an f32 tensor"));
+    Tensor::from_data(data, &device)
+}
+
+/// Attention probabilities: `softmax(scores·scale + bias)` over the last dimension. `scores`
+/// `[B, N, Sq, Sk]`, `bias` `[B, 1, Sq, Sk]` (additive mask, broadcast over heads).
+pub fn attention_probs(scores: Tensor<4>, bias: &Tensor<4>, scale: f64) -> Tensor<4> {
+    if !host(&scores) || !host(bias) {
+        return activation::softmax(scores.mul_scalar(scale) + bias.clone(), 3);
+    }
+    let [b, _, _, sk] = scores.dims();
+    let bias_data = bias.to_data();
+    let bias_values = bias_data.as_slice::<f32>().expect("an f32 bias");
+    with_buffer(scores, |buf| scaled_masked_softmax_rows(buf, bias_values, b, sk, scale as f32))
+}
+
+/// Softmax over the last dimension.
+pub fn softmax_last<const D: usize>(x: Tensor<D>) -> Tensor<D> {
+    if !host(&x) {
+        return activation::softmax(x, D - 1);
+    }
+    let n = x.dims()[D - 1];
+    with_buffer(x, |buf| softmax_rows(buf, n))
+}
+
+/// PyTorch's `gelu(approximate="tanh")`, written as the identical x·σ(2z) with
+/// z = √(2/π)·(x + 0.044715·x³): one `exp` instead of burn's `powf(3)` + `tanh`.
+pub fn gelu_tanh<const D: usize>(x: Tensor<D>) -> Tensor<D> {
+    if host(&x) {
+        return with_buffer(x, gelu_tanh_in_place);
+    }
+    const TWO_SQRT_2_OVER_PI: f64 = 2.0 * 0.797_884_560_802_865_4;
+    let inner = x.clone() * (x.clone() * x.clone() * 0.044715 + 1.0) * TWO_SQRT_2_OVER_PI;
+    x / (inner.neg().exp() + 1.0)
+}
+
+/// Gemma's RMSNorm with its modulation: `x·rsqrt(mean(x²) + eps)·(1 + scale) + shift` over the
+/// last dimension, `x` `[B, S, d]`, `scale` and `shift` `[B, 1, d]` or `[1, 1, d]`. One pass on
+/// the inference device, burn's ops elsewhere.
+pub fn rms_modulate(x: Tensor<3>, eps: f64, scale: &Tensor<3>, shift: Option<&Tensor<3>>) -> Tensor<3> {
+    if !host(&x) || !host(scale) || shift.is_some_and(|s| !host(s)) {
+        let var = x.clone().square().mean_dim(2);
+        let normed = x * (var + eps).sqrt().recip() * (scale.clone() + 1.0);
+        return match shift {
+            Some(s) => normed + s.clone(),
+            None => normed,
+        };
+    }
+    let [b, _, d] = x.dims();
+    let scale = scale.to_data();
+    let shift = shift.map(|s| s.to_data());
+    let sc = scale.as_slice::<f32>().expect("f32 scale");
+    let sh = shift.as_ref().map(|s| s.as_slice::<f32>().expect("f32 shift"));
+    with_buffer(x, |buf| rms_modulate_rows(buf, d, eps as f32, sc, sh, b))
+}
+
+/// Rotary embedding `x·cos + rotate_half(x)·sin`, `x` `[B, N, S, Dh]`, tables `[B, 1, S, Dh]`.
+/// One pass on the inference device, burn's ops elsewhere.
+pub fn rope(x: Tensor<4>, cos: &Tensor<4>, sin: &Tensor<4>) -> Tensor<4> {
+    if !host(&x) || !host(cos) || !host(sin) {
+        let halves = x.clone().chunk(2, 3);
+        let rotated = Tensor::cat(vec![halves[1].clone().neg(), halves[0].clone()], 3);
+        return x * cos.clone() + rotated * sin.clone();
+    }
+    let [_, n, s, dh] = x.dims();
+    let (cos, sin) = (cos.to_data(), sin.to_data());
+    let (c, sn) = (cos.as_slice::<f32>().expect("f32 table"), sin.as_slice::<f32>().expect("f32 table"));
+    with_buffer(x, |buf| rope_rows(buf, c, sn, n, s, dh))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exp_matches_libm_to_float_precision() {
+        let mut worst = 0.0f64;
+        let mut x = -87.0f32;
+        while x < 88.0 {
+            let (ours, exact) = (exp_f32(x) as f64, (x as f64).exp());
+            worst = worst.max((ours - exact).abs() / exact);
+            x += 0.0137;
+        }
+        assert!(worst < 5e-7, "worst relative error {worst:e}");
+        assert_eq!(exp_f32(-1e30), 0.0);
+        assert_eq!(exp_f32(crate::nn::MASK_VALUE), 0.0);
+        assert_eq!(exp_f32(0.0), 1.0);
+    }
+
+    fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+        t.into_data().try_to_vec::<f32>().unwrap()
+    }
+
+    /// The host kernels equal burn's ops (what the autodiff path runs) on the same inputs.
+    #[test]
+    fn host_kernels_equal_the_differentiable_ops() {
+        let device = Device::flex();
+        device.seed(7);
+        let dist = burn::tensor::Distribution::Normal(0.0, 3.0);
+        let scores = Tensor::<4>::random([2, 3, 5, 7], dist, &device);
+        let allowed: Vec<bool> = (0..2 * 5 * 7).map(|i| i % 4 != 1 || i % 7 == 0).collect();
+        let bias = crate::nn::mask_bias(&allowed, 2, 5, 7, &device);
+        let ours = values(attention_probs(scores.clone(), &bias, 0.25));
+        let reference = values(activation::softmax(scores.clone().mul_scalar(0.25) + bias, 3));
+        let close = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| (x - y).abs() <= 1e-6 + 1e-5 * y.abs());
+        assert!(close(&ours, &reference), "masked softmax differs");
+        // A masked entry is exactly 0, as burn's.
+        assert_eq!(ours[1], 0.0);
+        let plain = values(softmax_last(scores.clone()));
+        assert!(close(&plain, &values(activation::softmax(scores.clone(), 3))));
+        let x = scores.reshape([2, 105]);
+        let reference = {
+            let inner = x.clone() * (x.clone() * x.clone() * 0.044715 + 1.0) * (2.0 * 0.797_884_560_802_865_4);
+            x.clone() / (inner.neg().exp() + 1.0)
+        };
+        assert!(close(&values(gelu_tanh(x)), &values(reference)), "gelu differs");
+    }
+
+    #[test]
+    fn host_norm_and_rope_equal_the_differentiable_ops() {
+        let device = Device::flex();
+        device.seed(9);
+        let dist = burn::tensor::Distribution::Normal(0.0, 2.0);
+        let x = Tensor::<3>::random([2, 5, 8], dist, &device);
+        let (scale, shift) =
+            (Tensor::<3>::random([2, 1, 8], dist, &device), Tensor::<3>::random([2, 1, 8], dist, &device));
+        let normed = x.clone() * (x.clone().square().mean_dim(2) + 1e-6).sqrt().recip();
+        let reference = normed.clone() * (scale.clone() + 1.0) + shift.clone();
+        let close = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| (x - y).abs() <= 1e-5 + 1e-5 * y.abs());
+        let ours = rms_modulate(x.clone(), 1e-6, &scale, Some(&shift));
+        assert!(close(&values(ours), &values(reference)), "adaptive norm differs");
+        let w = Tensor::<3>::random([1, 1, 8], dist, &device);
+        let ours = rms_modulate(x.clone(), 1e-6, &w, None);
+        assert!(close(&values(ours), &values(normed * (w + 1.0))), "plain norm differs");
+        // RoPE on a strided (heads-first view) input, as the layers call it.
+        let q = Tensor::<4>::random([2, 5, 3, 8], dist, &device).swap_dims(1, 2); // [2, 3, 5, 8]
+        let pos = vec![vec![0i64, 1, 2, 3, 4], vec![3, 4, 5, 6, 7]];
+        let (cos, sin) = crate::nn::rope_tables(&pos, 8, &device);
+        let halves = q.clone().chunk(2, 3);
+        let rotated = Tensor::cat(vec![halves[1].clone().neg(), halves[0].clone()], 3);
+        let reference = q.clone() * cos.clone() + rotated * sin.clone();
+        let ours = rope(q, &cos, &sin);
+        assert!(close(&values(ours), &values(reference)), "rope differs");
+    }
+}
