@@ -1,12 +1,13 @@
-//! Host kernels for inference on the CPU: softmax and tanh-GELU written as loops the compiler
-//! vectorises, run in place on a tensor's buffer.
+//! Host kernels on the CPU: masked softmax, softmax, tanh-GELU, RMSNorm with its modulation and
+//! RoPE written as loops the compiler vectorises, run in place on a tensor's buffer.
 //!
 //! burn-flex computes `exp` one element at a time through libm (`__expf_fma` was 18% of `tiny`
 //! inference and 13% of a training step), and every elementwise op of a decomposed GELU
 //! allocates a tensor of its own. On a tensor without autodiff whose buffer it owns, Flex hands
 //! the buffer out and takes it back without a copy (`into_data` / `from_data`), so these kernels
-//! cost one pass over the data. On an autodiff device — training, GRPO, DPO — the functions fall
-//! back to burn's differentiable ops, so gradients are untouched.
+//! cost one pass over the data. On an autodiff device over Flex (training, GRPO, DPO) softmax
+//! and GELU run as custom autodiff operations with fused backward passes (`ad`); RMSNorm and
+//! RoPE there, and everything on any other backend, are burn's differentiable ops.
 
 use burn::prelude::*;
 use burn::tensor::{DType, activation};
@@ -223,7 +224,7 @@ fn with_buffer<const D: usize>(t: Tensor<D>, f: impl FnOnce(&mut [f32])) -> Tens
 /// `[B, N, Sq, Sk]`, `bias` `[B, 1, Sq, Sk]` (additive mask, broadcast over heads).
 pub fn attention_probs(scores: Tensor<4>, bias: &Tensor<4>, scale: f64) -> Tensor<4> {
     if !host(&scores) || !host(bias) {
-        return activation::softmax(scores.mul_scalar(scale) + bias.clone(), 3);
+        return softmax_last(scores.mul_scalar(scale) + bias.clone());
     }
     let [b, _, _, sk] = scores.dims();
     let bias_data = bias.to_data();
@@ -234,7 +235,7 @@ pub fn attention_probs(scores: Tensor<4>, bias: &Tensor<4>, scale: f64) -> Tenso
 /// Softmax over the last dimension.
 pub fn softmax_last<const D: usize>(x: Tensor<D>) -> Tensor<D> {
     if !host(&x) {
-        return activation::softmax(x, D - 1);
+        return ad::softmax_last(&x).unwrap_or_else(|| activation::softmax(x, D - 1));
     }
     let n = x.dims()[D - 1];
     with_buffer(x, |buf| softmax_rows(buf, n))
@@ -245,6 +246,9 @@ pub fn softmax_last<const D: usize>(x: Tensor<D>) -> Tensor<D> {
 pub fn gelu_tanh<const D: usize>(x: Tensor<D>) -> Tensor<D> {
     if host(&x) {
         return with_buffer(x, gelu_tanh_in_place);
+    }
+    if let Some(y) = ad::gelu_tanh(&x) {
+        return y;
     }
     const TWO_SQRT_2_OVER_PI: f64 = 2.0 * 0.797_884_560_802_865_4;
     let inner = x.clone() * (x.clone() * x.clone() * 0.044715 + 1.0) * TWO_SQRT_2_OVER_PI;
@@ -283,6 +287,151 @@ pub fn rope(x: Tensor<4>, cos: &Tensor<4>, sin: &Tensor<4>) -> Tensor<4> {
     let (cos, sin) = (cos.to_data(), sin.to_data());
     let (c, sn) = (cos.as_slice::<f32>().expect("f32 table"), sin.as_slice::<f32>().expect("f32 table"));
     with_buffer(x, |buf| rope_rows(buf, c, sn, n, s, dh))
+}
+
+/// Softmax's backward per row, in place on the incoming gradient: `g ← y ⊙ (g − Σ g ⊙ y)`.
+#[inline(always)]
+fn softmax_backward_body(grad: &mut [f32], y: &[f32], n: usize) {
+    for (g, y) in grad.chunks_exact_mut(n).zip(y.chunks_exact(n)) {
+        let mut acc = [0.0f32; LANES];
+        let (mut gc, mut yc) = (g.chunks_exact(LANES), y.chunks_exact(LANES));
+        for (a8, b8) in (&mut gc).zip(&mut yc) {
+            for ((a, x), w) in acc.iter_mut().zip(a8).zip(b8) {
+                *a += x * w;
+            }
+        }
+        let dot = gc.remainder().iter().zip(yc.remainder()).map(|(x, w)| x * w).sum::<f32>() + acc.iter().sum::<f32>();
+        for (gv, yv) in g.iter_mut().zip(y) {
+            *gv = yv * (*gv - dot);
+        }
+    }
+}
+
+/// tanh-GELU's derivative times the incoming gradient, in place: with s = σ(2z),
+/// z = c·(x + 0.044715·x³), d/dx [x·s] = s + x·s·(1 − s)·2c·(1 + 3·0.044715·x²).
+#[inline(always)]
+fn gelu_backward_body(grad: &mut [f32], x: &[f32]) {
+    const C: f32 = 0.797_884_6;
+    for (g, &x) in grad.iter_mut().zip(x) {
+        let z = C * (x + 0.044715 * x * x * x);
+        let s = 1.0 / (1.0 + exp_f32(-2.0 * z));
+        let dz = 2.0 * C * (1.0 + 3.0 * 0.044715 * x * x);
+        *g *= s + x * s * (1.0 - s) * dz;
+    }
+}
+
+multiversion!(softmax_backward, softmax_backward_avx2, softmax_backward_body, (grad: &mut [f32], y: &[f32], n: usize));
+multiversion!(gelu_backward, gelu_backward_avx2, gelu_backward_body, (grad: &mut [f32], x: &[f32]));
+
+/// The same kernels on an autodiff device over Flex, as custom autodiff operations: one fused
+/// forward pass and one fused backward pass (burn decomposes softmax into five tracked ops and
+/// recomputes `exp` for GELU's backward). Anything else — another backend, gradient
+/// checkpointing, a dtype other than f32 — gets `None`, and the caller runs burn's own ops.
+pub mod ad {
+    use super::*;
+    use burn_autodiff::Autodiff;
+    use burn_autodiff::checkpoint::base::Checkpointer;
+    use burn_autodiff::grads::Gradients;
+    use burn_autodiff::ops::{Backward, Ops, OpsKind, unary};
+    use burn_flex::{Flex, FlexTensor};
+
+    type Ad = Autodiff<Flex>;
+
+    /// A Flex tensor kept for a backward pass (the state must be `Debug`).
+    #[derive(Clone)]
+    pub struct Saved(FlexTensor);
+
+    impl core::fmt::Debug for Saved {
+        fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+            write!(f, "Saved({:?})", self.0.layout().shape())
+        }
+    }
+
+    /// Runs `f` on a Flex tensor's f32 buffer (taken without a copy when unshared).
+    fn on_buffer(t: FlexTensor, f: impl FnOnce(&mut [f32])) -> FlexTensor {
+        let mut data = t.into_data();
+        f(data.as_mut_slice::<f32>().expect("an f32 tensor"));
+        FlexTensor::from_data(data)
+    }
+
+    fn contiguous(t: FlexTensor) -> FlexTensor {
+        if t.is_contiguous() && t.layout().start_offset() == 0 { t } else { t.to_contiguous() }
+    }
+
+    /// Whether `x` can take the custom op (f32 on an autodiff device); the primitive conversion
+    /// below still decides whether that device is `Autodiff<Flex>` without checkpointing.
+    fn eligible<const D: usize>(x: &Tensor<D>) -> bool {
+        x.dtype() == DType::F32 && x.is_autodiff()
+    }
+
+    #[derive(Debug)]
+    struct SoftmaxLast;
+
+    impl Backward<Flex, 1> for SoftmaxLast {
+        type State = Saved;
+        fn backward(self, ops: Ops<Saved, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
+            let y = ops.state.0;
+            let n = *y.layout().shape().last().expect("rank ≥ 1");
+            unary::<Flex, _>(ops.parents, ops.node, grads, |g| {
+                let ys = y.storage::<f32>();
+                on_buffer(contiguous(g), |gb| softmax_backward(gb, ys, n))
+            });
+        }
+    }
+
+    /// Softmax over the last dimension with a fused backward.
+    pub fn softmax_last<const D: usize>(x: &Tensor<D>) -> Option<Tensor<D>> {
+        if !eligible(x) {
+            return None;
+        }
+        let t = x.clone().try_into_primitive::<Ad>().ok()?;
+        let node = t.node();
+        let n = *t.primitive().layout().shape().last().expect("rank ≥ 1");
+        let y = on_buffer(contiguous(t.primitive().clone()), |b| softmax_rows(b, n));
+        let out = match SoftmaxLast
+            .prepare::<burn_autodiff::checkpoint::strategy::NoCheckpointing>([node])
+            .compute_bound()
+            .stateful()
+        {
+            OpsKind::Tracked(prep) => prep.finish(Saved(y.clone()), y),
+            OpsKind::UnTracked(prep) => prep.finish(y),
+        };
+        Some(Tensor::from_primitive::<Ad>(out))
+    }
+
+    #[derive(Debug)]
+    struct GeluTanh;
+
+    impl Backward<Flex, 1> for GeluTanh {
+        type State = Saved;
+        fn backward(self, ops: Ops<Saved, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
+            let x = ops.state.0;
+            unary::<Flex, _>(ops.parents, ops.node, grads, |g| {
+                let xs = x.storage::<f32>();
+                on_buffer(contiguous(g), |gb| gelu_backward(gb, xs))
+            });
+        }
+    }
+
+    /// tanh-GELU with a fused backward.
+    pub fn gelu_tanh<const D: usize>(x: &Tensor<D>) -> Option<Tensor<D>> {
+        if !eligible(x) {
+            return None;
+        }
+        let t = x.clone().try_into_primitive::<Ad>().ok()?;
+        let node = t.node();
+        let input = contiguous(t.primitive().clone());
+        let y = on_buffer(input.clone(), gelu_tanh_in_place);
+        let out = match GeluTanh
+            .prepare::<burn_autodiff::checkpoint::strategy::NoCheckpointing>([node])
+            .compute_bound()
+            .stateful()
+        {
+            OpsKind::Tracked(prep) => prep.finish(Saved(input), y),
+            OpsKind::UnTracked(prep) => prep.finish(y),
+        };
+        Some(Tensor::from_primitive::<Ad>(out))
+    }
 }
 
 #[cfg(test)]
@@ -331,6 +480,38 @@ mod tests {
             x.clone() / (inner.neg().exp() + 1.0)
         };
         assert!(close(&values(gelu_tanh(x)), &values(reference)), "gelu differs");
+    }
+
+    /// The custom autodiff ops give burn's values and gradients (burn's decomposed ops on the
+    /// same autodiff device are the reference), and they really are the ones running.
+    #[test]
+    fn fused_autodiff_ops_match_burns_values_and_gradients() {
+        let device = Device::flex().autodiff();
+        device.seed(11);
+        let dist = burn::tensor::Distribution::Normal(0.0, 2.0);
+        let x0 = Tensor::<3>::random([2, 5, 13], dist, &device.clone().without_autodiff());
+        let w = Tensor::<3>::random([2, 5, 13], dist, &device.clone().without_autodiff());
+        let close = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| (x - y).abs() <= 1e-5 + 1e-4 * y.abs());
+        type Op = fn(Tensor<3>) -> Tensor<3>;
+        let cases: [(&str, Op, Op); 2] = [
+            ("softmax", softmax_last::<3>, |x| activation::softmax(x, 2)),
+            ("gelu", gelu_tanh::<3>, |x| {
+                let inner = x.clone() * (x.clone() * x.clone() * 0.044715 + 1.0) * (2.0 * 0.797_884_560_802_865_4);
+                x.clone() / (inner.neg().exp() + 1.0)
+            }),
+        ];
+        for (name, ours, reference) in cases {
+            assert!(ad::softmax_last(&x0.clone().autodiff().require_grad()).is_some(), "the custom op did not run");
+            let run = |f: Op| {
+                let x = x0.clone().autodiff().require_grad();
+                let y = f(x.clone());
+                let grads = (y.clone() * w.clone().autodiff()).sum().backward();
+                (values(y.inner()), values(x.grad(&grads).expect("a gradient")))
+            };
+            let ((ya, ga), (yb, gb)) = (run(ours), run(reference));
+            assert!(close(&ya, &yb), "{name}: values differ");
+            assert!(close(&ga, &gb), "{name}: gradients differ");
+        }
     }
 
     #[test]
