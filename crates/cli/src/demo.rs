@@ -23,6 +23,9 @@ pub struct DemoPlan {
     pub bc_warmup: usize,
     pub bc_eval_every: usize,
     pub bc_save_every: usize,
+    /// BC's data-parallel replicas (`data_parallel`): two threads train the same batch-8 step
+    /// ≈ 1.6× faster on two cores, so the 15-minute budget holds more steps.
+    pub bc_data_parallel: usize,
     pub grpo_steps: usize,
     pub dpo_steps: usize,
     pub drive_routes: usize,
@@ -44,6 +47,7 @@ impl DemoPlan {
                 bc_warmup: 5,
                 bc_eval_every: 20,
                 bc_save_every: 20,
+                bc_data_parallel: 2,
                 grpo_steps: 4,
                 dpo_steps: 4,
                 drive_routes: 3,
@@ -57,11 +61,13 @@ impl DemoPlan {
                 image: 64,
                 vision_steps: 1000,
                 vision_batch: 32,
-                bc_steps: 3300,
+                // 9.8 min of BC on two replicas (docs/results/bc-robustness-2026-12-13.md §4).
+                bc_steps: 5500,
                 bc_batch: 8,
                 bc_warmup: 200,
-                bc_eval_every: 200,
-                bc_save_every: 400,
+                bc_eval_every: 250,
+                bc_save_every: 500,
+                bc_data_parallel: 2,
                 grpo_steps: GRPO_STEPS,
                 dpo_steps: DPO_STEPS,
                 drive_routes: 18,
@@ -190,6 +196,7 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
         // 16 × 8 validation clips: best-by-eval must not be the luck of 32 clips.
         "eval_batches=16".into(),
         format!("save_every={}", plan.bc_save_every),
+        format!("data_parallel={}", plan.bc_data_parallel),
         // The pre-trained tower stays frozen; the scene loss (a head on the backbone's last
         // prompt token regressing the same labels) makes the backbone gather what the image
         // shows, so the policy drives partly from the camera (bc-vision-2026-12-13.md).
