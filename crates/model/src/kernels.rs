@@ -364,73 +364,60 @@ pub mod ad {
         x.dtype() == DType::F32 && x.is_autodiff()
     }
 
+    /// A unary op over the last dimension with a fused backward: `grad(g, saved, n)` turns the
+    /// incoming gradient `g` into the input's, in place, from the saved tensor (the op's input
+    /// or output, by `keep_output`) and the row length `n`.
     #[derive(Debug)]
-    struct SoftmaxLast;
+    struct FusedUnary {
+        grad: fn(&mut [f32], &[f32], usize),
+    }
 
-    impl Backward<Flex, 1> for SoftmaxLast {
+    impl Backward<Flex, 1> for FusedUnary {
         type State = Saved;
         fn backward(self, ops: Ops<Saved, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
-            let y = ops.state.0;
-            let n = *y.layout().shape().last().expect("rank ≥ 1");
+            let saved = ops.state.0;
+            let n = *saved.layout().shape().last().expect("rank ≥ 1");
             unary::<Flex, _>(ops.parents, ops.node, grads, |g| {
-                let ys = y.storage::<f32>();
-                on_buffer(contiguous(g), |gb| softmax_backward(gb, ys, n))
+                let sv = saved.storage::<f32>();
+                on_buffer(contiguous(g), |gb| (self.grad)(gb, sv, n))
             });
         }
     }
 
-    /// Softmax over the last dimension with a fused backward.
-    pub fn softmax_last<const D: usize>(x: &Tensor<D>) -> Option<Tensor<D>> {
+    /// Runs `forward(buffer, n)` on a copy of `x` as a tracked op whose backward is `grad`.
+    fn fused<const D: usize>(
+        x: &Tensor<D>,
+        forward: impl FnOnce(&mut [f32], usize),
+        grad: fn(&mut [f32], &[f32], usize),
+        keep_output: bool,
+    ) -> Option<Tensor<D>> {
         if !eligible(x) {
             return None;
         }
         let t = x.clone().try_into_primitive::<Ad>().ok()?;
         let node = t.node();
         let n = *t.primitive().layout().shape().last().expect("rank ≥ 1");
-        let y = on_buffer(contiguous(t.primitive().clone()), |b| softmax_rows(b, n));
-        let out = match SoftmaxLast
-            .prepare::<burn_autodiff::checkpoint::strategy::NoCheckpointing>([node])
-            .compute_bound()
-            .stateful()
-        {
-            OpsKind::Tracked(prep) => prep.finish(Saved(y.clone()), y),
-            OpsKind::UnTracked(prep) => prep.finish(y),
-        };
-        Some(Tensor::from_primitive::<Ad>(out))
-    }
-
-    #[derive(Debug)]
-    struct GeluTanh;
-
-    impl Backward<Flex, 1> for GeluTanh {
-        type State = Saved;
-        fn backward(self, ops: Ops<Saved, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
-            let x = ops.state.0;
-            unary::<Flex, _>(ops.parents, ops.node, grads, |g| {
-                let xs = x.storage::<f32>();
-                on_buffer(contiguous(g), |gb| gelu_backward(gb, xs))
-            });
-        }
-    }
-
-    /// tanh-GELU with a fused backward.
-    pub fn gelu_tanh<const D: usize>(x: &Tensor<D>) -> Option<Tensor<D>> {
-        if !eligible(x) {
-            return None;
-        }
-        let t = x.clone().try_into_primitive::<Ad>().ok()?;
-        let node = t.node();
         let input = contiguous(t.primitive().clone());
-        let y = on_buffer(input.clone(), gelu_tanh_in_place);
-        let out = match GeluTanh
+        let y = on_buffer(input.clone(), |b| forward(b, n));
+        let out = match (FusedUnary { grad })
             .prepare::<burn_autodiff::checkpoint::strategy::NoCheckpointing>([node])
             .compute_bound()
             .stateful()
         {
-            OpsKind::Tracked(prep) => prep.finish(Saved(input), y),
+            OpsKind::Tracked(prep) => prep.finish(Saved(if keep_output { y.clone() } else { input }), y),
             OpsKind::UnTracked(prep) => prep.finish(y),
         };
         Some(Tensor::from_primitive::<Ad>(out))
+    }
+
+    /// Softmax over the last dimension with a fused backward (it needs the output).
+    pub fn softmax_last<const D: usize>(x: &Tensor<D>) -> Option<Tensor<D>> {
+        fused(x, softmax_rows, softmax_backward, true)
+    }
+
+    /// tanh-GELU with a fused backward (it needs the input).
+    pub fn gelu_tanh<const D: usize>(x: &Tensor<D>) -> Option<Tensor<D>> {
+        fused(x, |b, _| gelu_tanh_in_place(b), |g, x, _| gelu_backward(g, x), false)
     }
 }
 
