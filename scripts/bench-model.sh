@@ -2,14 +2,14 @@
 # π0.5 speed: pidrive (burn, Flex CPU) beside LeRobot 0.4.4's PyTorch PI05 at the same config, in
 # the same run. Needs the LeRobot venv (../shared/tools/lerobot-peer/setup.sh VENV).
 # Usage: scripts/bench-model.sh [VENV] [--full]   (--full adds the pi05 size, inference only, f32)
-# Writes benches/results/<date>-model.md.
+# Writes benches/results/<date>-model.md (or $BENCH_OUT).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV=${1:-../.venv-lerobot}
 FULL=${2:-}
 PY="$VENV/bin/python"
 cargo build --release -p pidrive >/dev/null
-out="benches/results/$(date +%F)-model.md"
+out="${BENCH_OUT:-benches/results/$(date +%F)-model.md}"
 tmp=$(mktemp -d); trap 'rm -rf "$tmp"' EXIT
 # One table row (two with the replicas' training step). The machine's speed drifts by up to 1.7×
 # between minutes (measured: LeRobot's tiny training step 116–195 ms), so ours and the reference

@@ -33,6 +33,9 @@ pub enum BenchCommand {
         /// its own thread, the gradients are summed before the one AdamW step.
         #[arg(long, default_value_t = 1)]
         replicas: usize,
+        /// Where it runs: cpu, cuda or cuda:N (CUDA needs a build with `--features cuda`).
+        #[arg(long, default_value = "cpu")]
+        device: pidrive_model::DeviceSpec,
     },
     /// `pidrive serve` end to end over loopback: p50/p99 latency and throughput at 1, 4, 16 clients.
     Serve(crate::bench_serve::ServeBenchArgs),
@@ -99,6 +102,14 @@ fn replica_grads(
     Ok(pidrive_train::bc::sum_grads(model, sets, device))
 }
 
+/// The `impl` a result row names: burn's backend behind the device.
+fn backend_name(spec: pidrive_model::DeviceSpec) -> &'static str {
+    match spec {
+        pidrive_model::DeviceSpec::Cpu => "pidrive-burn-flex",
+        pidrive_model::DeviceSpec::Cuda(_) => "pidrive-burn-cuda",
+    }
+}
+
 fn median_ms(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
     v[v.len() / 2]
@@ -107,13 +118,13 @@ fn median_ms(mut v: Vec<f64>) -> f64 {
 pub fn run(cmd: BenchCommand) -> Result<()> {
     match cmd {
         BenchCommand::Serve(args) => crate::bench_serve::run(&args)?,
-        BenchCommand::Model { preset, batch, iters, finetune, inference_only, replicas } => {
+        BenchCommand::Model { preset, batch, iters, finetune, inference_only, replicas, device: spec } => {
             anyhow::ensure!((1..=batch).contains(&replicas), "--replicas must be between 1 and --batch");
             let cfg = Pi05Config::preset(&preset)?;
             let mode = crate::model_cmd::parse_finetune(&finetune)?;
-            let mut result = serde_json::json!({ "impl": "pidrive-burn-flex", "preset": preset, "finetune": finetune, "batch": batch, "replicas": replicas, "threads": std::thread::available_parallelism().map_or(1, |n| n.get()) });
+            let mut result = serde_json::json!({ "impl": backend_name(spec), "device": spec.to_string(), "preset": preset, "finetune": finetune, "batch": batch, "replicas": replicas, "threads": std::thread::available_parallelism().map_or(1, |n| n.get()) });
             // Inference: batch 1, the preset's steps, prefix cached.
-            let plain = Device::flex();
+            let plain = spec.device().map_err(anyhow::Error::msg)?;
             plain.seed(0);
             let t = Instant::now();
             let model = Pi05::new(&cfg, &Weights::random_all(0, &plain))?;
@@ -133,7 +144,7 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
             result["infer_ms"] = serde_json::json!(median_ms(times));
             drop(model);
             if !inference_only {
-                let device = Device::flex().autodiff();
+                let device = plain.clone().autodiff();
                 device.seed(1);
                 let mut model = Pi05::new(&cfg, &Weights::random_all(0, &device))?.prepare_finetune(&mode, 0);
                 let mut optim = AdamWConfig::new()

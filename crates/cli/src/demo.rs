@@ -272,6 +272,7 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
     let dpo_wall = dpo_started.elapsed().as_secs_f64();
     eprintln!("[demo] evaluating on the test split");
     let args = crate::eval_cmd::EvalArgs {
+        device: pidrive_model::DeviceSpec::Cpu,
         data: data.clone(),
         split: "test".into(),
         models: vec![
@@ -302,6 +303,7 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
     let det_report = crate::eval_cmd::run(&det_args)?;
     eprintln!("[demo] closed-loop driving on {} routes (noise scale {DRIVE_NOISE_SCALE})", plan.drive_routes);
     let drive_args = crate::drive_cmd::DriveArgs {
+        device: pidrive_model::DeviceSpec::Cpu,
         models: args.models.clone(),
         routes: plan.drive_routes,
         seed,

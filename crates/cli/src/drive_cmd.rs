@@ -1,7 +1,6 @@
 //! `pidrive drive`: closed-loop driving of policies and baselines on the seeded benchmark routes.
 
 use anyhow::{Context, Result};
-use burn::prelude::*;
 use clap::Args;
 use pidrive_eval::closed_loop::{
     ClosedLoopSummary, DriveConfig, Driver, RouteResult, benchmark_routes, drive, markdown,
@@ -36,6 +35,9 @@ pub struct DriveArgs {
     /// Sampling temperature of every policy (as `pidrive eval --noise-scale`).
     #[arg(long, default_value_t = 1.0)]
     pub noise_scale: f32,
+    /// Where the model runs: cpu, cuda or cuda:N (CUDA needs a build with `--features cuda`).
+    #[arg(long, default_value = "cpu")]
+    pub device: pidrive_model::DeviceSpec,
 }
 
 /// `report.json` of a closed-loop run.
@@ -58,7 +60,7 @@ pub fn run(args: &DriveArgs) -> Result<DriveReport> {
         time_factor: 1.5,
         record_routes: args.animate,
     };
-    let device = Device::flex();
+    let device = args.device.device().map_err(anyhow::Error::msg)?;
     let routes = benchmark_routes(&cfg);
     let mut rows: Vec<(String, ClosedLoopSummary)> = Vec::new();
     let mut per_route: Vec<(String, Vec<RouteResult>)> = Vec::new();

@@ -1,7 +1,6 @@
 //! `pidrive eval`: glue between the shards, the policies and `pidrive-eval`.
 
 use anyhow::{Context, Result};
-use burn::prelude::*;
 use clap::Args;
 use pidrive_core::sample::Sample;
 use pidrive_eval::{Ablation, ClipResult, EvalClip, Predictor, Report, csv, evaluate, markdown};
@@ -43,6 +42,9 @@ pub struct EvalArgs {
     /// normal draw (1: the model's own distribution; 0: one deterministic chunk per clip).
     #[arg(long, default_value_t = 1.0)]
     pub noise_scale: f32,
+    /// Where the model runs: cpu, cuda or cuda:N (CUDA needs a build with `--features cuda`).
+    #[arg(long, default_value = "cpu")]
+    pub device: pidrive_model::DeviceSpec,
 }
 
 /// A `--noise-scale` value, checked: finite and not negative.
@@ -86,7 +88,7 @@ pub fn run(args: &EvalArgs) -> Result<Report> {
     }
     anyhow::ensure!(!samples.is_empty(), "no clips in {} split {}", args.data.display(), args.split);
     let scale = noise_scale(args.noise_scale)?;
-    let device = Device::flex();
+    let device = args.device.device().map_err(anyhow::Error::msg)?;
     let mut rows: Vec<(String, Vec<ClipResult>)> = Vec::new();
     let mut summaries = BTreeMap::new();
     let mut order = Vec::new();

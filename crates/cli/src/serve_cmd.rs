@@ -1,7 +1,6 @@
 //! `pidrive serve`: loads a policy and serves it over openpi's websocket protocol.
 
 use anyhow::{Context, Result};
-use burn::prelude::*;
 use clap::Args;
 use pidrive_model::policy::{ModelNorm, Policy, load_policy};
 use pidrive_model::{Pi05, Pi05Config, Weights};
@@ -22,11 +21,14 @@ pub struct ModelSource {
     /// distribution, 0 answers every observation with one deterministic chunk.
     #[arg(long, default_value_t = 1.0)]
     pub noise_scale: f32,
+    /// Where the model runs: cpu, cuda or cuda:N (CUDA needs a build with `--features cuda`).
+    #[arg(long, default_value = "cpu")]
+    pub device: pidrive_model::DeviceSpec,
 }
 
 impl ModelSource {
     pub fn engine(&self) -> Result<PolicyEngine> {
-        let device = Device::flex();
+        let device = self.device.device().map_err(anyhow::Error::msg)?;
         if let Some(path) = &self.checkpoint {
             let mut policy = load_policy(path, &device).with_context(|| format!("loading {}", path.display()))?;
             policy.noise_scale = crate::eval_cmd::noise_scale(self.noise_scale)?;

@@ -207,9 +207,9 @@ multiversion!(gelu_tanh_in_place, gelu_tanh_avx2, gelu_tanh_body, (buf: &mut [f3
 multiversion!(rms_modulate_rows, rms_modulate_avx2, rms_modulate_body, (buf: &mut [f32], d: usize, eps: f32, scale: &[f32], shift: Option<&[f32]>, batch: usize));
 multiversion!(rope_rows, rope_avx2, rope_body, (buf: &mut [f32], cos: &[f32], sin: &[f32], n: usize, s: usize, dh: usize));
 
-/// Whether `t` can take the host path: f32, no autodiff.
+/// Whether `t` can take the host path: f32 on the Flex device, no autodiff.
 fn host<const D: usize>(t: &Tensor<D>) -> bool {
-    !t.is_autodiff() && t.dtype() == DType::F32
+    !t.is_autodiff() && t.dtype() == DType::F32 && t.device() == Device::flex()
 }
 
 /// Runs `f` on `t`'s f32 buffer (taken without a copy when `t` owns it) and rewraps it.
@@ -287,6 +287,96 @@ pub fn rope(x: Tensor<4>, cos: &Tensor<4>, sin: &Tensor<4>) -> Tensor<4> {
     let (cos, sin) = (cos.to_data(), sin.to_data());
     let (c, sn) = (cos.as_slice::<f32>().expect("f32 table"), sin.as_slice::<f32>().expect("f32 table"));
     with_buffer(x, |buf| rope_rows(buf, c, sn, n, s, dh))
+}
+
+/// Rows below which the inference device's matmul cuts the columns across threads itself.
+const FEW_ROWS: usize = 192;
+/// Work (m·n·k) from which a matmul is worth more than one thread (burn-flex's own threshold).
+const PARALLEL_WORK: usize = 192 * 192 * 192;
+/// Weight elements (4 MiB of f32) from which a product is bound by reading the weight.
+const BIG_WEIGHT: usize = 1 << 20;
+
+/// `x · w`, `x` `[M, K]`, `w` `[K, N]`. On the inference device, for a matmul with few rows and
+/// enough work for several threads — the action expert's 64 action tokens per Euler step — the
+/// columns are cut into one block per thread and each block is a single-threaded sgemm (the
+/// gemm crate burn-flex calls). The gemm crate's own threading splits such a product badly:
+/// the full-size expert's projections ran at 72 GFLOP/s with it and 158 GFLOP/s cut this way
+/// on this machine's two cores (benches/results/2026-12-13b-model.md). Everything else is
+/// burn's matmul, which calls the same gemm.
+pub fn matmul(x: Tensor<2>, w: Tensor<2>) -> Tensor<2> {
+    let [m, k] = x.dims();
+    let n = w.dims()[1];
+    let threads = rayon::current_num_threads();
+    // Enough work, or a weight big enough that reading it dominates (the adaRMS projections'
+    // single row per Euler step: 14 → 19 GB/s read on two threads).
+    let worth = m * n * k >= PARALLEL_WORK || k * n >= BIG_WEIGHT;
+    let few_rows = m < FEW_ROWS && worth && n >= 32 * threads && threads > 1;
+    if !few_rows || !host(&x) || !host(&w) {
+        return x.matmul(w);
+    }
+    let (Ok(xp), Ok(wp)) =
+        (x.clone().try_into_primitive::<burn_flex::Flex>(), w.clone().try_into_primitive::<burn_flex::Flex>())
+    else {
+        return x.matmul(w);
+    };
+    let device = x.device();
+    let out = split_columns(&xp, &wp, m, k, n, threads);
+    Tensor::from_data(TensorData::new(out, [m, n]), &device)
+}
+
+/// The column-blocked product of [`matmul`]: block j of `threads` is columns
+/// `[j·c, (j+1)·c)` (c a multiple of 16, one AVX-512 register), computed on its own thread.
+fn split_columns(
+    x: &burn_flex::FlexTensor,
+    w: &burn_flex::FlexTensor,
+    m: usize,
+    k: usize,
+    n: usize,
+    threads: usize,
+) -> Vec<f32> {
+    let mut out = vec![0.0f32; m * n];
+    let (xs, ws) = (x.layout().strides(), w.layout().strides());
+    let (x_rs, x_cs, w_rs, w_cs) = (xs[0], xs[1], ws[0], ws[1]);
+    let x_data = &x.storage::<f32>()[x.layout().start_offset()..];
+    let w_data = &w.storage::<f32>()[w.layout().start_offset()..];
+    let chunk = n.div_ceil(threads * 16) * 16;
+    // Raw addresses cross the threads as integers: the blocks write disjoint columns of `out`.
+    let (out_at, x_at, w_at) = (out.as_mut_ptr() as usize, x_data.as_ptr() as usize, w_data.as_ptr() as usize);
+    rayon::scope(|s| {
+        for lo in (0..n).step_by(chunk) {
+            let cols = chunk.min(n - lo);
+            s.spawn(move |_| {
+                // SAFETY: `x_at` and `w_at` address live buffers (borrowed for the scope) whose
+                // layouts have these strides; block `lo` reads w's columns [lo, lo + cols) and
+                // writes only out's columns [lo, lo + cols) of an [m, n] row-major buffer, which
+                // no other block touches; `read_dst` is false, so `out` is only written.
+                unsafe {
+                    gemm::gemm(
+                        m,
+                        cols,
+                        k,
+                        (out_at as *mut f32).add(lo),
+                        1,
+                        n as isize,
+                        false,
+                        x_at as *const f32,
+                        x_cs,
+                        x_rs,
+                        (w_at as *const f32).offset(lo as isize * w_cs),
+                        w_cs,
+                        w_rs,
+                        0.0,
+                        1.0,
+                        false,
+                        false,
+                        false,
+                        gemm::Parallelism::None,
+                    )
+                }
+            });
+        }
+    });
+    out
 }
 
 /// Softmax's backward per row, in place on the incoming gradient: `g ← y ⊙ (g − Σ g ⊙ y)`.
@@ -526,5 +616,37 @@ mod tests {
         let reference = q.clone() * cos.clone() + rotated * sin.clone();
         let ours = rope(q, &cos, &sin);
         assert!(close(&values(ours), &values(reference)), "rope differs");
+    }
+
+    /// The column-blocked matmul equals burn's, on contiguous and strided (transposed-view)
+    /// operands, for block counts that do and do not divide the columns, and `matmul` takes it
+    /// for an expert-like shape.
+    #[test]
+    fn column_blocked_matmul_equals_burns() {
+        let device = Device::flex();
+        device.seed(11);
+        let dist = burn::tensor::Distribution::Normal(0.0, 1.0);
+        let x = Tensor::<2>::random([64, 300], dist, &device);
+        let w = Tensor::<2>::random([300, 1000], dist, &device);
+        let reference = values(x.clone().matmul(w.clone()));
+        let close = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| (x - y).abs() <= 1e-4 + 1e-5 * y.abs());
+        let (xp, wp) = (
+            x.clone().try_into_primitive::<burn_flex::Flex>().unwrap(),
+            w.clone().try_into_primitive::<burn_flex::Flex>().unwrap(),
+        );
+        for threads in [2, 3, 5] {
+            assert!(close(&split_columns(&xp, &wp, 64, 300, 1000, threads), &reference), "{threads} blocks differ");
+        }
+        // Strided operands: x and w as transposed views of row-major transposes.
+        let (xs, ws) = (x.clone().transpose().into_data(), w.clone().transpose().into_data());
+        let xv = Tensor::<2>::from_data(xs, &device).transpose();
+        let wv = Tensor::<2>::from_data(ws, &device).transpose();
+        let (xp, wp) = (
+            xv.clone().try_into_primitive::<burn_flex::Flex>().unwrap(),
+            wv.clone().try_into_primitive::<burn_flex::Flex>().unwrap(),
+        );
+        assert!(!xp.is_contiguous() && !wp.is_contiguous(), "the test wants strided operands");
+        assert!(close(&split_columns(&xp, &wp, 64, 300, 1000, 2), &reference), "strided operands differ");
+        assert!(close(&values(matmul(xv, wv)), &reference), "kernels::matmul differs");
     }
 }

@@ -2,6 +2,7 @@
 //! `pi05` (the joint model: embed_prefix, compute_loss, prefix_cache, denoise_step,
 //! sample_actions), `nn` (blocks), `kernels` (vectorised host softmax and GELU for inference), `weights` (LeRobot checkpoint layout), `prompt` (tokenizers).
 pub mod config;
+pub mod device;
 pub mod finetune;
 pub mod gemma;
 pub mod kernels;
@@ -14,5 +15,6 @@ pub mod vision;
 pub mod weights;
 
 pub use config::{GemmaConfig, Pi05Config, VisionConfig};
+pub use device::DeviceSpec;
 pub use pi05::{Observation, Pi05};
 pub use weights::Weights;

@@ -39,7 +39,7 @@ impl Linear {
         let d_in = dims[D - 1];
         let rows: usize = dims[..D - 1].iter().product();
         let flat: Tensor<2> = x.reshape([rows, d_in]);
-        let mut y = flat.clone().matmul(self.weight.val());
+        let mut y = crate::kernels::matmul(flat.clone(), self.weight.val());
         if let Some(lora) = &self.lora {
             y = y + flat.matmul(lora.a.val()).matmul(lora.b.val()).mul_scalar(lora.scale);
         }

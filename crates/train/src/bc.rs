@@ -293,8 +293,10 @@ pub fn step_grads(
     if parts.len() == 1 {
         return shard_grads(model, head, batch, labels, 1.0, cfg, step, device);
     }
-    // burn has one CPU device; with a multi-GPU backend replica k would live on GPU k.
-    let devices = vec![device.clone(); parts.len()];
+    // Replica k on the config's k-th device (`device = "cuda:0,cuda:1"`); with one device listed
+    // (burn has one CPU device) every replica shares it.
+    let listed = cfg.devices().map_err(anyhow::Error::msg)?;
+    let devices: Vec<Device> = (0..parts.len()).map(|k| listed[k % listed.len()].clone().autodiff()).collect();
     let label_dim = labels.map_or(0, |l| l.len() / n.max(1));
     let outs: Vec<ShardGrads> = std::thread::scope(|s| {
         let handles: Vec<_> = parts
@@ -457,7 +459,7 @@ pub fn train(
 ) -> Result<TrainSummary> {
     let started = Instant::now();
     std::fs::create_dir_all(run)?;
-    let device = Device::flex().autodiff();
+    let device = cfg.devices().map_err(anyhow::Error::msg)?[0].clone().autodiff();
     let mcfg = cfg.model_config();
     let tokenizer = BuiltinVocab::new();
     anyhow::ensure!(

@@ -1,8 +1,9 @@
 //! The training configuration: preset → TOML file → `--set key=value`, validated once, saved
 //! with every checkpoint (`config.toml`).
 
-use pidrive_model::Pi05Config;
+use burn::prelude::Device;
 use pidrive_model::finetune::Finetune;
+use pidrive_model::{DeviceSpec, Pi05Config};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -81,6 +82,24 @@ pub struct TrainConfig {
     /// policy; 0 turns it off.
     #[serde(default)]
     pub ema_decay: f64,
+    /// Where training runs (`pidrive_model::DeviceSpec`): `cpu`, `cuda`, `cuda:N`, or one device
+    /// per data-parallel replica, comma-separated (`cuda:0,cuda:1`: replica k on the k-th; the
+    /// first holds the weights, the optimiser and the gradient sum). CUDA needs a build with
+    /// `--features cuda`.
+    #[serde(default = "cpu")]
+    pub device: String,
+}
+
+pub(crate) fn cpu() -> String {
+    "cpu".into()
+}
+
+/// The one device of a stage that runs on one (`cpu`, `cuda`, `cuda:N`).
+pub fn single_device(name: &str) -> Result<Device, String> {
+    match DeviceSpec::parse_list(name)?.as_slice() {
+        [one] => one.device(),
+        _ => Err(format!("device {name:?}: this stage runs on one device")),
+    }
 }
 
 fn one_usize() -> usize {
@@ -135,6 +154,7 @@ impl TrainConfig {
             color_jitter: false,
             data_parallel: 1,
             ema_decay: 0.0,
+            device: cpu(),
         };
         Ok(match name {
             "debug" => {
@@ -189,6 +209,14 @@ impl TrainConfig {
         if self.data_parallel > 1 && self.flow_draws > 1 {
             return bad("data_parallel > 1 needs flow_draws = 1");
         }
+        let devices = self.devices()?;
+        if devices.len() > 1 && devices.len() != self.data_parallel {
+            return Err(format!(
+                "device lists {} devices, one per replica: data_parallel must be {0} (it is {})",
+                devices.len(),
+                self.data_parallel
+            ));
+        }
         if !(0.0..1.0).contains(&self.ema_decay) {
             return bad("ema_decay must be in [0, 1) (0 turns the average off)");
         }
@@ -203,6 +231,11 @@ impl TrainConfig {
 
     pub fn finetune_mode(&self) -> Result<Finetune, String> {
         finetune_mode(&self.finetune, self.lora_rank, self.lora_alpha)
+    }
+
+    /// The burn devices of `device` (without autodiff), one per replica when it lists several.
+    pub fn devices(&self) -> Result<Vec<Device>, String> {
+        DeviceSpec::parse_list(&self.device)?.into_iter().map(DeviceSpec::device).collect()
     }
 
     pub fn model_config(&self) -> Pi05Config {

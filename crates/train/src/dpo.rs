@@ -94,6 +94,10 @@ pub struct DpoConfig {
     pub save_every: usize,
     /// `reward` (higher) or `ade` (lower) picks `best/`.
     pub select_by: String,
+    /// Where it runs: `cpu`, `cuda` or `cuda:N` (`pidrive_model::DeviceSpec`; CUDA needs a build
+    /// with `--features cuda`).
+    #[serde(default = "crate::config::cpu")]
+    pub device: String,
 }
 
 impl Default for DpoConfig {
@@ -101,6 +105,7 @@ impl Default for DpoConfig {
         Self {
             data: PathBuf::from("runs/data"),
             init: PathBuf::from("runs/demo/bc"),
+            device: crate::config::cpu(),
             seed: 0,
             steps: 60,
             scenes_per_step: 4,
@@ -145,6 +150,7 @@ impl DpoConfig {
     }
 
     pub fn validate(&self) -> Result<(), String> {
+        crate::config::single_device(&self.device)?;
         let bad = |m: &str| Err(m.to_string());
         if self.steps == 0 || self.scenes_per_step == 0 || self.flow_draws == 0 || self.judge_retries == 0 {
             return bad("steps, scenes_per_step, flow_draws and judge_retries must be positive");
@@ -409,7 +415,7 @@ pub fn train(
 ) -> Result<DpoSummary> {
     let started = Instant::now();
     std::fs::create_dir_all(run)?;
-    let inner = Device::flex();
+    let inner = crate::config::single_device(&cfg.device).map_err(anyhow::Error::msg)?;
     let device = inner.clone().autodiff();
     let init = load_policy(&cfg.init, &device).with_context(|| format!("DPO init {}", cfg.init.display()))?;
     let reference = load_policy(&cfg.init, &device)?.model.no_grad();

@@ -107,6 +107,10 @@ pub struct GrpoConfig {
     pub save_every: usize,
     /// Which eval metric picks `best/`: `reward` (higher) or `ade` (lower).
     pub select_by: String,
+    /// Where it runs: `cpu`, `cuda` or `cuda:N` (`pidrive_model::DeviceSpec`; CUDA needs a build
+    /// with `--features cuda`).
+    #[serde(default = "crate::config::cpu")]
+    pub device: String,
 }
 
 impl Default for GrpoConfig {
@@ -114,6 +118,7 @@ impl Default for GrpoConfig {
         Self {
             data: PathBuf::from("runs/data"),
             init: PathBuf::from("runs/demo/bc"),
+            device: crate::config::cpu(),
             seed: 0,
             steps: 60,
             scenes_per_step: 4,
@@ -160,6 +165,7 @@ impl GrpoConfig {
     }
 
     pub fn validate(&self) -> Result<(), String> {
+        crate::config::single_device(&self.device)?;
         let bad = |m: &str| Err(m.to_string());
         if self.steps == 0 || self.scenes_per_step == 0 || self.flow_draws == 0 || self.epochs == 0 {
             return bad("steps, scenes_per_step, flow_draws and epochs must be positive");
@@ -272,7 +278,7 @@ pub struct Trainer {
 
 impl Trainer {
     pub fn new(cfg: &GrpoConfig) -> Result<Self> {
-        let inner = Device::flex();
+        let inner = crate::config::single_device(&cfg.device).map_err(anyhow::Error::msg)?;
         let device = inner.clone().autodiff();
         let init = load_policy(&cfg.init, &device).with_context(|| format!("GRPO init {}", cfg.init.display()))?;
         let reference = load_policy(&cfg.init, &device)?.model.no_grad();

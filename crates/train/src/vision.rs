@@ -128,6 +128,10 @@ pub struct VisionConfig {
     /// The state-bin token rows of the written model (`TrainConfig::state_token_init`): BC from
     /// this checkpoint keeps them.
     pub state_token_init: String,
+    /// Where it runs: `cpu`, `cuda` or `cuda:N` (`pidrive_model::DeviceSpec`; CUDA needs a build
+    /// with `--features cuda`).
+    #[serde(default = "crate::config::cpu")]
+    pub device: String,
 }
 
 impl VisionConfig {
@@ -151,6 +155,7 @@ impl VisionConfig {
             save_every: 500,
             center_weight: 0.0,
             state_token_init: bc.state_token_init,
+            device: crate::config::cpu(),
         };
         Ok(match name {
             "debug" => {
@@ -169,6 +174,7 @@ impl VisionConfig {
     pub fn validate(&self) -> Result<(), String> {
         TrainConfig::preset(&self.preset)?;
         self.model_start().validate()?;
+        crate::config::single_device(&self.device)?;
         if self.steps == 0 || self.batch_size == 0 || self.eval_every == 0 || self.save_every == 0 {
             return Err("steps, batch_size, eval_every and save_every must be positive".into());
         }
@@ -317,7 +323,7 @@ pub fn train(
 ) -> Result<crate::bc::TrainSummary> {
     let started = Instant::now();
     std::fs::create_dir_all(run)?;
-    let device = Device::flex().autodiff();
+    let device = crate::config::single_device(&cfg.device).map_err(anyhow::Error::msg)?.autodiff();
     let start = cfg.model_start();
     let size = start.model_config().vision.image_size;
     let (train_data, raw_labels) = labelled(&cfg.data, "train", size, None)?;

@@ -210,15 +210,16 @@ fn two_data_parallel_replicas_take_the_single_device_steps() {
     let data = tmp.path().join("data");
     dataset(&data);
     let base = ["batch_size=4", "finetune=\"full\"", "scene_loss_weight=0.5"];
-    let run = |name: &str, extra: &str| {
+    let run = |name: &str, extra: &[&str]| {
         let mut sets: Vec<&str> = base.to_vec();
-        sets.push(extra);
+        sets.extend(extra);
         let out = tmp.path().join(name);
         let summary = train(&config_with(&data, &sets), &out, false, None, false).unwrap();
         (out, summary)
     };
-    let (one, a) = run("one", "data_parallel=1");
-    let (two, b) = run("two", "data_parallel=2");
+    let (one, a) = run("one", &["data_parallel=1"]);
+    // One device per replica, as `cuda:0,cuda:1` places them (here both the one CPU device).
+    let (two, b) = run("two", &["data_parallel=2", "device=\"cpu,cpu\""]);
     assert_eq!((a.steps, b.steps), (4, 4));
     let tensors = |run: &Path| {
         let path = latest(run).unwrap().unwrap().join("model.safetensors");
@@ -241,6 +242,17 @@ fn two_data_parallel_replicas_take_the_single_device_steps() {
     let sets = ["batch_size=2".to_string(), "data_parallel=3".to_string()];
     let err = TrainConfig::resolve("debug", None, &sets).unwrap_err();
     assert!(err.contains("data_parallel must be between 1 and batch_size"), "{err}");
+    // A device list names one device per replica; a GPU in a CPU-only build says how to build one.
+    let sets = ["data_parallel=2".to_string(), "device=\"cpu,cpu,cpu\"".to_string()];
+    let err = TrainConfig::resolve("debug", None, &sets).unwrap_err();
+    assert!(err.contains("device lists 3 devices, one per replica: data_parallel must be 3"), "{err}");
+    let err = TrainConfig::resolve("debug", None, &["device=\"tpu\"".to_string()]).unwrap_err();
+    assert!(err.contains("expected cpu, cuda or cuda:N"), "{err}");
+    if pidrive_model::DeviceSpec::Cuda(1).device().is_err() {
+        // A build without the `cuda` feature.
+        let err = TrainConfig::resolve("debug", None, &["device=\"cuda:1\"".to_string()]).unwrap_err();
+        assert!(err.contains("--features cuda"), "{err}");
+    }
 }
 
 /// The weight average changes what a run exports, not how it trains: with `ema_decay` the raw
