@@ -17,6 +17,20 @@ use anyhow::{Context, Result, bail};
 /// were 8% of tiny inference); benches/results/2026-12-13-model.md has before and after.
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+/// mimalloc v3's index of `mi_option_purge_delay` (`include/mimalloc.h`'s `mi_option_e`;
+/// libmimalloc-sys exports no constant for it). A test checks it against the documented default.
+const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
+
+/// Keeps freed memory in the process instead of giving it back to the kernel a second later: a
+/// training step frees and re-allocates the same buffers every few hundred milliseconds, and
+/// each give-back cost a page fault and the zeroing of a 2 MiB page on re-use (`clear_page_erms`
+/// was 15% of a tiny training step). 20 tiny training steps: 23.6k → 2.4k page faults, task
+/// clock 5.28 → 4.85 s. The resident size stays at its peak.
+fn keep_freed_memory() {
+    // SAFETY: sets one entry of mimalloc's option table, before any other thread exists.
+    unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) }
+}
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 
@@ -190,6 +204,7 @@ enum TrainCommand {
 }
 
 fn main() -> Result<()> {
+    keep_freed_memory();
     match Cli::parse().command {
         Command::Demo { out, quick, seed } => demo::run(&out, quick, seed)?,
         Command::Synth { out, train, val, test, seed, width, height, fov, threads, stats } => {
@@ -420,4 +435,19 @@ pub fn dpo_figures(run: &std::path::Path) -> Result<Vec<PathBuf>> {
             &["eval/ade", "eval/reward", "eval/jerk_rms_ratio", "eval/command_match"],
         ),
     ])
+}
+
+#[cfg(test)]
+mod tests {
+    /// The hard-coded option index is purge_delay's: v3's documented default (1000 ms) until set.
+    #[test]
+    fn the_purge_delay_index_is_mimallocs() {
+        if std::env::var_os("MIMALLOC_PURGE_DELAY").is_some() {
+            return; // the environment overrides the default this test reads
+        }
+        // SAFETY: reads one entry of mimalloc's option table.
+        assert_eq!(unsafe { libmimalloc_sys::mi_option_get(super::MI_OPTION_PURGE_DELAY) }, 1000);
+        super::keep_freed_memory();
+        assert_eq!(unsafe { libmimalloc_sys::mi_option_get(super::MI_OPTION_PURGE_DELAY) }, -1);
+    }
 }
