@@ -303,6 +303,7 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
     let det_report = crate::eval_cmd::run(&det_args)?;
     eprintln!("[demo] closed-loop driving on {} routes (noise scale {DRIVE_NOISE_SCALE})", plan.drive_routes);
     let drive_args = crate::drive_cmd::DriveArgs {
+        blank_camera: false,
         device: pidrive_model::DeviceSpec::Cpu,
         models: args.models.clone(),
         routes: plan.drive_routes,

@@ -32,6 +32,10 @@ pub struct DriveArgs {
     pub animate: usize,
     #[arg(long)]
     pub out: PathBuf,
+    /// Also drive every model with its camera blanked (`NAME (blank camera)`, as `pidrive eval
+    /// --blank-camera`).
+    #[arg(long)]
+    pub blank_camera: bool,
     /// Sampling temperature of every policy (as `pidrive eval --noise-scale`).
     #[arg(long, default_value_t = 1.0)]
     pub noise_scale: f32,
@@ -74,7 +78,12 @@ pub fn run(args: &DriveArgs) -> Result<DriveReport> {
     }
     let mut drivers: Vec<(String, Driver)> =
         vec![("expert".into(), Driver::Expert), ("constant_velocity".into(), Driver::ConstantVelocity)];
-    drivers.extend(policies.iter().map(|(n, p)| (n.clone(), Driver::Policy(p))));
+    for (n, p) in &policies {
+        drivers.push((n.clone(), Driver::Policy(p)));
+        if args.blank_camera {
+            drivers.push((format!("{n} (blank camera)"), Driver::Blind(p)));
+        }
+    }
     for (name, driver) in &drivers {
         eprintln!("driving {name} on {} routes", routes.len());
         let (results, summary) = drive(driver, &routes, &cfg, &device)?;
@@ -97,7 +106,9 @@ pub fn run(args: &DriveArgs) -> Result<DriveReport> {
                     ),
                 })
                 .collect();
-            let path = args.out.join(format!("anim_{name}_route{:02}_{}.gif", r.route, r.kind));
+            // `bc (blank camera)` → `anim_bc_blank_camera_…`.
+            let stem: String = name.replace(['(', ')'], "").split_whitespace().collect::<Vec<_>>().join("_");
+            let path = args.out.join(format!("anim_{stem}_route{:02}_{}.gif", r.route, r.kind));
             pidrive_viz::animate(&frames, &roads, &path, 200)?;
         }
         rows.push((name.clone(), summary));

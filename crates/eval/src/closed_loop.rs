@@ -81,6 +81,9 @@ pub enum Driver<'a> {
     /// Keep the speed, drive straight (zero acceleration and curvature).
     ConstantVelocity,
     Policy(&'a Policy),
+    /// The policy with its camera blanked (every pixel 0 → −1.0, as `pidrive eval
+    /// --blank-camera`): what it drives from the ego state and the command alone.
+    Blind(&'a Policy),
 }
 
 /// One benchmark route, validated with the expert.
@@ -248,7 +251,7 @@ pub fn drive(
     let exec = ((1.0 / cfg.rate_hz) / DT_S).round().max(1.0) as usize;
     let budget = (cfg.time_factor * cfg.duration_s / DT_S).round() as usize;
     let image_size = match driver {
-        Driver::Policy(p) => p.model.cfg.vision.image_size,
+        Driver::Policy(p) | Driver::Blind(p) => p.model.cfg.vision.image_size,
         _ => 64,
     };
     let camera = camera_for(image_size);
@@ -290,7 +293,8 @@ pub fn drive(
             let plans: Vec<Vec<[f64; 2]>> = match driver {
                 Driver::Expert => vec![Vec::new(); active.len()],
                 Driver::ConstantVelocity => vec![vec![[0.0, 0.0]; exec]; active.len()],
-                Driver::Policy(policy) => {
+                Driver::Policy(policy) | Driver::Blind(policy) => {
+                    let blind = matches!(driver, Driver::Blind(_));
                     let mut rgb = Vec::new();
                     let mut states = Vec::new();
                     let mut commands = Vec::new();
@@ -312,7 +316,7 @@ pub fn drive(
                             route.scenario.lighting,
                             &palette,
                         );
-                        rgb.push(img.data);
+                        rgb.push(if blind { vec![0; img.data.len()] } else { img.data });
                     }
                     let t_model = Instant::now();
                     let chunks = plan_batch(policy, &rgb, &states, &commands, cfg.seed, &active, tick, device)?;
@@ -320,7 +324,7 @@ pub fn drive(
                     chunks
                 }
             };
-            if !matches!(driver, Driver::Policy(_)) {
+            if !matches!(driver, Driver::Policy(_) | Driver::Blind(_)) {
                 model_s += t.elapsed().as_secs_f64();
             }
             replans += active.len();

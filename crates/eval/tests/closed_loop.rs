@@ -8,10 +8,14 @@ use pidrive_model::{Pi05, Pi05Config, Weights};
 use pidrive_sim::{ScenarioKind, SynthConfig, synthesize};
 
 fn debug_policy(device: &Device) -> Policy {
+    policy_with(Weights::random(3, device))
+}
+
+fn policy_with(weights: Weights) -> Policy {
     let cfg = SynthConfig { camera: pidrive_sim::Camera::new(32, 32, 70.0), ..Default::default() };
     let samples: Vec<_> = (0..4).map(|i| synthesize(500 + i, "c", "train", &cfg).unwrap().0).collect();
     Policy::new(
-        Pi05::new(&Pi05Config::debug(), &Weights::random(3, device)).unwrap(),
+        Pi05::new(&Pi05Config::debug(), &weights).unwrap(),
         ModelNorm::fit(&samples).unwrap(),
         Default::default(),
     )
@@ -22,11 +26,23 @@ fn the_same_seed_gives_the_same_metrics() {
     let device = Device::flex();
     let policy = debug_policy(&device);
     let cfg = DriveConfig { routes: 3, duration_s: 3.0, rate_hz: 5.0, ..Default::default() };
-    for driver in [Driver::Expert, Driver::ConstantVelocity, Driver::Policy(&policy)] {
+    // Every weight random (at the structural init the zero adaRMS gates hide the image).
+    let seeing = policy_with(Weights::random_all(3, &device));
+    let mut runs = Vec::new();
+    for driver in [
+        Driver::Expert,
+        Driver::ConstantVelocity,
+        Driver::Policy(&policy),
+        Driver::Policy(&seeing),
+        Driver::Blind(&seeing),
+    ] {
         let once = serde_json::to_string(&drive(&driver, &benchmark_routes(&cfg), &cfg, &device).unwrap().0).unwrap();
         let twice = serde_json::to_string(&drive(&driver, &benchmark_routes(&cfg), &cfg, &device).unwrap().0).unwrap();
         assert_eq!(once, twice);
+        runs.push(once);
     }
+    // The blanked camera reaches the model: the same policy and seeds drive differently blind.
+    assert_ne!(runs[3], runs[4], "blanking the camera changed nothing");
     // A different seed draws different routes.
     let other = DriveConfig { seed: 1, ..cfg.clone() };
     let a: Vec<u64> = benchmark_routes(&cfg).iter().map(|r| r.seed).collect();

@@ -290,19 +290,21 @@ pub fn rope(x: Tensor<4>, cos: &Tensor<4>, sin: &Tensor<4>) -> Tensor<4> {
 }
 
 /// Rows below which the inference device's matmul cuts the columns across threads itself.
-const FEW_ROWS: usize = 192;
+/// Measured on the full-size shapes with cold weights (two cores, GFLOP/s, gemm's own threading
+/// vs cut): 64 rows (the expert) 72 vs 158, 256 (SigLIP, one image) 148 vs 252, 456 (the
+/// backbone's prefix) 213–252 vs 241–273, 968 (three images) 281 vs 260.
+const FEW_ROWS: usize = 400;
 /// Work (m·n·k) from which a matmul is worth more than one thread (burn-flex's own threshold).
 const PARALLEL_WORK: usize = 192 * 192 * 192;
 /// Weight elements (4 MiB of f32) from which a product is bound by reading the weight.
 const BIG_WEIGHT: usize = 1 << 20;
 
 /// `x · w`, `x` `[M, K]`, `w` `[K, N]`. On the inference device, for a matmul with few rows and
-/// enough work for several threads — the action expert's 64 action tokens per Euler step — the
-/// columns are cut into one block per thread and each block is a single-threaded sgemm (the
-/// gemm crate burn-flex calls). The gemm crate's own threading splits such a product badly:
-/// the full-size expert's projections ran at 72 GFLOP/s with it and 158 GFLOP/s cut this way
-/// on this machine's two cores (benches/results/2026-12-13b-model.md). Everything else is
-/// burn's matmul, which calls the same gemm.
+/// enough work for several threads — the action expert's 64 action tokens per Euler step,
+/// SigLIP's 256 patches — the columns are cut into one block per thread and each block is a
+/// single-threaded sgemm (the gemm crate burn-flex calls). The gemm crate's own threading
+/// splits such a product badly (`FEW_ROWS` has the measurements). Everything else is burn's
+/// matmul, which calls the same gemm.
 pub fn matmul(x: Tensor<2>, w: Tensor<2>) -> Tensor<2> {
     let [m, k] = x.dims();
     let n = w.dims()[1];

@@ -415,14 +415,19 @@ impl Pi05 {
         let scale = (hd as f64).powf(-0.5);
         let mut h = prefix.embs;
         let (mut keys, mut values) = (Vec::new(), Vec::new());
-        for layer in &self.backbone.layers {
+        let depth = self.backbone.layers.len();
+        for (i, layer) in self.backbone.layers.iter().enumerate() {
             let p = layer.qkv(&h, None);
-            let q = apply_rope(p.q, &cos, &sin);
             let k = apply_rope(p.k, &cos, &sin);
-            let att = attention(q, k.clone(), p.v.clone(), &bias, scale).swap_dims(1, 2).reshape([b, lp, nhd]);
-            h = layer.finish(h, att, p.gate, None);
-            keys.push(k);
-            values.push(p.v);
+            keys.push(k.clone());
+            values.push(p.v.clone());
+            // The suffix reads only the layers' keys and values: the last layer's attention
+            // output, projection and MLP over the prefix would never be read.
+            if i + 1 < depth {
+                let q = apply_rope(p.q, &cos, &sin);
+                let att = attention(q, k, p.v, &bias, scale).swap_dims(1, 2).reshape([b, lp, nhd]);
+                h = layer.finish(h, att, p.gate, None);
+            }
         }
         PrefixCache { keys, values, pad: prefix.pad, suffix: std::sync::OnceLock::new() }
     }
