@@ -7,7 +7,9 @@
 //! the buffer out and takes it back without a copy (`into_data` / `from_data`), so these kernels
 //! cost one pass over the data. On an autodiff device over Flex (training, GRPO, DPO) softmax
 //! and GELU run as custom autodiff operations with fused backward passes (`ad`); RMSNorm and
-//! RoPE there, and everything on any other backend, are burn's differentiable ops.
+//! RoPE there, and everything on any other backend, are burn's differentiable ops. `matmul`
+//! threads the inference device's few-row products by columns (the gemm crate's own threading
+//! leaves half of two cores idle on them).
 
 use burn::prelude::*;
 use burn::tensor::{DType, activation};
