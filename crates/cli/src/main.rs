@@ -18,6 +18,9 @@ use anyhow::{Context, Result, bail};
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
+use clap::{Parser, Subcommand};
+use std::path::PathBuf;
+
 /// mimalloc v3's index of `mi_option_purge_delay` (`include/mimalloc.h`'s `mi_option_e`;
 /// libmimalloc-sys exports no constant for it). A test checks it against the documented default.
 const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
@@ -31,8 +34,6 @@ fn keep_freed_memory() {
     // SAFETY: sets one entry of mimalloc's option table, before any other thread exists.
     unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) }
 }
-use clap::{Parser, Subcommand};
-use std::path::PathBuf;
 
 #[derive(Parser)]
 #[command(
