@@ -26,6 +26,10 @@ pub struct DemoPlan {
     /// BC's data-parallel replicas (`data_parallel`): two threads train the same batch-8 step
     /// ≈ 1.6× faster on two cores, so the 15-minute budget holds more steps.
     pub bc_data_parallel: usize,
+    /// BC's weight average (`ema_decay`; the average is evaluated, picked and exported): it took
+    /// the recipe's two worse training seeds from 2.95 and 3.91 to 2.73 and 3.04 m
+    /// (docs/results/bc-seeds-2026-12-13.md).
+    pub bc_ema_decay: f64,
     pub grpo_steps: usize,
     pub dpo_steps: usize,
     pub drive_routes: usize,
@@ -48,6 +52,7 @@ impl DemoPlan {
                 bc_eval_every: 20,
                 bc_save_every: 20,
                 bc_data_parallel: 2,
+                bc_ema_decay: 0.0,
                 grpo_steps: 4,
                 dpo_steps: 4,
                 drive_routes: 3,
@@ -68,6 +73,7 @@ impl DemoPlan {
                 bc_eval_every: 250,
                 bc_save_every: 500,
                 bc_data_parallel: 2,
+                bc_ema_decay: 0.999,
                 grpo_steps: GRPO_STEPS,
                 dpo_steps: DPO_STEPS,
                 drive_routes: 18,
@@ -197,6 +203,7 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
         "eval_batches=16".into(),
         format!("save_every={}", plan.bc_save_every),
         format!("data_parallel={}", plan.bc_data_parallel),
+        format!("ema_decay={:?}", plan.bc_ema_decay),
         // The pre-trained tower stays frozen; the scene loss (a head on the backbone's last
         // prompt token regressing the same labels) makes the backbone gather what the image
         // shows, so the policy drives partly from the camera (bc-vision-2026-12-13.md).
