@@ -307,6 +307,11 @@ pub fn drive(
                         states.push(EgoState::from_history(&hist, &inv)?);
                         let progress = e.world.ego_on_route().s_m;
                         commands.push(route.scenario.command_at(progress));
+                        if blind {
+                            // Nothing to render: every pixel 0 (→ −1.0), as `evaluate`'s ablation.
+                            rgb.push(vec![0; image_size * image_size * 3]);
+                            continue;
+                        }
                         let palette = Palette::for_lighting(route.scenario.lighting, route.scenario.palette_tint);
                         let img = render(
                             &camera,
@@ -316,7 +321,7 @@ pub fn drive(
                             route.scenario.lighting,
                             &palette,
                         );
-                        rgb.push(if blind { vec![0; img.data.len()] } else { img.data });
+                        rgb.push(img.data);
                     }
                     let t_model = Instant::now();
                     let chunks = plan_batch(policy, &rgb, &states, &commands, cfg.seed, &active, tick, device)?;

@@ -277,8 +277,9 @@ pub fn shard_grads(
 }
 
 /// One step's gradients over `cfg.data_parallel` replicas: the batch cut into shards, each
-/// replica (`fork`ed onto its device) run in its own thread, the gradients summed onto `device`.
-/// One replica is the plain single-device step.
+/// replica (`fork`ed onto `devices[k % devices.len()]`) run in its own thread, the gradients
+/// summed onto `devices[0]`, the owner of the weights. One replica is the plain single-device
+/// step.
 pub fn step_grads(
     model: &Pi05,
     head: Option<&Linear>,
@@ -286,22 +287,21 @@ pub fn step_grads(
     labels: Option<&[f32]>,
     cfg: &TrainConfig,
     step: usize,
-    device: &Device,
+    devices: &[Device],
 ) -> Result<ShardGrads> {
+    let device = &devices[0];
     let n = batch.batch_size();
     let parts = shards(n, cfg.data_parallel);
     if parts.len() == 1 {
         return shard_grads(model, head, batch, labels, 1.0, cfg, step, device);
     }
-    // Replica k on the config's k-th device (`device = "cuda:0,cuda:1"`); with one device listed
-    // (burn has one CPU device) every replica shares it.
-    let listed = cfg.devices().map_err(anyhow::Error::msg)?;
-    let devices: Vec<Device> = (0..parts.len()).map(|k| listed[k % listed.len()].clone().autodiff()).collect();
     let label_dim = labels.map_or(0, |l| l.len() / n.max(1));
     let outs: Vec<ShardGrads> = std::thread::scope(|s| {
         let handles: Vec<_> = parts
             .iter()
-            .zip(&devices)
+            // Replica k on the config's k-th device (`device = "cuda:0,cuda:1"`); with one device
+            // listed (burn has one CPU device) every replica shares it.
+            .zip(devices.iter().cycle())
             .map(|(r, dev)| {
                 let replica = model.clone().fork(dev);
                 let replica_head = head.map(|h| h.clone().fork(dev));
@@ -459,7 +459,9 @@ pub fn train(
 ) -> Result<TrainSummary> {
     let started = Instant::now();
     std::fs::create_dir_all(run)?;
-    let device = cfg.devices().map_err(anyhow::Error::msg)?[0].clone().autodiff();
+    // One per data-parallel replica when the config lists several; the first owns the weights.
+    let devices: Vec<Device> = cfg.devices().map_err(anyhow::Error::msg)?.into_iter().map(Device::autodiff).collect();
+    let device = devices[0].clone();
     let mcfg = cfg.model_config();
     let tokenizer = BuiltinVocab::new();
     anyhow::ensure!(
@@ -558,7 +560,7 @@ pub fn train(
             let (step, idx, batch) = rx.recv().context("data thread ended early")??;
             let t = Instant::now();
             let labels: Option<Vec<f32>> = scene.as_ref().map(|table| idx.iter().flat_map(|&i| table[i]).collect());
-            let out = step_grads(&model, scene_head.as_ref(), &batch, labels.as_deref(), cfg, step, &device)?;
+            let out = step_grads(&model, scene_head.as_ref(), &batch, labels.as_deref(), cfg, step, &devices)?;
             let (loss_value, meta_value, scene_value) = (out.flow, out.meta, out.scene);
             anyhow::ensure!(
                 loss_value.is_finite(),
