@@ -278,19 +278,31 @@ fn draw_vehicle(canvas: &mut Canvas, v: &Vehicle, camera_pos: Vec2, night: bool)
         // Dark glass band in the upper part.
         let glass = if night { [0.02, 0.02, 0.03] } else { [0.12, 0.14, 0.18] };
         canvas.fill(&[(a, h * 0.62), (b, h * 0.62), (b, h * 0.9), (a, h * 0.9)], glass);
-        // Lamps: two rectangles near the corners at 0.6–0.8 of... body height.
+        // Lamps: two rectangles near the corners at 0.42–0.55 of the body height; lit brake
+        // lights are brighter and larger, with a high-mounted third lamp, so that a braking car
+        // still shows at a few pixels wide.
+        let lerp = |t: f64| a + (b - a).scale(t);
+        let braking = which == "rear" && v.brake_lights;
         let lamp = match (which, night) {
-            ("rear", true) => Some([1.0, 0.1, 0.05]),
-            ("rear", false) => Some([0.6, 0.05, 0.05]),
+            _ if braking => Some([1.0, 0.12, 0.08]),
+            ("rear", true) => Some([0.7, 0.06, 0.03]),
+            ("rear", false) => Some([0.42, 0.04, 0.04]),
             ("front", true) => Some([1.0, 1.0, 0.85]),
             ("front", false) => Some([0.85, 0.85, 0.8]),
             _ => None,
         };
         if let Some(lc) = lamp {
-            let lerp = |t: f64| a + (b - a).scale(t);
-            for (t0, t1) in [(0.05, 0.22), (0.78, 0.95)] {
+            let (spans, z) = if braking {
+                ([(0.03, 0.3), (0.7, 0.97)], (0.36, 0.6))
+            } else {
+                ([(0.05, 0.22), (0.78, 0.95)], (0.42, 0.55))
+            };
+            for (t0, t1) in spans {
+                canvas.fill(&[(lerp(t0), h * z.0), (lerp(t1), h * z.0), (lerp(t1), h * z.1), (lerp(t0), h * z.1)], lc);
+            }
+            if braking {
                 canvas.fill(
-                    &[(lerp(t0), h * 0.42), (lerp(t1), h * 0.42), (lerp(t1), h * 0.55), (lerp(t0), h * 0.55)],
+                    &[(lerp(0.3), h * 0.82), (lerp(0.7), h * 0.82), (lerp(0.7), h * 0.9), (lerp(0.3), h * 0.9)],
                     lc,
                 );
             }

@@ -185,6 +185,7 @@ fn make_vehicle(
             comfortable_decel_mps2: rng.random_range(2.0..3.0),
         },
         behaviour,
+        brake_lights: speed_mps < 0.05 && behaviour != Behaviour::Parked,
     }
 }
 
@@ -433,7 +434,9 @@ pub fn generate(seed: u64, kind: Option<ScenarioKind>, cfg: &ScenarioConfig) -> 
     match kind {
         ScenarioKind::LeadBrakes => {
             let gap = rng.random_range(14.0..35.0);
-            let brake_at = rng.random_range(cfg.t0_s - 1.0..cfg.t0_s + 2.5);
+            // Mostly before the policy's frame, so that its brake lights show there; a fifth
+            // start after t0 (unforeseeable from one frame, as on a real road).
+            let brake_at = rng.random_range(cfg.t0_s - 2.5..cfg.t0_s + 0.6);
             let decel = rng.random_range(2.0..5.0);
             vehicles.push(make_vehicle(
                 &mut rng,

@@ -64,7 +64,15 @@ pub struct Vehicle {
     pub speed_mps: f64,
     pub idm: Idm,
     pub behaviour: Behaviour,
+    /// Its brake lights are lit (set by each traffic step, drawn by the renderer): braking
+    /// harder than `BRAKE_LIGHT_DECEL_MPS2`, or standing still without being parked.
+    #[serde(default)]
+    pub brake_lights: bool,
 }
+
+/// A traffic vehicle's brake lights come on at this deceleration (a driver's foot on the pedal;
+/// IDM's gentle speed keeping stays below it).
+pub const BRAKE_LIGHT_DECEL_MPS2: f64 = 0.8;
 
 impl Vehicle {
     pub fn pose(&self) -> Pose2 {
@@ -208,6 +216,7 @@ impl World {
             let v_new = (v.speed_mps + a * dt).max(0.0);
             v.s_m += 0.5 * (v.speed_mps + v_new) * dt;
             v.speed_mps = v_new;
+            v.brake_lights = (a < -BRAKE_LIGHT_DECEL_MPS2 || v_new < 0.05) && v.behaviour != Behaviour::Parked;
         }
     }
 

@@ -93,3 +93,47 @@ fn closed_loop_stepping_reports_a_collision_with_a_stopped_car() {
     assert!(hit.is_some(), "never hit the parked car; last report {last:?}");
     assert!(last.unwrap().route_progress_m > 0.0);
 }
+
+#[test]
+fn a_braking_lead_lights_its_brake_lamps_and_the_camera_shows_them() {
+    use pidrive_sim::render::{Palette, render};
+    use pidrive_sim::world::{Behaviour, EgoMotion, World};
+    let sc = generate(21, Some(ScenarioKind::LeadBrakes), &ScenarioConfig::default());
+    let Behaviour::BrakeToStop { start_s, .. } = sc.vehicles[0].behaviour else { panic!("the lead brakes") };
+    let mut world = World::new(sc.network.clone(), sc.vehicles.clone(), sc.ego, sc.route.clone());
+    let mut lit_at = None;
+    while world.time_s < start_s + 1.0 {
+        if world.vehicles[0].brake_lights && lit_at.is_none() {
+            lit_at = Some(world.time_s);
+        }
+        // The ego keeps its distance by braking with the lead (the lamps are the lead's).
+        let accel = if world.time_s >= start_s { -3.0 } else { 0.0 };
+        world.step(EgoMotion::Control { accel_mps2: accel, curvature_per_m: 0.0 }, 0.1);
+    }
+    let lit_at = lit_at.expect("brake lamps lit");
+    assert!(lit_at >= start_s - 1e-9 && lit_at <= start_s + 0.15, "lit at {lit_at}, braking from {start_s}");
+    // Cruising cars keep them dark.
+    let cruise = generate(22, Some(ScenarioKind::Cruise), &ScenarioConfig::default());
+    let mut w = World::new(cruise.network.clone(), cruise.vehicles.clone(), cruise.ego, cruise.route.clone());
+    for _ in 0..20 {
+        let curvature = w.route.curvature_at(w.ego_on_route().s_m, 3.0);
+        w.step(EgoMotion::Control { accel_mps2: 0.0, curvature_per_m: curvature }, 0.1);
+    }
+    assert!(w.vehicles.iter().filter(|v| v.speed_mps > 1.0).all(|v| !v.brake_lights));
+
+    // At the tiny preset's 64 px, a lit lead 15-40 m ahead changes the image visibly, in red.
+    let palette = Palette::for_lighting(sc.lighting, sc.palette_tint);
+    let camera = pidrive_sim::Camera::new(64, 64, 70.0);
+    let gap = world.vehicles[0].pose().position().dist(world.ego.pose.position());
+    let lit = render(&camera, &world.network, &world.vehicles, &world.ego, sc.lighting, &palette);
+    world.vehicles[0].brake_lights = false;
+    let dark = render(&camera, &world.network, &world.vehicles, &world.ego, sc.lighting, &palette);
+    let redness = |img: &pidrive_sim::render::RgbImage| -> f64 {
+        img.data.chunks_exact(3).map(|p| (p[0] as f64 - (p[1] as f64 + p[2] as f64) / 2.0).max(0.0)).sum()
+    };
+    let changed = lit.data.chunks_exact(3).zip(dark.data.chunks_exact(3)).filter(|(a, b)| a != b).count();
+    eprintln!("gap {gap:.1} m: {changed} pixels differ, redness {:.0} vs {:.0}", redness(&lit), redness(&dark));
+    assert!((10.0..45.0).contains(&gap), "lead {gap:.1} m ahead");
+    assert!(changed >= 3, "{changed} pixels differ with the lead {gap:.1} m ahead");
+    assert!(redness(&lit) > redness(&dark) + 150.0, "{} vs {}", redness(&lit), redness(&dark));
+}

@@ -128,7 +128,7 @@ fn last_prompt_token(prefix_out: Tensor<3>, batch: &HostBatch, device: &Device) 
 }
 
 /// The scene-label loss: a linear `head` on the last prompt token's output regresses the
-/// standardised `vision::scene_labels` (`labels`, `[B·7]`), mean squared error. Like
+/// standardised `vision::scene_labels` (`labels`, `[B·N_LABELS]`), mean squared error. Like
 /// `meta_loss` a π0.5-style perception target for the backbone, but of what only the camera
 /// shows (the lane ahead, the lead), so the backbone must gather it from the image tokens.
 pub fn scene_loss(
@@ -139,7 +139,7 @@ pub fn scene_loss(
     device: &Device,
 ) -> Tensor<1> {
     let b = batch.batch_size();
-    let pred = head.forward(last_prompt_token(prefix_out, batch, device)); // [B, 7]
+    let pred = head.forward(last_prompt_token(prefix_out, batch, device)); // [B, N_LABELS]
     let target = Tensor::<2>::from_data(TensorData::new(labels.to_vec(), [b, labels.len() / b]), device);
     (pred - target).square().mean()
 }

@@ -37,8 +37,19 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 /// The regression targets, in this order.
-pub const SCENE_LABELS: [&str; 7] =
-    ["lane_y_10m", "lane_y_20m", "lane_y_30m", "lane_y_40m", "lane_y_60m", "lead_present", "lead_distance_m"];
+pub const SCENE_LABELS: [&str; N_LABELS] = [
+    "lane_y_10m",
+    "lane_y_20m",
+    "lane_y_30m",
+    "lane_y_40m",
+    "lane_y_60m",
+    "lead_present",
+    "lead_distance_m",
+    "lead_decel_mps2",
+];
+
+/// How many scene labels there are.
+pub const N_LABELS: usize = 8;
 
 /// An agent (of any kind) counts as the lead when its centre is within this lateral distance of
 /// the lane's centre line and 0–`LEAD_RANGE_M` ahead along it.
@@ -48,17 +59,18 @@ pub const LEAD_RANGE_M: f64 = 80.0;
 
 /// What the camera sees and the state does not: the lane centre's lateral offset (m, left
 /// positive) at 10, 20, 30, 40 and 60 m of arc ahead of the point nearest the ego, whether an
-/// agent is in the lane ahead at t0 (0/1), and the nearest one's distance along the lane (capped
-/// at `LEAD_RANGE_M`). The lane is `lane_reference`, else the route; `None` when neither has two
-/// points.
-pub fn scene_labels(sample: &Sample) -> Option<[f32; 7]> {
+/// agent is in the lane ahead at t0 (0/1), the nearest one's distance along the lane (capped
+/// at `LEAD_RANGE_M`), and how hard it is braking over the first second (m/s², 0 when it is not
+/// or there is none: in the synthetic world a braking car's lit brake lamps show it). The lane
+/// is `lane_reference`, else the route; `None` when neither has two points.
+pub fn scene_labels(sample: &Sample) -> Option<[f32; N_LABELS]> {
     let scene = &sample.scene;
     let lane = scene.lane_reference.as_ref().filter(|l| l.points.len() >= 2).unwrap_or(&scene.route);
     if lane.points.len() < 2 {
         return None;
     }
     let s0 = lane.project(Vec2::new(0.0, 0.0)).s_m;
-    let mut out = [0.0f32; 7];
+    let mut out = [0.0f32; N_LABELS];
     for (o, ahead) in out.iter_mut().zip([10.0, 20.0, 30.0, 40.0, 60.0]) {
         *o = lane.point_at(s0 + ahead).0.y as f32;
     }
@@ -69,11 +81,16 @@ pub fn scene_labels(sample: &Sample) -> Option<[f32; 7]> {
             let p = a.pose_at(0.0);
             let proj = lane.project(p.position());
             let ahead = proj.s_m - s0;
-            (ahead > 0.0 && ahead <= LEAD_RANGE_M && proj.d_m.abs() < LEAD_LATERAL_M).then_some(ahead)
+            (ahead > 0.0 && ahead <= LEAD_RANGE_M && proj.d_m.abs() < LEAD_LATERAL_M).then_some((ahead, a))
         })
-        .fold(None, |best: Option<f64>, d| Some(best.map_or(d, |b| b.min(d))));
+        .min_by(|a, b| a.0.total_cmp(&b.0));
     out[5] = lead.is_some() as u8 as f32;
-    out[6] = lead.unwrap_or(LEAD_RANGE_M) as f32;
+    out[6] = lead.map_or(LEAD_RANGE_M, |l| l.0) as f32;
+    out[7] = lead.map_or(0.0, |(_, a)| {
+        // Mean speeds over [0, 0.5] and [0.5, 1] s; their difference over 0.5 s.
+        let speed = |t0: f64, t1: f64| a.pose_at(t1).position().dist(a.pose_at(t0).position()) / (t1 - t0);
+        ((speed(0.0, 0.5) - speed(0.5, 1.0)) / 0.5).max(0.0)
+    }) as f32;
     Some(out)
 }
 
@@ -86,17 +103,17 @@ pub struct SceneStats {
 }
 
 impl SceneStats {
-    pub fn fit(labels: &[[f32; 7]]) -> Result<Self> {
+    pub fn fit(labels: &[[f32; N_LABELS]]) -> Result<Self> {
         anyhow::ensure!(labels.len() >= 2, "scene statistics need at least two labelled samples");
         let n = labels.len() as f64;
-        let mean: Vec<f64> = (0..7).map(|j| labels.iter().map(|l| l[j] as f64).sum::<f64>() / n).collect();
-        let std = (0..7)
+        let mean: Vec<f64> = (0..N_LABELS).map(|j| labels.iter().map(|l| l[j] as f64).sum::<f64>() / n).collect();
+        let std = (0..N_LABELS)
             .map(|j| (labels.iter().map(|l| (l[j] as f64 - mean[j]).powi(2)).sum::<f64>() / n).sqrt().max(1e-3))
             .collect();
         Ok(Self { names: SCENE_LABELS.iter().map(|s| s.to_string()).collect(), mean, std })
     }
 
-    pub fn standardise(&self, l: &[f32; 7]) -> [f32; 7] {
+    pub fn standardise(&self, l: &[f32; N_LABELS]) -> [f32; N_LABELS] {
         std::array::from_fn(|j| ((l[j] as f64 - self.mean[j]) / self.std[j]) as f32)
     }
 }
@@ -210,12 +227,12 @@ impl VisionConfig {
 #[derive(Module, Debug)]
 pub struct ScenePretrainer {
     pub model: Pi05,
-    /// `[N·W] → [7]` on the image tokens (a linear read-out per token position).
+    /// `[N·W] → [N_LABELS]` on the image tokens (a linear read-out per token position).
     pub head: Linear,
 }
 
 impl ScenePretrainer {
-    /// Standardised label predictions `[B, 7]` from images `[B, 3, S, S]` in [−1, 1], and the
+    /// Standardised label predictions `[B, N_LABELS]` from images `[B, 3, S, S]` in [−1, 1], and the
     /// image tokens' constant share (`constant_share`).
     pub fn forward(&self, images: Tensor<4>) -> (Tensor<2>, Tensor<1>) {
         let tokens = self.model.projector.forward(self.model.vision.forward(images)); // [B, N, W]
@@ -234,9 +251,9 @@ pub fn constant_share(tokens: Tensor<3>) -> Tensor<1> {
     mean.square().sum() / tokens.square().mean_dim(0).sum().add_scalar(1e-12)
 }
 
-/// A fresh linear head `[d_in] → [7]` (seeded; its parameter ids are its own).
+/// A fresh linear head `[d_in] → [N_LABELS]` (seeded; its parameter ids are its own).
 pub fn scene_head(seed: u64, d_in: usize, device: &Device) -> Result<Linear> {
-    Ok(Linear::new(&Weights::random(seed ^ 0x5ce7e, device).root().pp("scene_head"), d_in, 7, true)?)
+    Ok(Linear::new(&Weights::random(seed ^ 0x5ce7e, device).root().pp("scene_head"), d_in, N_LABELS, true)?)
 }
 
 /// Writes a scene head into a checkpoint directory (`scene_head.bpk`, for resume).
@@ -258,13 +275,18 @@ fn images(data: &[Prepared], indices: &[usize], size: usize, device: &Device) ->
     Tensor::from_data(TensorData::new(out, [indices.len(), 3, size, size]), device)
 }
 
-/// The standardised labels of `indices`, flattened `[B·7]`.
-fn label_rows(labels: &[[f32; 7]], indices: &[usize]) -> Vec<f32> {
+/// The standardised labels of `indices`, flattened `[B·N_LABELS]`.
+fn label_rows(labels: &[[f32; N_LABELS]], indices: &[usize]) -> Vec<f32> {
     indices.iter().flat_map(|&i| labels[i]).collect()
 }
 
 /// Loads a split with its raw labels (samples without a lane or route are skipped).
-fn labelled(dir: &Path, split: &str, size: usize, limit: Option<usize>) -> Result<(Vec<Prepared>, Vec<[f32; 7]>)> {
+fn labelled(
+    dir: &Path,
+    split: &str,
+    size: usize,
+    limit: Option<usize>,
+) -> Result<(Vec<Prepared>, Vec<[f32; N_LABELS]>)> {
     let mut data = load_split(dir, split, size, limit)?;
     let mut labels = Vec::with_capacity(data.len());
     data.retain(|p| match scene_labels(&p.sample) {
@@ -282,13 +304,13 @@ fn labelled(dir: &Path, split: &str, size: usize, limit: Option<usize>) -> Resul
 fn evaluate(
     p: &ScenePretrainer,
     data: &[Prepared],
-    labels: &[[f32; 7]],
+    labels: &[[f32; N_LABELS]],
     cfg: &VisionConfig,
     device: &Device,
-) -> (f64, [f64; 7]) {
+) -> (f64, [f64; N_LABELS]) {
     let size = p.model.cfg.vision.image_size;
     let n = (cfg.eval_batches * cfg.batch_size).min(data.len());
-    let (mut pred, mut truth) = (Vec::with_capacity(n * 7), Vec::with_capacity(n * 7));
+    let (mut pred, mut truth) = (Vec::with_capacity(n * N_LABELS), Vec::with_capacity(n * N_LABELS));
     for chunk in (0..n).collect::<Vec<_>>().chunks(cfg.batch_size) {
         let (out, _) = p.forward(images(data, chunk, size, device));
         pred.extend(out.into_data().try_to_vec::<f32>().expect("f32 predictions"));
@@ -296,7 +318,7 @@ fn evaluate(
     }
     let mse = pred.iter().zip(&truth).map(|(a, b)| ((a - b) as f64).powi(2)).sum::<f64>() / pred.len() as f64;
     let r2 = std::array::from_fn(|j| {
-        let col = |v: &[f32]| v.iter().skip(j).step_by(7).map(|&x| x as f64).collect::<Vec<_>>();
+        let col = |v: &[f32]| v.iter().skip(j).step_by(N_LABELS).map(|&x| x as f64).collect::<Vec<_>>();
         let (p, t) = (col(&pred), col(&truth));
         let m = t.iter().sum::<f64>() / t.len() as f64;
         let ss_tot: f64 = t.iter().map(|x| (x - m).powi(2)).sum();
@@ -329,8 +351,8 @@ pub fn train(
     let (train_data, raw_labels) = labelled(&cfg.data, "train", size, None)?;
     let (val_data, val_raw) = labelled(&cfg.data, "val", size, Some(cfg.eval_batches * cfg.batch_size))?;
     let stats = SceneStats::fit(&raw_labels)?;
-    let labels: Vec<[f32; 7]> = raw_labels.iter().map(|l| stats.standardise(l)).collect();
-    let val_labels: Vec<[f32; 7]> = val_raw.iter().map(|l| stats.standardise(l)).collect();
+    let labels: Vec<[f32; N_LABELS]> = raw_labels.iter().map(|l| stats.standardise(l)).collect();
+    let val_labels: Vec<[f32; N_LABELS]> = val_raw.iter().map(|l| stats.standardise(l)).collect();
     let samples: Vec<_> = train_data.iter().map(|p| p.sample.clone()).collect();
     let norm = ModelNorm::fit(&samples).context("normalisation stats of the train split")?;
 
@@ -362,7 +384,7 @@ pub fn train(
     for step in state.step..end {
         let t = Instant::now();
         let idx = batch_indices(train_data.len(), cfg.batch_size, cfg.seed, step);
-        let y = Tensor::<2>::from_data(TensorData::new(label_rows(&labels, &idx), [idx.len(), 7]), &device);
+        let y = Tensor::<2>::from_data(TensorData::new(label_rows(&labels, &idx), [idx.len(), N_LABELS]), &device);
         let (pred, share) = p.forward(images(&train_data, &idx, size, &device));
         let mse = (pred - y).square().mean();
         let share_value = share.clone().into_scalar::<f32>() as f64;

@@ -28,6 +28,17 @@ fn scene_labels_read_the_lane_ahead_and_the_lead() {
     assert!(l[..5].iter().all(|y| y.abs() < 1e-9), "{l:?}");
     assert_eq!(l[5], 1.0);
     assert!((l[6] - 25.0).abs() < 1e-4, "{l:?}");
+    assert_eq!(l[7], 0.0, "a standing lead is not braking: {l:?}");
+    // The lead braking from 10 m/s at 3 m/s² (x = 25 + 10t − 1.5t², poses every 0.1 s).
+    let braking: Vec<Pose2> = (0..65)
+        .map(|i| {
+            let t = (i as f64 * 0.1).min(10.0 / 3.0);
+            Pose2::new(25.0 + 10.0 * t - 1.5 * t * t, 0.4, 0.0)
+        })
+        .collect();
+    sample.scene.agents[0].poses = braking;
+    let l = scene_labels(&sample).unwrap();
+    assert!((l[7] - 3.0).abs() < 1e-3, "{l:?}");
     // A lane bending left (y = x²/200): offsets grow with the distance ahead; no lead.
     sample.scene.lane_reference = Some(Polyline::new(
         (0..100).map(|i| Vec2::new(i as f64 - 20.0, (i as f64 - 20.0).max(0.0).powi(2) / 200.0)).collect(),
@@ -85,7 +96,9 @@ fn resume_is_exact_and_bc_starts_from_the_pretrained_tower() {
     bc.init_checkpoint = Some(model_path(&straight).unwrap());
     bc.freeze_vision = true;
     let started = pidrive_train::bc::initial_model(&bc, &device).unwrap();
-    let trained = pidrive_train::checkpoint::load_policy(&straight, &device).unwrap().model;
+    // The checkpoint BC starts from (the latest; `best/` may be an earlier one).
+    let written = model_path(&straight).unwrap();
+    let trained = pidrive_train::checkpoint::load_policy(written.parent().unwrap(), &device).unwrap().model;
     assert_eq!(values(started.vision.position_embedding.val()), values(trained.vision.position_embedding.val()));
     assert_eq!(values(started.projector.weight.val()), values(trained.projector.weight.val()));
     assert_ne!(
