@@ -49,12 +49,40 @@ pub fn batch_loss(
     rng: &mut rand_chacha::ChaCha8Rng,
     device: &Device,
 ) -> Result<BatchLoss> {
+    batch_loss_weighted(model, batch, draws, meta, time_beta, None, rng, device)
+}
+
+/// The mean of a per-element flow loss `[B, H, D]`, each action channel weighted by
+/// `weights` (`TrainConfig::action_loss_weights`; `None`: the plain mean).
+pub fn flow_mean(per_element: Tensor<3>, weights: Option<&[f32]>) -> Tensor<1> {
+    match weights {
+        None => per_element.mean(),
+        Some(w) => {
+            let device = per_element.device();
+            let w = Tensor::<1>::from_data(TensorData::new(w.to_vec(), [w.len()]), &device).reshape([1, 1, w.len()]);
+            (per_element * w).mean()
+        }
+    }
+}
+
+/// `batch_loss` with the flow loss's action channels weighted (`flow_mean`).
+#[allow(clippy::too_many_arguments)]
+pub fn batch_loss_weighted(
+    model: &Pi05,
+    batch: &HostBatch,
+    draws: usize,
+    meta: bool,
+    time_beta: (f64, f64),
+    weights: Option<&[f32]>,
+    rng: &mut rand_chacha::ChaCha8Rng,
+    device: &Device,
+) -> Result<BatchLoss> {
     let obs = batch.observation(device);
     if draws <= 1 {
         let (loss, prefix_out) =
             model.compute_loss_with_prefix(&obs, batch.actions(device), batch.noise(device), &batch.time);
         let meta = meta.then(|| meta_loss(model, prefix_out.clone(), batch, device));
-        return Ok(BatchLoss { flow: loss.mean(), meta, prefix_out: Some(prefix_out) });
+        return Ok(BatchLoss { flow: flow_mean(loss, weights), meta, prefix_out: Some(prefix_out) });
     }
     anyhow::ensure!(!meta, "the meta-action loss needs flow_draws = 1");
     let (b, h, d) = (batch.batch_size(), batch.horizon, batch.action_dim);
@@ -64,7 +92,7 @@ pub fn batch_loss(
     let actions = batch.actions(device).repeat_dim(0, draws);
     let noise = Tensor::<3>::from_data(TensorData::new(noise, [draws * b, h, d]), device);
     let (v, u) = model.flow_on_cache(&cache, actions, noise, &time);
-    Ok(BatchLoss { flow: (v - u).square().mean(), meta: None, prefix_out: None })
+    Ok(BatchLoss { flow: flow_mean((v - u).square(), weights), meta: None, prefix_out: None })
 }
 
 /// The noise `[draws·B, H, D]` and times `[draws·B]` of `batch_loss`, draw-major: the batch's
@@ -241,12 +269,13 @@ pub fn shard_grads(
     step: usize,
     device: &Device,
 ) -> Result<ShardGrads> {
-    let losses = batch_loss(
+    let losses = batch_loss_weighted(
         model,
         batch,
         cfg.flow_draws,
         cfg.meta_loss_weight > 0.0,
         (cfg.time_beta_alpha, cfg.time_beta_beta),
+        cfg.action_loss_weights().as_ref().map(|w| w.as_slice()),
         &mut step_rng(cfg.seed, DRAWS_STREAM, step as u64),
         device,
     )?;
@@ -276,9 +305,73 @@ pub fn shard_grads(
     })
 }
 
+/// Where a run's data-parallel replicas go and how their gradients meet, fixed once per run.
+///
+/// Replica k runs on `devices[k % devices.len()]` (autodiff devices); the first owns the weights
+/// and the optimiser. With one distinct CUDA device per replica the gradients are summed by
+/// burn's collective all-reduce (`burn::tensor::distributed::all_reduce`, NCCL in burn's CUDA
+/// backend), each replica's thread joining it after its backward pass. Otherwise — CPU
+/// replicas, or several replicas sharing a device — each gradient is copied to `devices[0]` and
+/// summed there (`sum_grads`): burn's CPU backend has no collectives (burn-flex 0.22 implements
+/// `DistributedOps` with its unimplemented defaults), and burn has one CPU device.
+pub struct Replicas {
+    pub devices: Vec<Device>,
+    /// The inner (non-autodiff) devices of an all-reduce, and the communication server that
+    /// lives as long as the run.
+    collective: Option<(Vec<Device>, burn::tensor::distributed::DistributedContext)>,
+}
+
+impl Replicas {
+    pub fn new(cfg: &TrainConfig) -> Result<Self> {
+        let specs = pidrive_model::DeviceSpec::parse_list(&cfg.device).map_err(anyhow::Error::msg)?;
+        let inner: Vec<Device> = cfg.devices().map_err(anyhow::Error::msg)?;
+        let all_gpus = specs.iter().all(|d| matches!(d, pidrive_model::DeviceSpec::Cuda(_)));
+        let collective = (cfg.data_parallel > 1 && all_gpus && specs.len() == cfg.data_parallel).then(|| {
+            use burn::tensor::distributed::{DistributedConfig, DistributedContext, ReduceOperation};
+            let ctx =
+                DistributedContext::init(inner.clone(), DistributedConfig { all_reduce_op: ReduceOperation::Sum });
+            (inner.clone(), ctx)
+        });
+        Ok(Self { devices: inner.into_iter().map(Device::autodiff).collect(), collective })
+    }
+
+    /// Whether gradients meet by burn's all-reduce (else by copies summed on the first device).
+    pub fn all_reduce(&self) -> bool {
+        self.collective.is_some()
+    }
+}
+
+/// The sum of one module's gradients over every replica, by burn's all-reduce on `devices`:
+/// every replica calls this in its own thread, on the same module, so that the parameters come
+/// in the same (visiting) order on every device; each gets the sum on its own device.
+fn all_reduce_grads<M: Module>(module: &M, grads: GradientsParams, devices: &[Device]) -> GradientsParams {
+    use burn::tensor::distributed::{CollectiveTensor, ReduceOperation, all_reduce};
+    struct Reduce<'a> {
+        grads: GradientsParams,
+        pending: Vec<Box<dyn FnOnce(&mut GradientsParams) + 'a>>,
+        devices: &'a [Device],
+    }
+    impl<'a> ModuleVisitor for Reduce<'a> {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            if let Some(g) = self.grads.remove::<D>(param.id) {
+                let reduced: CollectiveTensor<D> = all_reduce(g, ReduceOperation::Sum, self.devices.to_vec());
+                let id = param.id;
+                self.pending.push(Box::new(move |out| out.register(id, reduced.resolve())));
+            }
+        }
+    }
+    let mut r = Reduce { grads, pending: Vec::new(), devices };
+    module.visit(&mut r);
+    let mut out = GradientsParams::new();
+    for f in r.pending {
+        f(&mut out);
+    }
+    out
+}
+
 /// One step's gradients over `cfg.data_parallel` replicas: the batch cut into shards, each
-/// replica (`fork`ed onto `devices[k % devices.len()]`) run in its own thread, the gradients
-/// summed onto `devices[0]`, the owner of the weights. One replica is the plain single-device
+/// replica (`fork`ed onto its device, `Replicas`) run in its own thread, the gradients summed
+/// for `replicas.devices[0]`, the owner of the weights. One replica is the plain single-device
 /// step.
 pub fn step_grads(
     model: &Pi05,
@@ -287,8 +380,9 @@ pub fn step_grads(
     labels: Option<&[f32]>,
     cfg: &TrainConfig,
     step: usize,
-    devices: &[Device],
+    replicas: &Replicas,
 ) -> Result<ShardGrads> {
+    let devices = &replicas.devices;
     let device = &devices[0];
     let n = batch.batch_size();
     let parts = shards(n, cfg.data_parallel);
@@ -296,6 +390,7 @@ pub fn step_grads(
         return shard_grads(model, head, batch, labels, 1.0, cfg, step, device);
     }
     let label_dim = labels.map_or(0, |l| l.len() / n.max(1));
+    let collective = replicas.collective.as_ref().map(|(inner, _)| inner.as_slice());
     let outs: Vec<ShardGrads> = std::thread::scope(|s| {
         let handles: Vec<_> = parts
             .iter()
@@ -309,7 +404,7 @@ pub fn step_grads(
                 let shard_labels = labels.map(|l| l[r.start * label_dim..r.end * label_dim].to_vec());
                 let weight = r.len() as f64 / n as f64;
                 s.spawn(move || {
-                    shard_grads(
+                    let mut out = shard_grads(
                         &replica,
                         replica_head.as_ref(),
                         &shard,
@@ -318,7 +413,14 @@ pub fn step_grads(
                         cfg,
                         step,
                         dev,
-                    )
+                    )?;
+                    if let Some(inner) = collective {
+                        out.model = all_reduce_grads(&replica, out.model, inner);
+                        if let (Some(h), Some(g)) = (replica_head.as_ref(), out.head.take()) {
+                            out.head = Some(all_reduce_grads(h, g, inner));
+                        }
+                    }
+                    Ok(out)
                 })
             })
             .collect();
@@ -329,6 +431,11 @@ pub fn step_grads(
     })?;
     let sum = |f: fn(&ShardGrads) -> Option<f64>| outs.iter().map(f).sum::<Option<f64>>();
     let (flow, meta, scene) = (outs.iter().map(|o| o.flow).sum(), sum(|o| o.meta), sum(|o| o.scene));
+    if collective.is_some() {
+        // Every replica holds the sum; the first one's is on the weights' device.
+        let first = outs.into_iter().next().expect("two or more replicas");
+        return Ok(ShardGrads { flow, meta, scene, ..first });
+    }
     let mut model_sets = Vec::with_capacity(outs.len());
     let mut head_sets = Vec::with_capacity(outs.len());
     for o in outs {
@@ -460,8 +567,8 @@ pub fn train(
     let started = Instant::now();
     std::fs::create_dir_all(run)?;
     // One per data-parallel replica when the config lists several; the first owns the weights.
-    let devices: Vec<Device> = cfg.devices().map_err(anyhow::Error::msg)?.into_iter().map(Device::autodiff).collect();
-    let device = devices[0].clone();
+    let replicas = Replicas::new(cfg)?;
+    let device = replicas.devices[0].clone();
     let mcfg = cfg.model_config();
     let tokenizer = BuiltinVocab::new();
     anyhow::ensure!(
@@ -560,7 +667,7 @@ pub fn train(
             let (step, idx, batch) = rx.recv().context("data thread ended early")??;
             let t = Instant::now();
             let labels: Option<Vec<f32>> = scene.as_ref().map(|table| idx.iter().flat_map(|&i| table[i]).collect());
-            let out = step_grads(&model, scene_head.as_ref(), &batch, labels.as_deref(), cfg, step, &devices)?;
+            let out = step_grads(&model, scene_head.as_ref(), &batch, labels.as_deref(), cfg, step, &replicas)?;
             let (loss_value, meta_value, scene_value) = (out.flow, out.meta, out.scene);
             anyhow::ensure!(
                 loss_value.is_finite(),

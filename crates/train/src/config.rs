@@ -88,6 +88,13 @@ pub struct TrainConfig {
     /// `--features cuda`.
     #[serde(default = "cpu")]
     pub device: String,
+    /// The flow loss's weight on the curvature channel against the acceleration channel (1:
+    /// π0.5's plain mean). The two are rescaled to average 1, so the loss keeps its scale. The
+    /// normalised curvature of a bend is a few hundredths of σ (σ is set by junction turns)
+    /// while a 0.001 1/m error there moves the 6.4 s endpoint metres. `train/loss` logs the
+    /// weighted loss, `eval/loss` the plain mean (comparable across runs).
+    #[serde(default = "one")]
+    pub curvature_loss_weight: f64,
 }
 
 pub(crate) fn cpu() -> String {
@@ -155,6 +162,7 @@ impl TrainConfig {
             data_parallel: 1,
             ema_decay: 0.0,
             device: cpu(),
+            curvature_loss_weight: 1.0,
         };
         Ok(match name {
             "debug" => {
@@ -217,6 +225,9 @@ impl TrainConfig {
                 self.data_parallel
             ));
         }
+        if !(self.curvature_loss_weight > 0.0 && self.curvature_loss_weight.is_finite()) {
+            return bad("curvature_loss_weight must be positive (1 = the plain mean)");
+        }
         if !(0.0..1.0).contains(&self.ema_decay) {
             return bad("ema_decay must be in [0, 1) (0 turns the average off)");
         }
@@ -236,6 +247,13 @@ impl TrainConfig {
     /// The burn devices of `device` (without autodiff), one per replica when it lists several.
     pub fn devices(&self) -> Result<Vec<Device>, String> {
         DeviceSpec::parse_list(&self.device)?.into_iter().map(DeviceSpec::device).collect()
+    }
+
+    /// The flow loss's per-channel weights (acceleration, curvature), averaging 1; `None` for
+    /// the plain mean.
+    pub fn action_loss_weights(&self) -> Option<[f32; 2]> {
+        let c = self.curvature_loss_weight;
+        (c != 1.0).then(|| [(2.0 / (1.0 + c)) as f32, (2.0 * c / (1.0 + c)) as f32])
     }
 
     pub fn model_config(&self) -> Pi05Config {

@@ -239,6 +239,9 @@ fn two_data_parallel_replicas_take_the_single_device_steps() {
     let rel = ((a.final_train_loss - b.final_train_loss) / a.final_train_loss).abs();
     assert!(rel < 1e-4, "losses {} vs {}", a.final_train_loss, b.final_train_loss);
     eprintln!("largest relative weight difference {worst:e}; {moved} tensors not bit-identical");
+    // CPU replicas meet by copies summed on the first device: burn's CPU backend has no all-reduce.
+    let cpu_pair = TrainConfig::resolve("debug", None, &["data_parallel=2".into(), "device=\"cpu,cpu\"".into()]);
+    assert!(!pidrive_train::bc::Replicas::new(&cpu_pair.unwrap()).unwrap().all_reduce());
     let sets = ["batch_size=2".to_string(), "data_parallel=3".to_string()];
     let err = TrainConfig::resolve("debug", None, &sets).unwrap_err();
     assert!(err.contains("data_parallel must be between 1 and batch_size"), "{err}");

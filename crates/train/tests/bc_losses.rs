@@ -141,7 +141,8 @@ fn the_scene_loss_regresses_the_labels_from_the_backbone_and_never_trains_the_ex
         bias: None,
         lora: None,
     };
-    let labels: Vec<f32> = (0..b.batch_size() * 7).map(|i| (i % 5) as f32 - 2.0).collect();
+    let labels: Vec<f32> =
+        (0..b.batch_size() * pidrive_train::vision::N_LABELS).map(|i| (i % 5) as f32 - 2.0).collect();
     let want = labels.iter().map(|v| v * v).sum::<f32>() / labels.len() as f32;
     let at_zero = pidrive_train::bc::scene_loss(&zero, prefix_out.clone(), &b, &labels, &device).into_scalar::<f32>();
     assert!((at_zero - want).abs() < 1e-5, "{at_zero} vs {want}");
@@ -197,4 +198,43 @@ fn color_jitter_changes_only_the_colours_and_is_identity_at_unit_factors() {
     let (plain, aug) = (make(&opts(false)), make(&opts(true)));
     assert_ne!(plain.images, aug.images);
     assert_eq!((plain.tokens, plain.actions), (aug.tokens, aug.actions));
+}
+
+#[test]
+fn the_curvature_weight_reweights_the_flow_loss_channels_and_keeps_its_scale() {
+    use pidrive_train::bc::{batch_loss_weighted, flow_mean};
+    use pidrive_train::config::TrainConfig;
+    let tmp = tempfile::tempdir().unwrap();
+    common::dataset(tmp.path());
+    let device = Device::flex();
+    let model = model(&device);
+    let b = batch(&model, tmp.path());
+    let rng = || rand_chacha::ChaCha8Rng::seed_from_u64(11);
+
+    let cfg = |w: &str| TrainConfig::resolve("debug", None, &[format!("curvature_loss_weight={w}")]);
+    assert_eq!(cfg("1").unwrap().action_loss_weights(), None, "1 is the plain mean");
+    assert_eq!(cfg("4").unwrap().action_loss_weights(), Some([0.4, 1.6]));
+    assert!(cfg("0").is_err() && cfg("-1").is_err() && cfg("nan").is_err());
+
+    // Per channel, by hand: mean over (B, H) of each channel, weighted, averaged over channels.
+    let per = model.compute_loss(&b.observation(&device), b.actions(&device), b.noise(&device), &b.time);
+    let values = per.clone().into_data().try_to_vec::<f32>().unwrap();
+    let channel =
+        |c: usize| values.iter().skip(c).step_by(2).map(|&x| x as f64).sum::<f64>() / (values.len() / 2) as f64;
+    let (accel, curvature) = (channel(0), channel(1));
+    let weighted = flow_mean(per.clone(), Some(&[0.4, 1.6])).into_scalar::<f32>() as f64;
+    assert!((weighted - (0.4 * accel + 1.6 * curvature) / 2.0).abs() < 1e-5 * weighted.abs().max(1.0));
+    assert_eq!(flow_mean(per.clone(), None).into_scalar::<f32>(), per.mean().into_scalar::<f32>());
+    // Through the batch loss, on one draw and on several (the cached-prefix path).
+    for draws in [1, 2] {
+        let plain = batch_loss_weighted(&model, &b, draws, false, (1.5, 1.0), None, &mut rng(), &device).unwrap();
+        let even =
+            batch_loss_weighted(&model, &b, draws, false, (1.5, 1.0), Some(&[1.0, 1.0]), &mut rng(), &device).unwrap();
+        let tilted =
+            batch_loss_weighted(&model, &b, draws, false, (1.5, 1.0), Some(&[0.4, 1.6]), &mut rng(), &device).unwrap();
+        let (p, e, t) =
+            (plain.flow.into_scalar::<f32>(), even.flow.into_scalar::<f32>(), tilted.flow.into_scalar::<f32>());
+        assert!((p - e).abs() <= 1e-6 * p.abs(), "{p} vs {e}");
+        assert_ne!(p, t, "{draws} draws: the weights change the loss");
+    }
 }
