@@ -30,6 +30,10 @@ pub struct DemoPlan {
     /// the recipe's two worse training seeds from 2.95 and 3.91 to 2.73 and 3.04 m
     /// (docs/results/bc-seeds-2026-12-13.md).
     pub bc_ema_decay: f64,
+    /// BC's `curvature_loss_weight`: the flow loss weights the curvature channel 4× the
+    /// acceleration's, so that bends, whose curvature is a small fraction of the junction-set σ,
+    /// are read from the camera (docs/results/bc-brake-lights-2026-12-13.md).
+    pub bc_curvature_loss_weight: f64,
     pub grpo_steps: usize,
     pub dpo_steps: usize,
     pub drive_routes: usize,
@@ -53,6 +57,7 @@ impl DemoPlan {
                 bc_save_every: 20,
                 bc_data_parallel: 2,
                 bc_ema_decay: 0.0,
+                bc_curvature_loss_weight: 4.0,
                 grpo_steps: 4,
                 dpo_steps: 4,
                 drive_routes: 3,
@@ -74,6 +79,7 @@ impl DemoPlan {
                 bc_save_every: 500,
                 bc_data_parallel: 2,
                 bc_ema_decay: 0.999,
+                bc_curvature_loss_weight: 4.0,
                 grpo_steps: GRPO_STEPS,
                 dpo_steps: DPO_STEPS,
                 drive_routes: 18,
@@ -87,6 +93,7 @@ fn data_matches(dir: &Path, plan: &DemoPlan, seed: u64) -> bool {
     let Ok(m) = pidrive_data::Manifest::load(dir) else { return false };
     let counts = &m.generator["counts"];
     m.generator["seed"] == seed
+        && m.generator["world_version"] == pidrive_sim::WORLD_VERSION
         && counts["train"] == plan.train
         && counts["val"] == plan.val
         && counts["test"] == plan.test
@@ -204,6 +211,7 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
         format!("save_every={}", plan.bc_save_every),
         format!("data_parallel={}", plan.bc_data_parallel),
         format!("ema_decay={:?}", plan.bc_ema_decay),
+        format!("curvature_loss_weight={:?}", plan.bc_curvature_loss_weight),
         // The pre-trained tower stays frozen; the scene loss (a head on the backbone's last
         // prompt token regressing the same labels) makes the backbone gather what the image
         // shows, so the policy drives partly from the camera (bc-vision-2026-12-13.md).
@@ -341,7 +349,8 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
          Model: the `tiny` π0.5 preset; SigLIP and the projector pre-trained for {} steps × {} to \
          regress scene labels from the image (lane ahead, lead vehicle), then behavior cloning \
          for {} steps × {} from it (number-coded state tokens, the pre-trained SigLIP frozen, \
-         scene loss on the backbone's last prompt token), then Flow-GRPO \
+         scene loss on the backbone's last prompt token, curvature loss weight {}, weight \
+         average {}), then Flow-GRPO \
          for {} steps from it; the DPO ablation for {} steps from the same BC checkpoint with the \
          built-in safety judge, naive (`dpo`, λ = 0) and with the imitation anchor (`dpo_anchored`, \
          λ = {DPO_ANCHOR}). Post-trained rows are each run's best-by-validation-reward checkpoint.\n\n",
@@ -367,6 +376,8 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
         plan.vision_batch,
         plan.bc_steps,
         plan.bc_batch,
+        plan.bc_curvature_loss_weight,
+        if plan.bc_ema_decay > 0.0 { format!("{}", plan.bc_ema_decay) } else { "off".into() },
         plan.grpo_steps,
         plan.dpo_steps
     );

@@ -228,7 +228,7 @@ pub fn run(
         all.extend(clips);
     }
     bar.finish();
-    let generator = serde_json::json!({ "kind": "pidrive-sim", "seed": seed, "config": cfg, "counts": counts.iter().map(|(s, n)| (s.to_string(), *n)).collect::<BTreeMap<_, _>>() });
+    let generator = serde_json::json!({ "kind": "pidrive-sim", "world_version": pidrive_sim::WORLD_VERSION, "seed": seed, "config": cfg, "counts": counts.iter().map(|(s, n)| (s.to_string(), *n)).collect::<BTreeMap<_, _>>() });
     Manifest { schema_version: pidrive_data::SCHEMA_VERSION, source: "synthetic".into(), generator, splits }
         .save(out)?;
     let st = stats(&all);

@@ -10,6 +10,11 @@ pub mod road;
 pub mod scenario;
 pub mod world;
 
+/// What the world draws and how it behaves, as a number: bumped whenever the same seed stops
+/// giving the same clips (2: brake lights, lead braking mostly before t0). Shards record it in
+/// their manifest (`generator.world_version`), and `pidrive demo` regenerates data of another.
+pub const WORLD_VERSION: u32 = 2;
+
 pub use clip::{ClipStats, SynthConfig, SynthError, mix_seed, synthesize};
 pub use render::{Camera, Lighting};
 pub use scenario::{Scenario, ScenarioKind};

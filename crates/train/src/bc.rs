@@ -346,12 +346,14 @@ impl Replicas {
 /// in the same (visiting) order on every device; each gets the sum on its own device.
 fn all_reduce_grads<M: Module>(module: &M, grads: GradientsParams, devices: &[Device]) -> GradientsParams {
     use burn::tensor::distributed::{CollectiveTensor, ReduceOperation, all_reduce};
+    /// Registers one resolved sum (each parameter has its own tensor rank).
+    type Register = Box<dyn FnOnce(&mut GradientsParams)>;
     struct Reduce<'a> {
         grads: GradientsParams,
-        pending: Vec<Box<dyn FnOnce(&mut GradientsParams) + 'a>>,
+        pending: Vec<Register>,
         devices: &'a [Device],
     }
-    impl<'a> ModuleVisitor for Reduce<'a> {
+    impl ModuleVisitor for Reduce<'_> {
         fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
             if let Some(g) = self.grads.remove::<D>(param.id) {
                 let reduced: CollectiveTensor<D> = all_reduce(g, ReduceOperation::Sum, self.devices.to_vec());

@@ -90,7 +90,7 @@ pub struct TrainConfig {
     pub device: String,
     /// The flow loss's weight on the curvature channel against the acceleration channel (1:
     /// π0.5's plain mean). The two are rescaled to average 1, so the loss keeps its scale. The
-    /// normalised curvature of a bend is a few hundredths of σ (σ is set by junction turns)
+    /// normalised curvature of a 100 m bend is a quarter of σ (σ is set by junction turns)
     /// while a 0.001 1/m error there moves the 6.4 s endpoint metres. `train/loss` logs the
     /// weighted loss, `eval/loss` the plain mean (comparable across runs).
     #[serde(default = "one")]
