@@ -98,7 +98,7 @@ fn unmodified_openpi_client_drives_the_server() {
     assert!(http_get(&addr, "/").unwrap().starts_with("HTTP/1.1 426"), "plain GET / should ask for a websocket");
 
     let (host, port) = addr.rsplit_once(':').unwrap();
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scripts/openpi_client_check.py");
+    let script = Path::new(&manifest_dir()).join("../../scripts/openpi_client_check.py");
     let out = Command::new(python()).arg(&script).args([host, port, "test-key", "100"]).output().unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
     println!("{stdout}");
@@ -106,4 +106,11 @@ fn unmodified_openpi_client_drives_the_server() {
     assert!(stdout.lines().last().is_some_and(|l| l.ends_with("passed, 0 failed")), "{stdout}");
     // Still up after all of it.
     assert!(http_get(&addr, "/healthz").unwrap().starts_with("HTTP/1.1 200"));
+}
+
+/// This crate's directory, read when the test runs (cargo sets it for `cargo test`), not baked
+/// in at compile time: a build cache shared between checkouts at other paths keeps test
+/// binaries whose compile-time path points into another checkout.
+fn manifest_dir() -> String {
+    std::env::var("CARGO_MANIFEST_DIR").unwrap_or_else(|_| env!("CARGO_MANIFEST_DIR").to_string())
 }

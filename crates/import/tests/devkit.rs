@@ -70,7 +70,7 @@ fn devkit_interpolator_gives_our_poses_and_its_reader_our_frames() {
     let out = tmp.path().join("devkit.json");
     let join = |v: &[i64]| v.iter().map(|t| t.to_string()).collect::<Vec<_>>().join(",");
     let run = Command::new(python())
-        .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/../../scripts/devkit_crosscheck.py"))
+        .arg(std::path::Path::new(&manifest_dir()).join("../../scripts/devkit_crosscheck.py"))
         .arg("--root")
         .arg(&root)
         .args(["--clip", clip, "--times-us", &join(&times), "--t0-us", &join(&t0s), "--out"])
@@ -138,4 +138,11 @@ fn devkit_interpolator_gives_our_poses_and_its_reader_our_frames() {
         times.len(),
         indices.len()
     );
+}
+
+/// This crate's directory, read when the test runs (cargo sets it for `cargo test`), not baked
+/// in at compile time: a build cache shared between checkouts at other paths keeps test
+/// binaries whose compile-time path points into another checkout.
+fn manifest_dir() -> String {
+    std::env::var("CARGO_MANIFEST_DIR").unwrap_or_else(|_| env!("CARGO_MANIFEST_DIR").to_string())
 }

@@ -7,7 +7,7 @@ use pidrive_model::weights::read_safetensors;
 use std::path::PathBuf;
 
 fn fixture(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/parity_tiny").join(name)
+    PathBuf::from(manifest_dir()).join("tests/fixtures/parity_tiny").join(name)
 }
 
 #[test]
@@ -26,4 +26,11 @@ fn loss_and_sampled_actions_match_lerobot_within_1e_4() {
     println!("parity: loss rel err {e_loss:.2e}, sampled rel err {e_sample:.2e}");
     assert!(e_loss < 1e-4, "loss relative error {e_loss}");
     assert!(e_sample < 1e-4, "sampled actions relative error {e_sample}");
+}
+
+/// This crate's directory, read when the test runs (cargo sets it for `cargo test`), not baked
+/// in at compile time: a build cache shared between checkouts at other paths keeps test
+/// binaries whose compile-time path points into another checkout.
+fn manifest_dir() -> String {
+    std::env::var("CARGO_MANIFEST_DIR").unwrap_or_else(|_| env!("CARGO_MANIFEST_DIR").to_string())
 }

@@ -121,7 +121,7 @@ fn a_braking_lead_lights_its_brake_lamps_and_the_camera_shows_them() {
     }
     assert!(w.vehicles.iter().filter(|v| v.speed_mps > 1.0).all(|v| !v.brake_lights));
 
-    // At the tiny preset's 64 px, a lit lead 15-40 m ahead changes the image visibly, in red.
+    // At the tiny preset's 64 px, a lit lead 10-45 m ahead changes the image visibly, in red.
     let palette = Palette::for_lighting(sc.lighting, sc.palette_tint);
     let camera = pidrive_sim::Camera::new(64, 64, 70.0);
     let gap = world.vehicles[0].pose().position().dist(world.ego.pose.position());
