@@ -185,7 +185,7 @@ fn make_vehicle(
             comfortable_decel_mps2: rng.random_range(2.0..3.0),
         },
         behaviour,
-        brake_lights: speed_mps < 0.05 && behaviour != Behaviour::Parked,
+        brake_lights: crate::world::brake_lights_lit(0.0, speed_mps, behaviour),
     }
 }
 

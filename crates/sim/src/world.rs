@@ -64,8 +64,8 @@ pub struct Vehicle {
     pub speed_mps: f64,
     pub idm: Idm,
     pub behaviour: Behaviour,
-    /// Its brake lights are lit (set by each traffic step, drawn by the renderer): braking
-    /// harder than `BRAKE_LIGHT_DECEL_MPS2`, or standing still without being parked.
+    /// Its brake lights are lit (`brake_lights_lit`, set by each traffic step, drawn by the
+    /// renderer).
     #[serde(default)]
     pub brake_lights: bool,
 }
@@ -73,6 +73,12 @@ pub struct Vehicle {
 /// A traffic vehicle's brake lights come on at this deceleration (a driver's foot on the pedal;
 /// IDM's gentle speed keeping stays below it).
 pub const BRAKE_LIGHT_DECEL_MPS2: f64 = 0.8;
+
+/// Whether a vehicle's brake lights are lit at acceleration `accel_mps2` and speed `speed_mps`:
+/// braking harder than `BRAKE_LIGHT_DECEL_MPS2`, or standing still without being parked.
+pub fn brake_lights_lit(accel_mps2: f64, speed_mps: f64, behaviour: Behaviour) -> bool {
+    (accel_mps2 < -BRAKE_LIGHT_DECEL_MPS2 || speed_mps < 0.05) && behaviour != Behaviour::Parked
+}
 
 impl Vehicle {
     pub fn pose(&self) -> Pose2 {
@@ -216,7 +222,7 @@ impl World {
             let v_new = (v.speed_mps + a * dt).max(0.0);
             v.s_m += 0.5 * (v.speed_mps + v_new) * dt;
             v.speed_mps = v_new;
-            v.brake_lights = (a < -BRAKE_LIGHT_DECEL_MPS2 || v_new < 0.05) && v.behaviour != Behaviour::Parked;
+            v.brake_lights = brake_lights_lit(a, v_new, v.behaviour);
         }
     }
 

@@ -324,7 +324,8 @@ pub struct Replicas {
 impl Replicas {
     pub fn new(cfg: &TrainConfig) -> Result<Self> {
         let specs = pidrive_model::DeviceSpec::parse_list(&cfg.device).map_err(anyhow::Error::msg)?;
-        let inner: Vec<Device> = cfg.devices().map_err(anyhow::Error::msg)?;
+        let inner: Vec<Device> =
+            specs.iter().map(|d| d.device()).collect::<Result<_, _>>().map_err(anyhow::Error::msg)?;
         let all_gpus = specs.iter().all(|d| matches!(d, pidrive_model::DeviceSpec::Cuda(_)));
         let collective = (cfg.data_parallel > 1 && all_gpus && specs.len() == cfg.data_parallel).then(|| {
             use burn::tensor::distributed::{DistributedConfig, DistributedContext, ReduceOperation};

@@ -25,13 +25,20 @@ fn model(device: &Device) -> Pi05 {
     Pi05::new(&pidrive_model::Pi05Config::debug(), &Weights::random(3, device)).unwrap()
 }
 
-#[test]
-fn several_flow_draws_equal_the_plain_loss_of_the_repeated_batch() {
+/// A debug model and a batch of three clips from a fresh data set (the directory lives as long
+/// as the returned guard).
+fn model_and_batch() -> (tempfile::TempDir, Device, Pi05, HostBatch) {
     let tmp = tempfile::tempdir().unwrap();
     common::dataset(tmp.path());
     let device = Device::flex();
     let model = model(&device);
     let b = batch(&model, tmp.path());
+    (tmp, device, model, b)
+}
+
+#[test]
+fn several_flow_draws_equal_the_plain_loss_of_the_repeated_batch() {
+    let (_tmp, device, model, b) = model_and_batch();
     let rng = || rand_chacha::ChaCha8Rng::seed_from_u64(11);
 
     // One draw is exactly the model's own flow-matching loss.
@@ -204,11 +211,7 @@ fn color_jitter_changes_only_the_colours_and_is_identity_at_unit_factors() {
 fn the_curvature_weight_reweights_the_flow_loss_channels_and_keeps_its_scale() {
     use pidrive_train::bc::{batch_loss_weighted, flow_mean};
     use pidrive_train::config::TrainConfig;
-    let tmp = tempfile::tempdir().unwrap();
-    common::dataset(tmp.path());
-    let device = Device::flex();
-    let model = model(&device);
-    let b = batch(&model, tmp.path());
+    let (_tmp, device, model, b) = model_and_batch();
     let rng = || rand_chacha::ChaCha8Rng::seed_from_u64(11);
 
     let cfg = |w: &str| TrainConfig::resolve("debug", None, &[format!("curvature_loss_weight={w}")]);
