@@ -2,7 +2,7 @@
 """What the ego state and the command alone predict: a ridge regression floor for BC.
 
 Fits one linear map from [state, state², command one-hot, command × state] to the 64 × 2 action
-chunk on the train split, integrates it with the unicycle model of SPEC §1 and reports ADE on the
+chunk on the train split, integrates it with the unicycle model of DESIGN.md §1 and reports ADE on the
 test split beside constant velocity. With --scenario the scenario label (what a perfect scene
 classifier would know from the camera) is added. A deterministic regressor gives the conditional
 mean; a generative policy evaluated on one sample pays for its spread on top (see --trajectories).
@@ -93,7 +93,7 @@ def features(d, commands, scenarios, scene=False):
 
 
 def integrate(v0, a, k, dt=0.1):
-    """SPEC §1's forward model (exact heading for constant a, κ; trapezoid positions)."""
+    """DESIGN.md §1's forward model (exact heading for constant a, κ; trapezoid positions)."""
     v, th, x, y, out = v0, 0.0, 0.0, 0.0, []
     for ai, ki in zip(a, k):
         v1 = v + dt * ai

@@ -1,28 +1,31 @@
 #!/usr/bin/env bash
 # π0.5 speed: pidrive (burn, Flex CPU) beside LeRobot 0.4.4's PyTorch PI05 at the same config, in
-# the same run. Needs the LeRobot venv (../shared/tools/lerobot-peer/setup.sh VENV).
+# the same run. The reference runs in VENV, which scripts/reference/setup-lerobot.sh builds if it is
+# not there yet (from PyPI).
 # Usage: scripts/bench-model.sh [VENV] [--full]   (--full adds the pi05 size, inference only, f32)
 # Writes benches/results/<date>-model.md (or $BENCH_OUT).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-VENV=${1:-../.venv-lerobot}
+VENV=${1:-.venv-lerobot}
 FULL=${2:-}
 PY="$VENV/bin/python"
+scripts/reference/setup-lerobot.sh "$VENV"
 cargo build --release -p pidrive >/dev/null
+pidrive="${CARGO_TARGET_DIR:-target}/release/pidrive"
 out="${BENCH_OUT:-benches/results/$(date +%F)-model.md}"
 tmp=$(mktemp -d); trap 'rm -rf "$tmp"' EXIT
 # One table row (two with the replicas' training step). The machine's speed drifts by up to 1.7×
 # between minutes (measured: LeRobot's tiny training step 116–195 ms), so ours and the reference
 # alternate ROUNDS times (default 3) and each cell is the median over the rounds.
 row() { # preset batch extra-args [reference-extra-args]
-  ./target/release/pidrive model info --preset "$1" --json > "$tmp/$1.json"
+  "$pidrive" model info --preset "$1" --json > "$tmp/$1.json"
   : > "$tmp/ours"; : > "$tmp/ref"; : > "$tmp/two"
   for _ in $(seq "${ROUNDS:-3}"); do
-    ./target/release/pidrive bench model --preset "$1" --batch "$2" --iters "${ITERS:-5}" $3 >> "$tmp/ours"
+    "$pidrive" bench model --preset "$1" --batch "$2" --iters "${ITERS:-5}" $3 >> "$tmp/ours"
     "$PY" scripts/bench_lerobot.py "$tmp/$1.json" --batch "$2" --iters "${ITERS:-5}" ${4:-} 2>/dev/null | tail -1 >> "$tmp/ref"
     # The training step on two data-parallel replicas (the trainer's `data_parallel = 2`).
     if [ -z "${3:-}" ]; then
-      ./target/release/pidrive bench model --preset "$1" --batch "$2" --iters "${ITERS:-5}" --replicas 2 >> "$tmp/two"
+      "$pidrive" bench model --preset "$1" --batch "$2" --iters "${ITERS:-5}" --replicas 2 >> "$tmp/two"
     fi
   done
   python3 - "$1" "$tmp/ours" "$tmp/ref" "$tmp/two" <<'PY'

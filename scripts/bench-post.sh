@@ -12,9 +12,9 @@ cargo build --release -p pidrive >/dev/null
 out="benches/results/$(date +%F)-post.md"
 tmp=$(mktemp -d)
 trap 'rm -rf "$tmp"' EXIT
-./target/release/pidrive train grpo --init "$BC" --data "$DATA" --out "$tmp/grpo" --set steps="$STEPS" \
+"${CARGO_TARGET_DIR:-target}/release/pidrive" train grpo --init "$BC" --data "$DATA" --out "$tmp/grpo" --set steps="$STEPS" \
   --set eval_every=1000 --set eval_scenes=1 >/dev/null 2>&1
-./target/release/pidrive train dpo --init "$BC" --data "$DATA" --out "$tmp/dpo" --set steps="$STEPS" \
+"${CARGO_TARGET_DIR:-target}/release/pidrive" train dpo --init "$BC" --data "$DATA" --out "$tmp/dpo" --set steps="$STEPS" \
   --set eval_every=1000 --set eval_scenes=1 >/dev/null 2>&1
 python3 - "$tmp" "$STEPS" <<'PY' | tee "$out"
 import json, statistics, subprocess, sys

@@ -14,8 +14,8 @@ trap 'rm -rf "$tmp"' EXIT
   echo "Clips/s include simulation, rendering, PNG encoding, the inverse fit and the Parquet write."
   echo
   echo '```'
-  ./target/release/pidrive synth --out "$tmp/224" --train 1800 --val 100 --test 100 --seed 1 --width 224 --height 224 2>/dev/null | tail -1 | sed 's/^/224x224: /'
-  ./target/release/pidrive synth --out "$tmp/64" --train 9600 --val 200 --test 200 --seed 0 --width 64 --height 64 --stats 2>/dev/null > "$tmp/stats64.txt"
+  "${CARGO_TARGET_DIR:-target}/release/pidrive" synth --out "$tmp/224" --train 1800 --val 100 --test 100 --seed 1 --width 224 --height 224 2>/dev/null | tail -1 | sed 's/^/224x224: /'
+  "${CARGO_TARGET_DIR:-target}/release/pidrive" synth --out "$tmp/64" --train 9600 --val 200 --test 200 --seed 0 --width 64 --height 64 --stats 2>/dev/null > "$tmp/stats64.txt"
   tail -1 "$tmp/stats64.txt" | sed 's/^/64x64:   /'
   echo '```'
   sed '$d' "$tmp/stats64.txt"

@@ -8,9 +8,9 @@ CONFIG.json is `pidrive model info --preset P --json`. Measures what `pidrive be
 backward, AdamW β 0.9/0.95) at the given batch; median of `iters` after one warm-up; one JSON line.
 """
 import argparse, json, os, sys, time
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "..", "shared", "tools", "lerobot-peer"))
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "reference"))
 import torch
-import tiny_pi05
+import lerobot_sized
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 
 ap = argparse.ArgumentParser()
@@ -27,11 +27,11 @@ size = c["vision"]["image_size"]
 if not args.full_size:
     vision = {k: c["vision"][k] for k in ["hidden_size", "intermediate_size", "num_hidden_layers", "num_attention_heads", "patch_size"]}
     vision["image_size"] = size
-    tiny_pi05.install_tiny(c["paligemma"], c["action_expert"], vision, c["vocab_size"])
+    lerobot_sized.resize(c["paligemma"], c["action_expert"], vision, c["vocab_size"])
 cfg = PI05Config(dtype=args.dtype, chunk_size=c["action_horizon"], n_action_steps=c["action_horizon"],
                  max_action_dim=c["action_dim"], num_inference_steps=c["num_steps"], image_resolution=(size, size))
 t0 = time.time()
-model = tiny_pi05.m.PI05Pytorch(cfg)
+model = lerobot_sized.modeling.PI05Pytorch(cfg)
 init_s = time.time() - t0
 n_tokens = max(c.get("max_tokens", 24), 24)
 vocab = c["vocab_size"]
@@ -41,7 +41,7 @@ def median(v):
 
 res = {"impl": "lerobot-0.4.4-pytorch", "torch": torch.__version__, "threads": torch.get_num_threads(), "batch": args.batch, "dtype": args.dtype, "init_s": init_s}
 model.eval()
-images, img_masks, tokens, masks, actions, noise, t = tiny_pi05.make_inputs(cfg, 1, c.get("num_images", 1), n_tokens, vocab)
+images, img_masks, tokens, masks, actions, noise, t = lerobot_sized.random_inputs(cfg, 1, c.get("num_images", 1), n_tokens, vocab)
 times = []
 with torch.no_grad():
     for i in range(args.iters + 1):
@@ -52,7 +52,7 @@ res["infer_ms"] = median(times)
 if not args.inference_only:
     model.train()
     opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-4, betas=(0.9, 0.95), eps=1e-8, weight_decay=1e-10)
-    images, img_masks, tokens, masks, actions, noise, t = tiny_pi05.make_inputs(cfg, args.batch, c.get("num_images", 1), n_tokens, vocab)
+    images, img_masks, tokens, masks, actions, noise, t = lerobot_sized.random_inputs(cfg, args.batch, c.get("num_images", 1), n_tokens, vocab)
     times = []
     for i in range(args.iters + 1):
         s = time.perf_counter()

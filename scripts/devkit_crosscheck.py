@@ -4,7 +4,7 @@ writes what it sees as JSON: egomotion poses from the devkit's interpolator at t
 and the frame its `SeekVideoReader` picks at each t0 (index, timestamp, centre pixel).
 
 The devkit reads through a Hugging Face hub cache, not a plain folder; this script makes a
-temporary one whose snapshot links to the folder (SPEC §7) and runs with HF_HUB_OFFLINE=1.
+temporary one whose snapshot links to the folder (DESIGN.md §9) and runs with HF_HUB_OFFLINE=1.
 `crates/import/tests/devkit.rs` compares the output with pidrive's importer.
 
 usage: devkit_crosscheck.py --root DIR --clip ID --times-us T,T,… --t0-us T,… --out OUT.json

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Writes a golden parity fixture from LeRobot 0.4.4's PyTorch PI05 (the reference).
 
-Run by hand, not in CI (it needs the LeRobot venv of ../shared/tools/lerobot-peer/setup.sh):
+Run by hand, not in CI (it needs the reference venv of scripts/reference/setup-lerobot.sh):
 
     VENV/bin/python scripts/gen_parity_fixture.py --out crates/model/tests/fixtures/parity_tiny
 
@@ -12,10 +12,10 @@ OUT/outputs.safetensors (`loss` of the training forward and `sampled_actions` of
 both from the given noise and time; openpi convention, t = 1 is noise).
 """
 import argparse, json, os, sys
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "..", "shared", "tools", "lerobot-peer"))
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "reference"))
 import torch
 from safetensors.torch import save_file
-import tiny_pi05
+import lerobot_sized
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 
 ap = argparse.ArgumentParser()
@@ -33,11 +33,11 @@ vision = dict(hidden_size=48, intermediate_size=96, num_hidden_layers=2, num_att
 vocab = 300
 horizon, action_dim, steps = 10, 32, 4
 
-tiny_pi05.install_tiny(vlm, expert, vision, vocab)
+lerobot_sized.resize(vlm, expert, vision, vocab)
 torch.manual_seed(args.seed)
 cfg = PI05Config(dtype="float32", chunk_size=horizon, n_action_steps=horizon, max_action_dim=action_dim,
                  num_inference_steps=steps, image_resolution=(args.image_size, args.image_size))
-model = tiny_pi05.m.PI05Pytorch(cfg).eval()
+model = lerobot_sized.modeling.PI05Pytorch(cfg).eval()
 g = torch.Generator().manual_seed(args.seed + 1)
 with torch.no_grad():
     for name, p in model.named_parameters():
@@ -45,7 +45,7 @@ with torch.no_grad():
         fan_in = p.shape[-1] if p.ndim > 1 else 16
         p.copy_(torch.randn(p.shape, generator=g) * (0.3 if "norm" in name or p.ndim == 1 else fan_in ** -0.5))
     # The expert's lm_head is unused but present in the checkpoint layout.
-images, img_masks, tokens, masks, actions, noise, t = tiny_pi05.make_inputs(cfg, args.batch, args.images, args.tokens, vocab, seed=args.seed + 2)
+images, img_masks, tokens, masks, actions, noise, t = lerobot_sized.random_inputs(cfg, args.batch, args.images, args.tokens, vocab, seed=args.seed + 2)
 t = torch.tensor([0.37, 0.81][: args.batch] + [0.5] * max(0, args.batch - 2))
 img_masks[-1][0] = False  # one masked image, so masking is exercised
 with torch.no_grad():

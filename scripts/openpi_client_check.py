@@ -1,4 +1,4 @@
-"""Drives a running `pidrive serve` with the unmodified PyPI openpi-client (SPEC §6).
+"""Drives a running `pidrive serve` with the unmodified PyPI openpi-client (DESIGN.md §8).
 
 Usage: python3 scripts/openpi_client_check.py HOST PORT API_KEY [N]
 Checks: the metadata, N inferences (default 100) with the right shapes and finite values,

@@ -99,7 +99,7 @@ fn replica_grads(
             .map(|h| h.join().map_err(|_| anyhow::anyhow!("a replica panicked")))
             .collect::<Result<Vec<_>>>()
     })?;
-    Ok(pidrive_train::bc::sum_grads(model, sets, device))
+    Ok(pidrive_train::optim::sum_grads(model, sets, device))
 }
 
 /// The `impl` a result row names: burn's backend behind the device.

@@ -26,9 +26,8 @@ pub struct DemoPlan {
     /// BC's data-parallel replicas (`data_parallel`): two threads train the same batch-8 step
     /// ≈ 1.6× faster on two cores, so the 15-minute budget holds more steps.
     pub bc_data_parallel: usize,
-    /// BC's weight average (`ema_decay`; the average is evaluated, picked and exported): it took
-    /// the recipe's two worse training seeds from 2.95 and 3.91 to 2.73 and 3.04 m
-    /// (docs/results/bc-seeds-2026-12-13.md).
+    /// BC's weight average (`ema_decay`; the average is evaluated, picked and exported): it makes
+    /// the recipe less dependent on the training seed (docs/results/bc-seeds-2026-12-13.md).
     pub bc_ema_decay: f64,
     /// BC's `curvature_loss_weight`: the flow loss weights the curvature channel 4× the
     /// acceleration's, so that bends, whose curvature is a small fraction of the junction-set σ,
@@ -71,7 +70,8 @@ impl DemoPlan {
                 image: 64,
                 vision_steps: 1000,
                 vision_batch: 32,
-                // 9.8 min of BC on two replicas (docs/results/bc-robustness-2026-12-13.md §4).
+                // Sized to BC's 15-minute share of the demo on two replicas
+                // (docs/results/bc-robustness-2026-12-13.md §4).
                 bc_steps: 5500,
                 bc_batch: 8,
                 bc_warmup: 200,
@@ -100,9 +100,9 @@ fn data_matches(dir: &Path, plan: &DemoPlan, seed: u64) -> bool {
         && m.generator["config"]["camera"]["width"] == plan.image
 }
 
-/// The full demo's GRPO length (≈ 5 min on two cores).
+/// The full demo's GRPO length.
 const GRPO_STEPS: usize = 60;
-/// The full demo's DPO length per variant (≈ 2 min each).
+/// The full demo's DPO length per variant.
 const DPO_STEPS: usize = 40;
 /// λ of the anchored DPO variant.
 const DPO_ANCHOR: f64 = 1.0;
@@ -181,7 +181,8 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
         format!("eval_every={every}"),
         format!("save_every={}", (plan.vision_steps / 2).max(1)),
     ];
-    let vcfg = pidrive_train::vision::VisionConfig::resolve("tiny", None, &vsets).map_err(anyhow::Error::msg)?;
+    let vcfg =
+        pidrive_train::vision::VisionPretrainConfig::resolve("tiny", None, &vsets).map_err(anyhow::Error::msg)?;
     let vision_fresh = !finished(&vision, plan.vision_steps, &vcfg.to_toml())?;
     if vision_fresh {
         let resume = vision.join("latest").exists();
@@ -308,7 +309,7 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
     };
     let report = crate::eval_cmd::run(&args)?;
     // The same policies integrating their ODE from the prior's mean: one deterministic chunk per
-    // clip, without the spread a single draw pays for (SPEC §5's protocol is the run above).
+    // clip, without the spread a single draw pays for (DESIGN.md §6's protocol is the run above).
     eprintln!("[demo] evaluating on the test split at noise scale 0 (deterministic)");
     let det_args = crate::eval_cmd::EvalArgs {
         out: out.join("eval_deterministic"),

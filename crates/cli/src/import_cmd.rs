@@ -1,7 +1,6 @@
 //! `pidrive import pai`: NVIDIA PhysicalAI-AV → shards (the work is in `pidrive-import`).
 
 use anyhow::{Result, bail};
-use indicatif::{ProgressBar, ProgressStyle};
 use pidrive_import::egomotion::PositionInterpolation;
 use pidrive_import::{GeometricLabeller, ImportOptions, LabelCache, LabelPipeline, VlmLabeller};
 use std::path::PathBuf;
@@ -109,10 +108,7 @@ pub fn run(a: &PaiArgs) -> Result<pidrive_import::ImportSummary> {
         }
         l => bail!("--labeller {l:?}: expected geometric or vlm"),
     };
-    let bar = ProgressBar::new(0);
-    bar.set_style(
-        ProgressStyle::with_template("import {bar:40} {pos}/{len} clips  {per_sec}  eta {eta}").expect("template"),
-    );
+    let bar = pidrive_train::progress::bar(0, "import", "clips", "");
     let summary = pidrive_import::import(&o, &labels, &bar)?;
     bar.finish_and_clear();
     Ok(summary)

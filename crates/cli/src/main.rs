@@ -13,8 +13,8 @@ mod synth;
 use anyhow::{Context, Result, bail};
 
 /// mimalloc instead of glibc's malloc: burn's CPU backend allocates a fresh buffer for nearly
-/// every op, and glibc returned those pages to the kernel and faulted them back in (page faults
-/// were 8% of tiny inference); benches/results/2026-12-13-model.md has before and after.
+/// every op, and glibc returns those pages to the kernel and faults them back in
+/// (benches/results/2026-12-13-model.md has the measurement).
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
@@ -27,9 +27,8 @@ const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
 
 /// Keeps freed memory in the process instead of giving it back to the kernel a second later: a
 /// training step frees and re-allocates the same buffers every few hundred milliseconds, and
-/// each give-back cost a page fault and the zeroing of a 2 MiB page on re-use (`clear_page_erms`
-/// was 15% of a tiny training step). 20 tiny training steps: 23.6k → 2.4k page faults, task
-/// clock 5.28 → 4.85 s. The resident size stays at its peak.
+/// each give-back costs a page fault and the zeroing of a 2 MiB page on re-use (the model
+/// benchmark files of 2026-12-13 measure it). The resident size stays at its peak.
 fn keep_freed_memory() {
     // SAFETY: sets one entry of mimalloc's option table, before any other thread exists.
     unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) }
@@ -248,7 +247,7 @@ fn main() -> Result<()> {
             println!("{}", serde_json::to_string_pretty(&summary)?);
         }
         Command::Train { command: TrainCommand::Vision { preset, run: RunArgs { config, sets, out, resume } } } => {
-            let cfg = pidrive_train::vision::VisionConfig::resolve(&preset, config.as_deref(), &sets)
+            let cfg = pidrive_train::vision::VisionPretrainConfig::resolve(&preset, config.as_deref(), &sets)
                 .map_err(anyhow::Error::msg)?;
             let summary = pidrive_train::vision::train(&cfg, &out, resume, None, true)?;
             pidrive_viz::plot_losses(&out.join("metrics.jsonl"), &out)?;
@@ -375,7 +374,7 @@ pub fn grpo_figures(run: &std::path::Path) -> Result<Vec<PathBuf>> {
             &metrics,
             &run.join("kl_clip.png"),
             "GRPO: KL to BC, clip fraction, |log r|",
-            &["kl", "clip_frac", "max_abs_log_ratio", "grad_norm"],
+            &["grpo/kl", "grpo/clip_frac", "grpo/max_abs_log_ratio", "train/grad_norm"],
         ),
         pidrive_viz::plot_series(
             &metrics,

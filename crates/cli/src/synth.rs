@@ -2,7 +2,7 @@
 //! statistics (`--stats`).
 
 use anyhow::{Context, Result};
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::ProgressBar;
 use pidrive_core::kinematics::DT_S;
 use pidrive_core::metrics::{dynamics, rms};
 use pidrive_core::reward::{DacMode, MetaActionThresholds, dac, infer_meta_action, ttc};
@@ -212,10 +212,7 @@ pub fn run(
 ) -> Result<SynthStats> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let total: usize = counts.iter().map(|c| c.1).sum();
-    let bar = ProgressBar::new(total as u64);
-    bar.set_style(
-        ProgressStyle::with_template("synth {bar:40} {pos}/{len} clips  {per_sec}  eta {eta}").expect("template"),
-    );
+    let bar = pidrive_train::progress::bar(total as u64, "synth", "clips", "");
     let mut splits = BTreeMap::new();
     let mut all = Vec::new();
     for (split, count) in counts {

@@ -44,14 +44,15 @@ fn quick_demo_writes_the_report_contract() {
             "turn_command_accuracy",
             "infer_ms",
         ] {
-            assert!(m.get(key).is_some(), "{name}.{key} missing");
+            // serde_json writes NaN as null: a number here is a finite one.
+            assert!(m[key].as_f64().is_some_and(f64::is_finite), "{name}.{key} is not a finite number: {}", m[key]);
         }
     }
     // The closed-loop section is keyed like `models`, plus the expert and constant velocity.
     for name in ["bc", "grpo", "dpo", "dpo_anchored", "expert", "constant_velocity"] {
         let c = &report["closed_loop"][name];
         for key in ["driving_score", "route_completion", "collision_vehicle", "off_road", "timeout", "control_hz"] {
-            assert!(c[key].is_number(), "closed_loop.{name}.{key} missing in {c}");
+            assert!(c[key].as_f64().is_some_and(f64::is_finite), "closed_loop.{name}.{key} not a finite number in {c}");
         }
     }
     assert_eq!(report["closed_loop"]["expert"]["driving_score"], 1.0);
@@ -60,7 +61,8 @@ fn quick_demo_writes_the_report_contract() {
     assert_eq!(report["deterministic"]["noise_scale"], 0.0);
     assert_eq!(report["closed_loop_noise_scale"], 0.0);
     for name in ["bc", "grpo", "dpo", "dpo_anchored", "bc (blank camera)", "bc (no command)"] {
-        assert!(report["deterministic"]["models"][name]["ade_mean"].is_number(), "deterministic {name}");
+        let ade = report["deterministic"]["models"][name]["ade_mean"].as_f64();
+        assert!(ade.is_some_and(|a| a.is_finite() && a > 0.0), "deterministic {name}: {ade:?}");
     }
     assert!(out.join("eval_deterministic/per_clip.csv").exists());
     assert!(out.join("vision/latest").exists(), "the vision pre-training run");

@@ -1,4 +1,4 @@
-//! `pidrive serve` driven by the real, unmodified PyPI `openpi-client` (SPEC §6, issue 9):
+//! `pidrive serve` driven by the real, unmodified PyPI `openpi-client`:
 //! metadata, 100 inferences, error frames followed by good requests, an oversized message,
 //! concurrent clients and a refused API key (scripts/openpi_client_check.py). The Python is
 //! `$PIDRIVE_OPENPI_PYTHON` (.ci/run points it at a venv holding openpi-client and its numpy<2
@@ -83,9 +83,12 @@ fn unmodified_openpi_client_drives_the_server() {
             "CI must run this test: {} cannot import openpi_client (.ci/run installs it in a venv)",
             python()
         );
-        eprintln!(
-            "SKIPPED: {} cannot import openpi_client (python3 -m venv V && V/bin/pip install openpi-client, \
-             then PIDRIVE_OPENPI_PYTHON=V/bin/python)",
+        // Written to the stream itself, not through `eprintln!`, which the test harness captures.
+        let _ = writeln!(
+            std::io::stderr(),
+            "skipped: the openpi-client test: {} cannot import openpi_client (install it: python3 -m venv V && \
+             V/bin/pip install openpi-client typing_extensions, then PIDRIVE_OPENPI_PYTHON=V/bin/python; or run \
+             .ci/run)",
             python()
         );
         return;

@@ -1,11 +1,28 @@
 //! `pidrive synth` / `pidrive preview` end to end, and the shard reader's failure modes.
 
 use pidrive_data::{Manifest, SplitReader};
+use std::io::Write;
 use std::path::Path;
 use std::process::Command;
 
 fn pidrive() -> Command {
     Command::new(env!("CARGO_BIN_EXE_pidrive"))
+}
+
+/// Whether `python3` reads parquet with pandas. Outside CI a missing pandas is a skip, said on
+/// the test's stderr; in CI (`CI` set, as .ci/run does) it is a failure.
+fn pandas_available() -> bool {
+    let ok = Command::new("python3").args(["-c", "import pandas, pyarrow"]).output().is_ok_and(|o| o.status.success());
+    if !ok {
+        assert!(std::env::var_os("CI").is_none(), "CI must read the shard with pandas (.ci/run installs it)");
+        // Written to the stream itself, not through `eprintln!`, which the test harness captures.
+        let _ = writeln!(
+            std::io::stderr(),
+            "skipped: reading a shard with pandas: python3 cannot import pandas and pyarrow (install them: \
+             python3 -m pip install pandas pyarrow; or run .ci/run)"
+        );
+    }
+    ok
 }
 
 fn synth(out: &Path, seed: u64) {
@@ -55,18 +72,9 @@ fn same_seed_gives_byte_identical_shards() {
     assert!(reader.get(40).is_err());
 
     // Readable from Python with pyarrow/pandas (installed by .ci/run).
-    let script = format!(
-        "import pandas as pd, json\n\
-         df = pd.read_parquet('{}')\n\
-         assert len(df) == 40, len(df)\n\
-         assert all(len(x) == 64 for x in df.future_x) and all(len(x) == 16 for x in df.history_y)\n\
-         assert df.image_png[0][:4] == b'\\x89PNG'\n\
-         scene = json.loads(df.scene_json[0]); assert 'drivable_area' in scene and 'agents' in scene\n\
-         print(df.command.value_counts().to_dict())",
-        a.join("train/shard-00000.parquet").display()
-    );
-    let py = Command::new("python3").args(["-c", &script]).output().expect("python3 runs");
-    assert!(py.status.success(), "pandas could not read the shard: {}", String::from_utf8_lossy(&py.stderr));
+    if pandas_available() {
+        read_with_pandas(&a.join("train/shard-00000.parquet"));
+    }
 
     // A preview of a clip.
     let png = tmp.path().join("preview.png");
@@ -109,4 +117,20 @@ fn a_corrupt_row_is_a_clear_error_naming_file_and_row() {
     pidrive_data::shard::write_shard(&shard, &samples[..5]).unwrap();
     let err = SplitReader::open(&dir, "test").err().unwrap().to_string();
     assert!(err.contains("has 5 rows but the manifest says 12"), "{err}");
+}
+
+/// Reads a shard with pandas and checks its columns.
+fn read_with_pandas(shard: &Path) {
+    let script = format!(
+        "import pandas as pd, json\n\
+         df = pd.read_parquet('{}')\n\
+         assert len(df) == 40, len(df)\n\
+         assert all(len(x) == 64 for x in df.future_x) and all(len(x) == 16 for x in df.history_y)\n\
+         assert df.image_png[0][:4] == b'\\x89PNG'\n\
+         scene = json.loads(df.scene_json[0]); assert 'drivable_area' in scene and 'agents' in scene\n\
+         print(df.command.value_counts().to_dict())",
+        shard.display()
+    );
+    let py = Command::new("python3").args(["-c", &script]).output().expect("python3 runs");
+    assert!(py.status.success(), "pandas could not read the shard: {}", String::from_utf8_lossy(&py.stderr));
 }

@@ -1,5 +1,5 @@
 //! The unicycle acceleration/curvature action space (Alpamayo-R1
-//! `UnicycleAccelCurvatureActionSpace`, SPEC §1).
+//! `UnicycleAccelCurvatureActionSpace`, DESIGN.md §1).
 //!
 //! An action chunk is `HORIZON` steps of `[acceleration m/s², curvature 1/m]` at `DT_S`.
 //! Forward (`action_to_traj`), with θ⁰ = 0, x⁰ = y⁰ = 0, v⁰ = v0:
@@ -40,8 +40,8 @@ pub enum KinematicsError {
     },
 }
 
-/// Constants of the inverse fit. Defaults are SPEC §1 (Alpamayo-R1's training configuration);
-/// the κ guard and bound are newer Alpamayo (fix for issue #113, curvature blow-up at standstill).
+/// Constants of the inverse fit. Defaults are DESIGN.md §1 (Alpamayo-R1's training configuration);
+/// the κ guard and bound are newer Alpamayo (Alpamayo's fix for its issue #113, curvature blow-up at standstill).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct InverseConfig {
     pub dt_s: f64,

@@ -1,4 +1,4 @@
-//! Open-loop metrics (SPEC §5): displacement errors, longitudinal dynamics, comfort.
+//! Open-loop metrics (DESIGN.md §6): displacement errors, longitudinal dynamics, comfort.
 //!
 //! Conventions, as invariants every report shares:
 //! - Trajectories are poses 1..=N at `DT_S` in the t0 frame; errors use XY only.
@@ -138,7 +138,7 @@ pub fn jerk_ratio(model: &[Pose2], human: &[Pose2]) -> Option<(f64, f64)> {
         .then(|| (m.rms_mps3 / h.rms_mps3, m.peak_mps3 / h.peak_mps3))
 }
 
-/// NAVSIM / nuPlan comfort bounds per 10 Hz step (SPEC §5).
+/// NAVSIM / nuPlan comfort bounds per 10 Hz step (DESIGN.md §6).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ComfortBounds {
     pub min_lon_accel_mps2: f64,

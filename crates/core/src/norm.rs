@@ -1,6 +1,6 @@
 //! Per-channel normalisation statistics, computed from data and saved as JSON.
 //!
-//! Two forms, both stored: the action space's z-score `(x − μ)/σ` (SPEC §1; Alpamayo's released
+//! Two forms, both stored: the action space's z-score `(x − μ)/σ` (DESIGN.md §1; Alpamayo's released
 //! stats are accel μ 0.0290 σ 0.6810, curvature μ 0.000269 σ 0.02615) and π0.5's quantile form
 //! `(x − q01)/(q99 − q01 + 1e-6)·2 − 1` (openpi `normalize.py`). Guards against the blow-ups users
 //! of openpi and LeRobot hit (openpi #814, LeRobot #2255): a channel whose spread is below

@@ -1,4 +1,4 @@
-//! The composite driving reward of the paper (§3.2.1, SPEC §4), as a pure function of
+//! The composite driving reward of the paper (§3.2.1, DESIGN.md §5.1), as a pure function of
 //! (candidate trajectory, scene context, command, ground truth):
 //!
 //!   R       = 0.5·R_drive + 0.3·R_cmd + 0.2·R_ref

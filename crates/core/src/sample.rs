@@ -1,4 +1,4 @@
-//! One training/evaluation sample (SPEC §2): a clip at one t0. Plain data; the shards crate
+//! One training/evaluation sample (DESIGN.md §2): a clip at one t0. Plain data; the shards crate
 //! stores it, the synthetic world and the PhysicalAI-AV importer produce it.
 
 use crate::geometry::Pose2;

@@ -1,4 +1,4 @@
-//! Scene types shared by the synthetic world and the real-data importer (SPEC §2).
+//! Scene types shared by the synthetic world and the real-data importer (DESIGN.md §2).
 //!
 //! Everything is in the ego frame at t0 (see `geometry`). The synthetic world fills
 //! `DrivableArea::Polygons` from its exact road geometry; PhysicalAI-AV has no maps, so its

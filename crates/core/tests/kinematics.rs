@@ -1,4 +1,4 @@
-//! Round trips of the unicycle action space (issue 2's must-shows).
+//! Round trips of the unicycle action space.
 
 use pidrive_core::geometry::{Pose2, wrap_angle};
 use pidrive_core::kinematics::{

@@ -1,4 +1,4 @@
-//! The driving reward on hand-built scenes (issue 2's must-shows).
+//! The driving reward on hand-built scenes.
 
 use pidrive_core::geometry::{Polygon, Polyline, Pose2, Vec2};
 use pidrive_core::kinematics::{DT_S, HORIZON, action_to_traj};

@@ -1,4 +1,4 @@
-//! π-Drive's samples on disk (SPEC §2): Parquet shards plus a manifest, a writer that is
+//! π-Drive's samples on disk (DESIGN.md §2): Parquet shards plus a manifest, a writer that is
 //! atomic per shard, and a reader with random access and a streaming iterator. Bad files give
 //! errors that name the file and row; nothing is skipped silently.
 pub mod dataset;

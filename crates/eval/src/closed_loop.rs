@@ -1,4 +1,4 @@
-//! Closed-loop driving in the synthetic world (the paper's open question, SPEC §5): the policy sees
+//! Closed-loop driving in the synthetic world (the paper's open question, DESIGN.md §7): the policy sees
 //! the rendered front camera, its ego state and the route's command at a replanning rate,
 //! outputs a 6.4 s chunk, and the ego executes its first steps through the unicycle model while
 //! traffic reacts.

@@ -1,4 +1,4 @@
-//! Open-loop evaluation (paper §4–5, SPEC §5): one sampled rollout per model and clip at a fixed
+//! Open-loop evaluation (paper §4–5, DESIGN.md §6): one sampled rollout per model and clip at a fixed
 //! seed, beside the baselines (constant velocity, constant velocity + curvature, the ground truth
 //! itself), scored by `core`'s metrics and reward so every table agrees with the RL reward.
 //!

@@ -1,6 +1,6 @@
 //! Egomotion: the `<clip>.egomotion.parquet` table and its interpolator.
 //!
-//! Columns (SPEC §7): `timestamp` (int64 µs, relative to the clip start; negative values before 0
+//! Columns (DESIGN.md §9): `timestamp` (int64 µs, relative to the clip start; negative values before 0
 //! are normal), `qx qy qz qw`, `x y z`, `vx vy vz`, `ax ay az`, `curvature` (float64). Poses are
 //! the rig (rear axle; x forward, y left, z up) in the clip's anchor frame.
 //!

@@ -1,4 +1,4 @@
-//! Navigation labels for real clips, which come without a route planner (SPEC §7: the paper
+//! Navigation labels for real clips, which come without a route planner (DESIGN.md §9: the paper
 //! labelled them with Gemini 2.5 Flash over the front view and the realised path).
 //!
 //! - `VlmLabeller` asks an OpenAI-compatible chat-completions endpoint with vision: the front

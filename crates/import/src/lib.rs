@@ -1,4 +1,4 @@
-//! π-Drive's importer for NVIDIA PhysicalAI-Autonomous-Vehicles (SPEC §7): reads a local copy of
+//! π-Drive's importer for NVIDIA PhysicalAI-Autonomous-Vehicles (DESIGN.md §9): reads a local copy of
 //! the dataset in the layout the `physical-ai-av` devkit downloads and writes shards in our
 //! format (`pidrive-data`), so training and evaluation read real driving through the same
 //! `SplitReader` as the synthetic data.
@@ -9,21 +9,22 @@
 //! - `video`: FFmpeg decoding of the camera mp4 inside its chunk zip; frame timestamps.
 //! - `clip`: one clip → samples (t0 choice, t0 frame, fit, ego state, corridor, camera).
 //! - `label`: navigation labellers (OpenAI-compatible VLM, geometric fallback) and their cache.
-//! - `import`: the parallel, resumable import with its failure log and summary.
+//! - `pipeline`: the parallel, resumable import with its failure log and summary.
 //!
-//! This is the only crate that links FFmpeg.
+//! This is the only crate that links FFmpeg, and only with its `ffmpeg` feature; without it
+//! `import` fails at once with `video::NO_DECODER` (the feature, the build command, the packages).
 
 pub mod clip;
 pub mod egomotion;
-pub mod import;
 pub mod label;
 pub mod layout;
+pub mod pipeline;
 pub mod table;
 pub mod video;
 
 pub use clip::{ClipFailure, SampleConfig};
-pub use import::{ImportOptions, ImportSummary, import};
 pub use label::{GeometricLabeller, LabelCache, LabelPipeline, Labeller, VlmLabeller};
+pub use pipeline::{ImportOptions, ImportSummary, import};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ImportError {

@@ -1,5 +1,5 @@
 //! The front camera: `<clip>.<camera>.mp4` inside the chunk zip, decoded with FFmpeg
-//! (`ffmpeg-next` over Debian's libav*), and its `<clip>.<camera>.timestamps.parquet` (int64
+//! (`ffmpeg-next` over Debian's libav*, behind the crate's `ffmpeg` feature), and its `<clip>.<camera>.timestamps.parquet` (int64
 //! `timestamp`, each frame's end of exposure, µs).
 //!
 //! The image of a sample is the last frame whose timestamp is ≤ t0 (the devkit's
@@ -9,10 +9,8 @@
 //! duration, as the devkit's `SeekVideoReader`), after a seek to the key frame before the target
 //! when it is more than two seconds ahead of the decoder.
 
-use ffmpeg_next as ffmpeg;
 use std::io::Read;
 use std::path::{Path, PathBuf};
-use std::sync::Once;
 
 /// An RGB8 image, rows packed.
 #[derive(Clone, Debug, PartialEq)]
@@ -116,174 +114,210 @@ impl VideoSource {
     }
 }
 
-fn init() {
-    static INIT: Once = Once::new();
-    INIT.call_once(|| {
-        ffmpeg::init().expect("libav initialises");
-        // The progress bar owns the terminal; decoding problems come back as errors.
-        ffmpeg::util::log::set_level(ffmpeg::util::log::Level::Fatal);
-    });
+/// Whether this build can decode video (the crate's `ffmpeg` feature).
+pub const DECODER_AVAILABLE: bool = cfg!(feature = "ffmpeg");
+
+/// What a build without the `ffmpeg` feature says when asked to decode video.
+pub const NO_DECODER: &str = "this build of pidrive has no video decoder: the PhysicalAI-AV importer needs the \
+`ffmpeg` feature. Install FFmpeg's libraries (Debian: apt-get install pkg-config clang libclang-dev \
+libavcodec-dev libavformat-dev libavutil-dev libswscale-dev libavdevice-dev libavfilter-dev) and build with \
+`cargo build --release -p pidrive --features pidrive/ffmpeg`";
+
+/// Fails with `NO_DECODER` unless this build decodes video.
+pub fn require_decoder() -> Result<(), String> {
+    if DECODER_AVAILABLE { Ok(()) } else { Err(NO_DECODER.to_string()) }
 }
 
-struct Decoding {
-    input: ffmpeg::format::context::Input,
-    decoder: ffmpeg::decoder::Video,
-    stream: usize,
-    start_pts: i64,
-    /// Stream time base in seconds.
-    time_base_s: f64,
-    frame_pts: f64,
-    fps: f64,
-    eof_sent: bool,
-    last: Option<usize>,
-}
+#[cfg(feature = "ffmpeg")]
+pub use decode::decode_frames;
 
-impl Decoding {
-    fn next_frame(&mut self, frame: &mut ffmpeg::frame::Video) -> Result<Option<usize>, String> {
-        loop {
-            if self.decoder.receive_frame(frame).is_ok() {
-                let pts = frame.timestamp().or(frame.pts()).unwrap_or(self.start_pts);
-                let idx = ((pts - self.start_pts) as f64 / self.frame_pts).round().max(0.0) as usize;
-                self.last = Some(idx);
-                return Ok(Some(idx));
-            }
-            if self.eof_sent {
-                return Ok(None);
-            }
-            let mut packet = ffmpeg::Packet::empty();
-            match packet.read(&mut self.input) {
-                Ok(()) => {
-                    if packet.stream() == self.stream {
-                        self.decoder.send_packet(&packet).map_err(|e| format!("corrupt video packet: {e}"))?;
-                    }
-                }
-                Err(ffmpeg::Error::Eof) => {
-                    self.decoder.send_eof().map_err(|e| format!("decoder: {e}"))?;
-                    self.eof_sent = true;
-                }
-                Err(e) => return Err(format!("reading the video: {e}")),
-            }
-        }
-    }
-
-    fn seek_to(&mut self, index: usize) -> Result<(), String> {
-        let t_s = self.start_pts as f64 * self.time_base_s + index as f64 / self.fps;
-        let ts = (t_s * 1e6).floor() as i64;
-        self.input.seek(ts, ..ts + 1).map_err(|e| format!("seek to frame {index}: {e}"))?;
-        self.decoder.flush();
-        self.eof_sent = false;
-        self.last = None;
-        Ok(())
-    }
-}
-
-/// Decodes the frames `indices` (any order, duplicates allowed), scaled to `width` (see
-/// `output_size`), with `threads` decoder threads. Returns them in the order asked, and the
-/// decoded (unscaled) frame size.
+/// Without the `ffmpeg` feature: every call fails with `NO_DECODER`.
+#[cfg(not(feature = "ffmpeg"))]
 pub fn decode_frames(
-    source: &VideoSource,
-    indices: &[usize],
-    width: u32,
-    threads: usize,
+    _source: &VideoSource,
+    _indices: &[usize],
+    _width: u32,
+    _threads: usize,
 ) -> Result<(Vec<RgbImage>, (u32, u32)), String> {
-    init();
-    let input = ffmpeg::format::input(&source.url).map_err(|e| format!("not a readable video: {e}"))?;
-    let st = input.streams().best(ffmpeg::media::Type::Video).ok_or("no video stream")?;
-    let stream = st.index();
-    let tb = st.time_base();
-    let time_base_s = tb.numerator() as f64 / tb.denominator() as f64;
-    let mut rate = st.avg_frame_rate();
-    if rate.numerator() == 0 {
-        rate = st.rate();
-    }
-    if rate.numerator() == 0 || tb.numerator() == 0 {
-        return Err("video stream has no frame rate".into());
-    }
-    let fps = rate.numerator() as f64 / rate.denominator() as f64;
-    let start_pts = if st.start_time() == ffmpeg::ffi::AV_NOPTS_VALUE { 0 } else { st.start_time() };
-    let mut ctx =
-        ffmpeg::codec::context::Context::from_parameters(st.parameters()).map_err(|e| format!("codec: {e}"))?;
-    ctx.set_threading(ffmpeg::codec::threading::Config {
-        kind: ffmpeg::codec::threading::Type::Frame,
-        count: threads.max(1),
-        ..Default::default()
-    });
-    let decoder = ctx.decoder().video().map_err(|e| format!("no decoder for the video stream: {e}"))?;
-    let mut d = Decoding {
-        input,
-        decoder,
-        stream,
-        start_pts,
-        time_base_s,
-        frame_pts: 1.0 / (fps * time_base_s),
-        fps,
-        eof_sent: false,
-        last: None,
-    };
+    Err(NO_DECODER.to_string())
+}
 
-    let mut wanted: Vec<usize> = indices.to_vec();
-    wanted.sort_unstable();
-    wanted.dedup();
-    let mut got: Vec<(usize, RgbImage)> = Vec::new();
-    let mut frame = ffmpeg::frame::Video::empty();
-    let mut scaler: Option<(ffmpeg::software::scaling::Context, u32, u32)> = None;
-    let mut source_size = (0, 0);
-    let ahead = (2.0 * fps) as usize;
-    for &target in &wanted {
-        let near = d.last.is_some_and(|c| c < target && target - c <= ahead) || (d.last.is_none() && target <= ahead);
-        if !near {
-            d.seek_to(target)?;
-        }
-        let mut restarted = false;
-        loop {
-            match d.next_frame(&mut frame)? {
-                None => {
-                    return Err(format!(
-                        "frame {target} not in the video (it ends after frame {})",
-                        d.last.map_or("none".to_string(), |l| l.to_string())
-                    ));
+#[cfg(feature = "ffmpeg")]
+mod decode {
+    use super::{RgbImage, VideoSource, output_size};
+    use ffmpeg_next as ffmpeg;
+    use std::sync::Once;
+
+    fn init() {
+        static INIT: Once = Once::new();
+        INIT.call_once(|| {
+            ffmpeg::init().expect("libav initialises");
+            // The progress bar owns the terminal; decoding problems come back as errors.
+            ffmpeg::util::log::set_level(ffmpeg::util::log::Level::Fatal);
+        });
+    }
+
+    struct Decoding {
+        input: ffmpeg::format::context::Input,
+        decoder: ffmpeg::decoder::Video,
+        stream: usize,
+        start_pts: i64,
+        /// Stream time base in seconds.
+        time_base_s: f64,
+        frame_pts: f64,
+        fps: f64,
+        eof_sent: bool,
+        last: Option<usize>,
+    }
+
+    impl Decoding {
+        fn next_frame(&mut self, frame: &mut ffmpeg::frame::Video) -> Result<Option<usize>, String> {
+            loop {
+                if self.decoder.receive_frame(frame).is_ok() {
+                    let pts = frame.timestamp().or(frame.pts()).unwrap_or(self.start_pts);
+                    let idx = ((pts - self.start_pts) as f64 / self.frame_pts).round().max(0.0) as usize;
+                    self.last = Some(idx);
+                    return Ok(Some(idx));
                 }
-                Some(idx) if idx < target => continue,
-                Some(idx) if idx == target => break,
-                Some(idx) => {
-                    // A seek that landed past the target (a missing key-frame index): decode from
-                    // the start once.
-                    if restarted {
-                        return Err(format!("frame {target} missing from the video (decoded {idx} next)"));
+                if self.eof_sent {
+                    return Ok(None);
+                }
+                let mut packet = ffmpeg::Packet::empty();
+                match packet.read(&mut self.input) {
+                    Ok(()) => {
+                        if packet.stream() == self.stream {
+                            self.decoder.send_packet(&packet).map_err(|e| format!("corrupt video packet: {e}"))?;
+                        }
                     }
-                    restarted = true;
-                    d.seek_to(0)?;
+                    Err(ffmpeg::Error::Eof) => {
+                        self.decoder.send_eof().map_err(|e| format!("decoder: {e}"))?;
+                        self.eof_sent = true;
+                    }
+                    Err(e) => return Err(format!("reading the video: {e}")),
                 }
             }
         }
-        let (sw, sh) = (frame.width(), frame.height());
-        source_size = (sw, sh);
-        let (ow, oh) = output_size(sw, sh, width);
-        if scaler.as_ref().is_none_or(|(_, w, h)| (*w, *h) != (sw, sh)) {
-            let ctx = ffmpeg::software::scaling::Context::get(
-                frame.format(),
-                sw,
-                sh,
-                ffmpeg::format::Pixel::RGB24,
-                ow,
-                oh,
-                ffmpeg::software::scaling::Flags::AREA | ffmpeg::software::scaling::Flags::ACCURATE_RND,
-            )
-            .map_err(|e| format!("scaler: {e}"))?;
-            scaler = Some((ctx, sw, sh));
+
+        fn seek_to(&mut self, index: usize) -> Result<(), String> {
+            let t_s = self.start_pts as f64 * self.time_base_s + index as f64 / self.fps;
+            let ts = (t_s * 1e6).floor() as i64;
+            self.input.seek(ts, ..ts + 1).map_err(|e| format!("seek to frame {index}: {e}"))?;
+            self.decoder.flush();
+            self.eof_sent = false;
+            self.last = None;
+            Ok(())
         }
-        let mut rgb = ffmpeg::frame::Video::empty();
-        scaler.as_mut().unwrap().0.run(&frame, &mut rgb).map_err(|e| format!("scaling: {e}"))?;
-        let stride = rgb.stride(0);
-        let plane = rgb.data(0);
-        let row = ow as usize * 3;
-        let mut data = Vec::with_capacity(row * oh as usize);
-        for y in 0..oh as usize {
-            data.extend_from_slice(&plane[y * stride..y * stride + row]);
-        }
-        got.push((target, RgbImage { width: ow, height: oh, data }));
     }
-    let images =
-        indices.iter().map(|i| got.iter().find(|(j, _)| j == i).expect("every wanted frame decoded").1.clone());
-    Ok((images.collect(), source_size))
+
+    /// Decodes the frames `indices` (any order, duplicates allowed), scaled to `width` (see
+    /// `output_size`), with `threads` decoder threads. Returns them in the order asked, and the
+    /// decoded (unscaled) frame size.
+    pub fn decode_frames(
+        source: &VideoSource,
+        indices: &[usize],
+        width: u32,
+        threads: usize,
+    ) -> Result<(Vec<RgbImage>, (u32, u32)), String> {
+        init();
+        let input = ffmpeg::format::input(&source.url).map_err(|e| format!("not a readable video: {e}"))?;
+        let st = input.streams().best(ffmpeg::media::Type::Video).ok_or("no video stream")?;
+        let stream = st.index();
+        let tb = st.time_base();
+        let time_base_s = tb.numerator() as f64 / tb.denominator() as f64;
+        let mut rate = st.avg_frame_rate();
+        if rate.numerator() == 0 {
+            rate = st.rate();
+        }
+        if rate.numerator() == 0 || tb.numerator() == 0 {
+            return Err("video stream has no frame rate".into());
+        }
+        let fps = rate.numerator() as f64 / rate.denominator() as f64;
+        let start_pts = if st.start_time() == ffmpeg::ffi::AV_NOPTS_VALUE { 0 } else { st.start_time() };
+        let mut ctx =
+            ffmpeg::codec::context::Context::from_parameters(st.parameters()).map_err(|e| format!("codec: {e}"))?;
+        ctx.set_threading(ffmpeg::codec::threading::Config {
+            kind: ffmpeg::codec::threading::Type::Frame,
+            count: threads.max(1),
+            ..Default::default()
+        });
+        let decoder = ctx.decoder().video().map_err(|e| format!("no decoder for the video stream: {e}"))?;
+        let mut d = Decoding {
+            input,
+            decoder,
+            stream,
+            start_pts,
+            time_base_s,
+            frame_pts: 1.0 / (fps * time_base_s),
+            fps,
+            eof_sent: false,
+            last: None,
+        };
+
+        let mut wanted: Vec<usize> = indices.to_vec();
+        wanted.sort_unstable();
+        wanted.dedup();
+        let mut got: Vec<(usize, RgbImage)> = Vec::new();
+        let mut frame = ffmpeg::frame::Video::empty();
+        let mut scaler: Option<(ffmpeg::software::scaling::Context, u32, u32)> = None;
+        let mut source_size = (0, 0);
+        let ahead = (2.0 * fps) as usize;
+        for &target in &wanted {
+            let near =
+                d.last.is_some_and(|c| c < target && target - c <= ahead) || (d.last.is_none() && target <= ahead);
+            if !near {
+                d.seek_to(target)?;
+            }
+            let mut restarted = false;
+            loop {
+                match d.next_frame(&mut frame)? {
+                    None => {
+                        return Err(format!(
+                            "frame {target} not in the video (it ends after frame {})",
+                            d.last.map_or("none".to_string(), |l| l.to_string())
+                        ));
+                    }
+                    Some(idx) if idx < target => continue,
+                    Some(idx) if idx == target => break,
+                    Some(idx) => {
+                        // A seek that landed past the target (a missing key-frame index): decode from
+                        // the start once.
+                        if restarted {
+                            return Err(format!("frame {target} missing from the video (decoded {idx} next)"));
+                        }
+                        restarted = true;
+                        d.seek_to(0)?;
+                    }
+                }
+            }
+            let (sw, sh) = (frame.width(), frame.height());
+            source_size = (sw, sh);
+            let (ow, oh) = output_size(sw, sh, width);
+            if scaler.as_ref().is_none_or(|(_, w, h)| (*w, *h) != (sw, sh)) {
+                let ctx = ffmpeg::software::scaling::Context::get(
+                    frame.format(),
+                    sw,
+                    sh,
+                    ffmpeg::format::Pixel::RGB24,
+                    ow,
+                    oh,
+                    ffmpeg::software::scaling::Flags::AREA | ffmpeg::software::scaling::Flags::ACCURATE_RND,
+                )
+                .map_err(|e| format!("scaler: {e}"))?;
+                scaler = Some((ctx, sw, sh));
+            }
+            let mut rgb = ffmpeg::frame::Video::empty();
+            scaler.as_mut().unwrap().0.run(&frame, &mut rgb).map_err(|e| format!("scaling: {e}"))?;
+            let stride = rgb.stride(0);
+            let plane = rgb.data(0);
+            let row = ow as usize * 3;
+            let mut data = Vec::with_capacity(row * oh as usize);
+            for y in 0..oh as usize {
+                data.extend_from_slice(&plane[y * stride..y * stride + row]);
+            }
+            got.push((target, RgbImage { width: ow, height: oh, data }));
+        }
+        let images =
+            indices.iter().map(|i| got.iter().find(|(j, _)| j == i).expect("every wanted frame decoded").1.clone());
+        Ok((images.collect(), source_size))
+    }
 }

@@ -3,17 +3,18 @@
 //! and its video reader picks the same frame at each t0.
 //!
 //! The interpreter is `$PIDRIVE_PYTHON` (default `python3`). Where the devkit is not importable
-//! the test says so and passes, unless `PIDRIVE_REQUIRE_DEVKIT=1` (set by .ci/run), where that
-//! is a failure.
+//! the test says so and passes, unless `CI` is set or `PIDRIVE_REQUIRE_DEVKIT=1` (both set by
+//! .ci/run), where that is a failure. It decodes video: it needs the `ffmpeg` feature.
 
 mod common;
 use common::*;
 use pidrive_core::kinematics::{HISTORY, HORIZON};
 use pidrive_import::clip::{GRID_US, SampleConfig, choose_t0s, poses_at};
 use pidrive_import::egomotion::{EgoInterpolator, Egomotion, Pose3, PositionInterpolation, Quat};
-use pidrive_import::import::read_zip_member;
+use pidrive_import::pipeline::read_zip_member;
 use pidrive_import::table::Table;
 use pidrive_import::video::{VideoSource, decode_frames, frame_at_or_before};
+use std::io::Write;
 use std::process::Command;
 
 fn python() -> String {
@@ -31,10 +32,11 @@ fn devkit_available() -> bool {
              PIDRIVE_PYTHON to an interpreter that has it)",
             python()
         );
-        if std::env::var("PIDRIVE_REQUIRE_DEVKIT").is_ok_and(|v| v == "1") {
-            panic!("{msg}; PIDRIVE_REQUIRE_DEVKIT=1");
+        if std::env::var("PIDRIVE_REQUIRE_DEVKIT").is_ok_and(|v| v == "1") || std::env::var_os("CI").is_some() {
+            panic!("{msg}; CI and PIDRIVE_REQUIRE_DEVKIT=1 require the cross-check");
         }
-        eprintln!("SKIPPED devkit cross-check: {msg}");
+        // Written to the stream itself, not through `eprintln!`, which the test harness captures.
+        let _ = writeln!(std::io::stderr(), "skipped: the devkit cross-check: {msg}; or run .ci/run");
     }
     ok
 }

@@ -3,9 +3,11 @@
 //! asks nothing), and the geometric fallback, flagged as such, when the endpoint never answers
 //! well.
 
+#[cfg(feature = "ffmpeg")]
 mod common;
 use pidrive_core::geometry::Pose2;
 use pidrive_core::scene::Command;
+#[cfg(feature = "ffmpeg")]
 use pidrive_data::SplitReader;
 use pidrive_import::label::{LabelInput, LabelPipeline, VlmLabeller};
 use pidrive_import::{GeometricLabeller, ImportOptions, LabelCache, import};
@@ -153,6 +155,7 @@ fn vlm_labels_are_retried_cached_and_fall_back_to_flagged_geometry() {
     assert!(LabelCache::open(&tmp.path().join("other.jsonl")).is_empty(), "fallbacks are not cached");
 }
 
+#[cfg(feature = "ffmpeg")]
 #[test]
 fn an_import_with_the_vlm_labeller_stores_vlm_commands() {
     let (url, count, problems) =
@@ -176,4 +179,26 @@ fn an_import_with_the_vlm_labeller_stores_vlm_commands() {
     assert!(problems.lock().unwrap().is_empty(), "{:?}", problems.lock().unwrap());
     let sample = SplitReader::open(&out, "train").unwrap().get(0).unwrap();
     assert_eq!((sample.command, sample.command_source.as_str()), (Command::ChangeLaneRight, "vlm"));
+}
+
+/// Without the `ffmpeg` feature the importer refuses at once, naming the feature, the build
+/// command and the packages; the decoding tests (`import`, `devkit` and the VLM import above)
+/// are not built, which this test says on stderr.
+#[cfg(not(feature = "ffmpeg"))]
+#[test]
+fn without_ffmpeg_the_import_names_the_feature() {
+    let tmp = tempfile::tempdir().unwrap();
+    let opts = ImportOptions::new(tmp.path(), &tmp.path().join("out"));
+    let err = import(&opts, &LabelPipeline::geometric(), &indicatif::ProgressBar::hidden()).unwrap_err().to_string();
+    for needle in ["`ffmpeg` feature", "--features pidrive/ffmpeg", "libavcodec-dev", "clang"] {
+        assert!(err.contains(needle), "{needle:?} not in {err}");
+    }
+    assert!(!tmp.path().join("out").exists(), "nothing is written before the refusal");
+    // Written to the stream itself, not through `eprintln!`, which the test harness captures.
+    let _ = writeln!(
+        std::io::stderr(),
+        "skipped: the importer's decoding tests (import, devkit, VLM import): built without the `ffmpeg` feature \
+         (install FFmpeg's -dev packages and run cargo test -p pidrive-import --release --features ffmpeg; or run \
+         .ci/run)"
+    );
 }

@@ -1,4 +1,4 @@
-//! Model configuration and presets (SPEC §3).
+//! Model configuration and presets (DESIGN.md §3).
 //!
 //! Sizes of the real model are openpi `gemma.py` (`gemma_2b`, `gemma_300m`) and `siglip.py`
 //! (`So400m/14`), as LeRobot's `PI05Pytorch` hard-codes them. The JSON form of `Pi05Config` is the

@@ -210,7 +210,7 @@ multiversion!(rms_modulate_rows, rms_modulate_avx2, rms_modulate_body, (buf: &mu
 multiversion!(rope_rows, rope_avx2, rope_body, (buf: &mut [f32], cos: &[f32], sin: &[f32], n: usize, s: usize, dh: usize));
 
 /// Whether `t` can take the host path: f32 on the Flex device, no autodiff.
-fn host<const D: usize>(t: &Tensor<D>) -> bool {
+fn takes_host_path<const D: usize>(t: &Tensor<D>) -> bool {
     !t.is_autodiff() && t.dtype() == DType::F32 && t.device() == Device::flex()
 }
 
@@ -225,7 +225,7 @@ fn with_buffer<const D: usize>(t: Tensor<D>, f: impl FnOnce(&mut [f32])) -> Tens
 /// Attention probabilities: `softmax(scores·scale + bias)` over the last dimension. `scores`
 /// `[B, N, Sq, Sk]`, `bias` `[B, 1, Sq, Sk]` (additive mask, broadcast over heads).
 pub fn attention_probs(scores: Tensor<4>, bias: &Tensor<4>, scale: f64) -> Tensor<4> {
-    if !host(&scores) || !host(bias) {
+    if !takes_host_path(&scores) || !takes_host_path(bias) {
         return softmax_last(scores.mul_scalar(scale) + bias.clone());
     }
     let [b, _, _, sk] = scores.dims();
@@ -236,7 +236,7 @@ pub fn attention_probs(scores: Tensor<4>, bias: &Tensor<4>, scale: f64) -> Tenso
 
 /// Softmax over the last dimension.
 pub fn softmax_last<const D: usize>(x: Tensor<D>) -> Tensor<D> {
-    if !host(&x) {
+    if !takes_host_path(&x) {
         return ad::softmax_last(&x).unwrap_or_else(|| activation::softmax(x, D - 1));
     }
     let n = x.dims()[D - 1];
@@ -246,7 +246,7 @@ pub fn softmax_last<const D: usize>(x: Tensor<D>) -> Tensor<D> {
 /// PyTorch's `gelu(approximate="tanh")`, written as the identical x·σ(2z) with
 /// z = √(2/π)·(x + 0.044715·x³): one `exp` instead of burn's `powf(3)` + `tanh`.
 pub fn gelu_tanh<const D: usize>(x: Tensor<D>) -> Tensor<D> {
-    if host(&x) {
+    if takes_host_path(&x) {
         return with_buffer(x, gelu_tanh_in_place);
     }
     if let Some(y) = ad::gelu_tanh(&x) {
@@ -261,7 +261,7 @@ pub fn gelu_tanh<const D: usize>(x: Tensor<D>) -> Tensor<D> {
 /// last dimension, `x` `[B, S, d]`, `scale` and `shift` `[B, 1, d]` or `[1, 1, d]`. One pass on
 /// the inference device, burn's ops elsewhere.
 pub fn rms_modulate(x: Tensor<3>, eps: f64, scale: &Tensor<3>, shift: Option<&Tensor<3>>) -> Tensor<3> {
-    if !host(&x) || !host(scale) || shift.is_some_and(|s| !host(s)) {
+    if !takes_host_path(&x) || !takes_host_path(scale) || shift.is_some_and(|s| !takes_host_path(s)) {
         let var = x.clone().square().mean_dim(2);
         let normed = x * (var + eps).sqrt().recip() * (scale.clone() + 1.0);
         return match shift {
@@ -280,7 +280,7 @@ pub fn rms_modulate(x: Tensor<3>, eps: f64, scale: &Tensor<3>, shift: Option<&Te
 /// Rotary embedding `x·cos + rotate_half(x)·sin`, `x` `[B, N, S, Dh]`, tables `[B, 1, S, Dh]`.
 /// One pass on the inference device, burn's ops elsewhere.
 pub fn rope(x: Tensor<4>, cos: &Tensor<4>, sin: &Tensor<4>) -> Tensor<4> {
-    if !host(&x) || !host(cos) || !host(sin) {
+    if !takes_host_path(&x) || !takes_host_path(cos) || !takes_host_path(sin) {
         let halves = x.clone().chunk(2, 3);
         let rotated = Tensor::cat(vec![halves[1].clone().neg(), halves[0].clone()], 3);
         return x * cos.clone() + rotated * sin.clone();
@@ -315,7 +315,7 @@ pub fn matmul(x: Tensor<2>, w: Tensor<2>) -> Tensor<2> {
     // single row per Euler step: 14 → 19 GB/s read on two threads).
     let worth = m * n * k >= PARALLEL_WORK || k * n >= BIG_WEIGHT;
     let few_rows = m < FEW_ROWS && worth && n >= 32 * threads && threads > 1;
-    if !few_rows || !host(&x) || !host(&w) {
+    if !few_rows || !takes_host_path(&x) || !takes_host_path(&w) {
         return x.matmul(w);
     }
     let (Ok(xp), Ok(wp)) =

@@ -1,6 +1,10 @@
-//! π0.5 on burn (SPEC §3): `config` (presets), `vision` (SigLIP), `gemma` (decoder layers),
-//! `pi05` (the joint model: embed_prefix, compute_loss, prefix_cache, denoise_step,
-//! sample_actions), `nn` (blocks), `kernels` (vectorised host softmax and GELU for inference), `weights` (LeRobot checkpoint layout), `prompt` (tokenizers).
+//! π0.5 on burn (DESIGN.md §3): `config` (presets), `device` (`DeviceSpec`: which backend),
+//! `vision` (SigLIP), `gemma` (decoder layers), `pi05` (the joint model: embed_prefix,
+//! compute_loss, prefix_cache, denoise_step, sample_actions), `nn` (blocks), `kernels` (host
+//! kernels: masked softmax, softmax, tanh-GELU, RMSNorm with modulation, RoPE, few-row matmuls cut
+//! by columns; softmax and GELU as fused autodiff ops), `weights` (the LeRobot checkpoint
+//! layout), `finetune` (LoRA and parameter groups), `prompt` (tokenizers), `policy` (the
+//! physical-units policy every consumer calls), `parity` (the PyTorch parity contract).
 pub mod config;
 pub mod device;
 pub mod finetune;

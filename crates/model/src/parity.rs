@@ -8,7 +8,7 @@
 
 use crate::config::Pi05Config;
 use crate::pi05::{Observation, Pi05};
-use crate::weights::{Export, Weights, WeightsError, read_safetensors};
+use crate::weights::{Export, WeightsError, read_safetensors};
 use burn::prelude::*;
 use std::path::Path;
 
@@ -74,7 +74,7 @@ pub fn run(
     device: &Device,
 ) -> Result<(Tensor<3>, Tensor<3>), ParityError> {
     let cfg = load_config(config)?;
-    let model = Pi05::new(&cfg, &Weights::from_file(weights, device)?)?;
+    let model = Pi05::new(&cfg, &Pi05::checkpoint_file(weights, device)?)?;
     let map = read_safetensors(inputs)?;
     let (obs, actions, noise, time) = load_inputs(&map, device)?;
     let loss = model.compute_loss(&obs, actions, noise.clone(), &time);

@@ -28,6 +28,8 @@ pub const EMBED_KEY: &str = "paligemma_with_expert.paligemma.lm_head.weight";
 /// The untied name some exports use for the same tensor.
 pub const EMBED_ALIAS_KEY: &str = "paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight";
 pub const EXPERT_KEY: &str = "paligemma_with_expert.gemma_expert.model";
+/// The action expert's language-model head: in the checkpoint, never read.
+pub const EXPERT_LM_HEAD_KEY: &str = "paligemma_with_expert.gemma_expert.lm_head.weight";
 
 /// Model inputs, LeRobot's argument layout.
 #[derive(Clone, Debug)]
@@ -209,7 +211,22 @@ impl Pi05 {
         seed: u64,
         device: &Device,
     ) -> Result<Self, WeightsError> {
-        Self::new(cfg, &Weights::from_map_reinit(map, device, reinit, seed))
+        Self::new(cfg, &Self::checkpoint_weights(map, device).reinit(reinit, seed))
+    }
+
+    /// A checkpoint map read by the LeRobot layout's rules: the text embedding, tied to the
+    /// language-model head, under either of its names (`pi05_base` stores only the `lm_head` one,
+    /// LeRobot #2307; other exports the `embed_tokens` one, some both), and the expert's unused
+    /// `lm_head` ignored.
+    pub fn checkpoint_weights(map: crate::weights::TensorMap, device: &Device) -> Weights {
+        Weights::from_map(map, device)
+            .with_alias(EMBED_KEY, EMBED_ALIAS_KEY)
+            .ignoring(&[EXPERT_LM_HEAD_KEY, EMBED_ALIAS_KEY])
+    }
+
+    /// A checkpoint file (`model.safetensors`) read by `checkpoint_weights`' rules.
+    pub fn checkpoint_file(path: &std::path::Path, device: &Device) -> Result<Weights, WeightsError> {
+        Ok(Self::checkpoint_weights(crate::weights::read_safetensors(path)?, device))
     }
 
     pub fn build(cfg: &Pi05Config, vb: &Vb) -> Result<Self, WeightsError> {

@@ -4,7 +4,6 @@
 use crate::config::Pi05Config;
 use crate::pi05::{Observation, Pi05};
 use crate::prompt::{BuiltinVocab, Tokenizer, prompt_text};
-use crate::weights::Weights;
 use anyhow::Context;
 use burn::prelude::*;
 use pidrive_core::norm::{ChannelStats, NormError, NormStats};
@@ -34,7 +33,7 @@ impl ModelNorm {
 
     /// Stand-in stats for a checkpoint that was never trained (`pidrive model init`, random-weight
     /// benchmarks and server tests): Alpamayo's released action stats (accel μ 0.0290 σ 0.6810,
-    /// curvature μ 0.000269 σ 0.02615, SPEC §1) and plausible urban ranges for the state.
+    /// curvature μ 0.000269 σ 0.02615, DESIGN.md §1) and plausible urban ranges for the state.
     pub fn nominal() -> Self {
         let ch = |name: &str, mean: f64, std: f64, q01: f64, q99: f64| ChannelStats {
             name: name.into(),
@@ -71,7 +70,7 @@ impl ModelNorm {
         format!("{h:016x}")
     }
 
-    /// Actions use the action space's z-score (x − μ)/σ (Alpamayo, SPEC §1), not π0.5's quantile
+    /// Actions use the action space's z-score (x − μ)/σ (Alpamayo, DESIGN.md §1), not π0.5's quantile
     /// form: curvature's q01..q99 range is set by junction turns (≈ 0.27 1/m), so a quantile unit
     /// is 3.4× coarser than a σ unit (0.04 1/m) and a small normalised error becomes a large
     /// heading drift once integrated. The state in the prompt keeps openpi's quantile bins.
@@ -259,6 +258,6 @@ pub fn load_policy(path: &Path, device: &Device) -> anyhow::Result<Policy> {
     let read = |f: &str| std::fs::read_to_string(dir.join(f)).with_context(|| format!("{}/{f}", dir.display()));
     let cfg: Pi05Config = serde_json::from_str(&read("model_config.json")?)?;
     let norm: ModelNorm = serde_json::from_str(&read("norm_stats.json")?)?;
-    let model = Pi05::new(&cfg, &Weights::from_file(&dir.join("model.safetensors"), device)?)?;
+    let model = Pi05::new(&cfg, &Pi05::checkpoint_file(&dir.join("model.safetensors"), device)?)?;
     Ok(Policy::new(model, norm, dir))
 }

@@ -70,7 +70,7 @@ pub struct Weights {
     pub device: Device,
     used: RefCell<BTreeSet<String>>,
     missing: RefCell<Vec<String>>,
-    /// Keys expected in the file but legitimately ignored (the expert's unused `lm_head`).
+    /// Keys a file may hold that nothing reads (`ignoring`).
     ignorable: Vec<String>,
 }
 
@@ -131,20 +131,12 @@ fn f16_to_f32(h: u16) -> f32 {
 }
 
 impl Weights {
+    /// A safetensors file; every key must be read (see `finish`) unless marked with `ignoring`.
     pub fn from_file(path: &Path, device: &Device) -> Result<Self, WeightsError> {
         Ok(Self::from_map(read_safetensors(path)?, device))
     }
 
-    /// The text embedding is tied to the language-model head: `pi05_base` stores it only as
-    /// `…paligemma.lm_head.weight` (LeRobot #2307), other exports as `…embed_tokens.weight`, some
-    /// under both. Either is accepted and read as the `lm_head` name.
-    pub fn from_map(mut map: TensorMap, device: &Device) -> Self {
-        let (tied, alias) = (crate::pi05::EMBED_KEY, crate::pi05::EMBED_ALIAS_KEY);
-        if !map.contains_key(tied)
-            && let Some(v) = map.remove(alias)
-        {
-            map.insert(tied.to_string(), v);
-        }
+    pub fn from_map(map: TensorMap, device: &Device) -> Self {
         Self {
             source: Source::File(map),
             reinit: vec![],
@@ -152,8 +144,33 @@ impl Weights {
             device: device.clone(),
             used: Default::default(),
             missing: Default::default(),
-            ignorable: vec!["paligemma_with_expert.gemma_expert.lm_head.weight".into(), alias.to_string()],
+            ignorable: vec![],
         }
+    }
+
+    /// A tensor a checkpoint may store under either of two names: `alias` is read as `canonical`
+    /// when the file lacks `canonical` (and is otherwise left unread: mark it with `ignoring`).
+    pub fn with_alias(mut self, canonical: &str, alias: &str) -> Self {
+        if let Source::File(map) = &mut self.source
+            && !map.contains_key(canonical)
+            && let Some(v) = map.remove(alias)
+        {
+            map.insert(canonical.to_string(), v);
+        }
+        self
+    }
+
+    /// Keys a file may hold that the model does not read (`finish` does not report them).
+    pub fn ignoring(mut self, keys: &[&str]) -> Self {
+        self.ignorable.extend(keys.iter().map(|k| k.to_string()));
+        self
+    }
+
+    /// Keys under `prefixes` that the file lacks are drawn at random (seeded) instead of missing.
+    pub fn reinit(mut self, prefixes: &[&str], seed: u64) -> Self {
+        self.reinit = prefixes.iter().map(|p| p.to_string()).collect();
+        self.fallback = Some(RefCell::new(ChaCha8Rng::seed_from_u64(seed)));
+        self
     }
 
     pub fn random(seed: u64, device: &Device) -> Self {
@@ -211,14 +228,6 @@ impl Weights {
                 Ok(draw(&mut rng.borrow_mut(), shape.iter().product(), init))
             }
         }
-    }
-
-    /// A file whose keys under `prefixes` may be absent and are then drawn at random (seeded).
-    pub fn from_map_reinit(map: TensorMap, device: &Device, prefixes: &[&str], seed: u64) -> Self {
-        let mut w = Self::from_map(map, device);
-        w.reinit = prefixes.iter().map(|p| p.to_string()).collect();
-        w.fallback = Some(RefCell::new(ChaCha8Rng::seed_from_u64(seed)));
-        w
     }
 
     /// Checks that every checkpoint key was used and nothing was missing.

@@ -1,4 +1,4 @@
-//! The model's must-shows on the `debug` preset with every weight random (zero adaRMS gates
+//! The model's guarantees, checked on the `debug` preset with every weight random (zero adaRMS gates
 //! would make the expert an identity and hide prefix bugs).
 
 use burn::module::{Module, ModuleVisitor, Param};
@@ -188,19 +188,19 @@ fn saved_weights_load_back_to_the_same_model_and_mismatches_are_listed() {
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("model.safetensors");
     m.export().save(&path).unwrap();
-    let reloaded = Pi05::new(&cfg, &Weights::from_file(&path, &device).unwrap()).unwrap();
+    let reloaded = Pi05::new(&cfg, &Pi05::checkpoint_file(&path, &device).unwrap()).unwrap();
     assert!(max_abs_diff(before, reloaded.sample_actions(&obs, noise, 3)) < 1e-5);
 
     // The tied embedding under its untied name loads too (LeRobot #2307).
     let mut map = read_safetensors(&path).unwrap();
     let emb = map.remove(pidrive_model::pi05::EMBED_KEY).unwrap();
     map.insert(pidrive_model::pi05::EMBED_ALIAS_KEY.into(), emb);
-    assert!(Pi05::new(&cfg, &Weights::from_map(map.clone(), &device)).is_ok());
+    assert!(Pi05::new(&cfg, &Pi05::checkpoint_weights(map.clone(), &device)).is_ok());
 
     // A missing and an unexpected key are both named.
     map.remove("action_out_proj.bias");
     map.insert("action_out_proj.extra".into(), (vec![1], vec![0.0]));
-    let err = Pi05::new(&cfg, &Weights::from_map(map, &device)).unwrap_err();
+    let err = Pi05::new(&cfg, &Pi05::checkpoint_weights(map, &device)).unwrap_err();
     assert!(matches!(err, WeightsError::Mismatch { .. }));
     let text = err.to_string();
     assert!(

@@ -1,4 +1,4 @@
-//! The real-time policy server (SPEC §6): openpi's websocket + msgpack protocol, so an unmodified
+//! The real-time policy server (DESIGN.md §8): openpi's websocket + msgpack protocol, so an unmodified
 //! `openpi_client.websocket_client_policy.WebsocketClientPolicy` drives a π-Drive policy.
 //!
 //! - `msgpack_numpy`: openpi-client's `__ndarray__` encoding of numpy arrays.

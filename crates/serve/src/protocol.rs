@@ -1,4 +1,4 @@
-//! The wire protocol: what a request must hold, what a reply and the metadata hold (SPEC §6).
+//! The wire protocol: what a request must hold, what a reply and the metadata hold (DESIGN.md §8).
 //!
 //! openpi's websocket protocol, unchanged: binary frames of msgpack, numpy arrays in
 //! `msgpack_numpy`'s `__ndarray__` form, one reply per request, errors as text frames. The keys

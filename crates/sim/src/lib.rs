@@ -1,4 +1,4 @@
-//! The synthetic driving world, π-Drive's embedded default data (issue 3): procedural roads
+//! The synthetic driving world, π-Drive's embedded default data: procedural roads
 //! (`road`, `path`), traffic and stepping (`world`), the expert driver (`expert`), scenarios with
 //! the route planner's commands (`scenario`), the front camera (`render`) and samples (`clip`).
 //! Depends on `pidrive-core` only: no tensors, no IO.

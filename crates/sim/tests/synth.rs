@@ -1,4 +1,4 @@
-//! The synthetic world's must-shows: labels are intent, the expert is safe, output is seeded.
+//! The synthetic world's guarantees: labels are intent, the expert is safe, output is seeded.
 
 use pidrive_core::reward::{DacMode, dac, ttc};
 use pidrive_core::scene::Command;
@@ -119,7 +119,9 @@ fn a_braking_lead_lights_its_brake_lamps_and_the_camera_shows_them() {
         let curvature = w.route.curvature_at(w.ego_on_route().s_m, 3.0);
         w.step(EgoMotion::Control { accel_mps2: 0.0, curvature_per_m: curvature }, 0.1);
     }
-    assert!(w.vehicles.iter().filter(|v| v.speed_mps > 1.0).all(|v| !v.brake_lights));
+    let moving: Vec<_> = w.vehicles.iter().filter(|v| v.speed_mps > 1.0).collect();
+    assert!(!moving.is_empty(), "the cruise scenario has moving traffic to check");
+    assert!(moving.iter().all(|v| !v.brake_lights));
 
     // At the tiny preset's 64 px, a lit lead 10-45 m ahead changes the image visibly, in red.
     let palette = Palette::for_lighting(sc.lighting, sc.palette_tint);

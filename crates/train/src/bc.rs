@@ -5,18 +5,20 @@
 use crate::checkpoint::{self, TrainState};
 use crate::config::TrainConfig;
 use crate::data::{
-    BatchOptions, HostBatch, ModelNorm, Prepared, assemble, batch_indices, load_split, shards, step_rng,
+    BatchOptions, HostBatch, LoadedSample, ModelNorm, assemble, batch_indices, load_split, shards, step_rng,
 };
 use crate::ema::Ema;
+use crate::init::initial_model;
+use crate::optim::{clip_grad_norm, optimizer, sum_grads, take_grads};
+use crate::runlog::{TrainSummary, append_jsonl, truncate_metrics};
 use anyhow::{Context, Result};
 use burn::module::{Module, ModuleVisitor, Param};
-use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
+use burn::optim::GradientsParams;
 use burn::prelude::*;
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::ProgressBar;
+use pidrive_model::Pi05;
 use pidrive_model::nn::Linear;
 use pidrive_model::prompt::{BuiltinVocab, Tokenizer};
-use pidrive_model::{Pi05, Weights};
-use std::io::Write;
 use std::path::Path;
 use std::time::Instant;
 
@@ -54,7 +56,7 @@ pub fn batch_loss(
 
 /// The mean of a per-element flow loss `[B, H, D]`, each action channel weighted by
 /// `weights` (`TrainConfig::action_loss_weights`; `None`: the plain mean).
-pub fn flow_mean(per_element: Tensor<3>, weights: Option<&[f32]>) -> Tensor<1> {
+pub fn channel_weighted_mean(per_element: Tensor<3>, weights: Option<&[f32]>) -> Tensor<1> {
     match weights {
         None => per_element.mean(),
         Some(w) => {
@@ -65,7 +67,7 @@ pub fn flow_mean(per_element: Tensor<3>, weights: Option<&[f32]>) -> Tensor<1> {
     }
 }
 
-/// `batch_loss` with the flow loss's action channels weighted (`flow_mean`).
+/// `batch_loss` with the flow loss's action channels weighted (`channel_weighted_mean`).
 #[allow(clippy::too_many_arguments)]
 pub fn batch_loss_weighted(
     model: &Pi05,
@@ -82,7 +84,7 @@ pub fn batch_loss_weighted(
         let (loss, prefix_out) =
             model.compute_loss_with_prefix(&obs, batch.actions(device), batch.noise(device), &batch.time);
         let meta = meta.then(|| meta_loss(model, prefix_out.clone(), batch, device));
-        return Ok(BatchLoss { flow: flow_mean(loss, weights), meta, prefix_out: Some(prefix_out) });
+        return Ok(BatchLoss { flow: channel_weighted_mean(loss, weights), meta, prefix_out: Some(prefix_out) });
     }
     anyhow::ensure!(!meta, "the meta-action loss needs flow_draws = 1");
     let (b, h, d) = (batch.batch_size(), batch.horizon, batch.action_dim);
@@ -92,7 +94,7 @@ pub fn batch_loss_weighted(
     let actions = batch.actions(device).repeat_dim(0, draws);
     let noise = Tensor::<3>::from_data(TensorData::new(noise, [draws * b, h, d]), device);
     let (v, u) = model.flow_on_cache(&cache, actions, noise, &time);
-    Ok(BatchLoss { flow: flow_mean((v - u).square(), weights), meta: None, prefix_out: None })
+    Ok(BatchLoss { flow: channel_weighted_mean((v - u).square(), weights), meta: None, prefix_out: None })
 }
 
 /// The noise `[draws·B, H, D]` and times `[draws·B]` of `batch_loss`, draw-major: the batch's
@@ -156,7 +158,7 @@ fn last_prompt_token(prefix_out: Tensor<3>, batch: &HostBatch, device: &Device) 
 }
 
 /// The scene-label loss: a linear `head` on the last prompt token's output regresses the
-/// standardised `vision::scene_labels` (`labels`, `[B·N_LABELS]`), mean squared error. Like
+/// standardised `scene::scene_labels` (`labels`, `[B·N_LABELS]`), mean squared error. Like
 /// `meta_loss` a π0.5-style perception target for the backbone, but of what only the camera
 /// shows (the lane ahead, the lead), so the backbone must gather it from the image tokens.
 pub fn scene_loss(
@@ -170,80 +172,6 @@ pub fn scene_loss(
     let pred = head.forward(last_prompt_token(prefix_out, batch, device)); // [B, N_LABELS]
     let target = Tensor::<2>::from_data(TensorData::new(labels.to_vec(), [b, labels.len() / b]), device);
     (pred - target).square().mean()
-}
-
-/// Global L2 norm of all gradients, and scaling them in place (torch's `clip_grad_norm_`; burn's
-/// own clipping is per parameter).
-struct GradNorm<'a> {
-    grads: &'a mut GradientsParams,
-    sum_sq: f64,
-    scale: Option<f64>,
-}
-
-impl ModuleVisitor for GradNorm<'_> {
-    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-        match self.scale {
-            None => {
-                if let Some(g) = self.grads.get::<D>(param.id) {
-                    self.sum_sq += g.square().sum().into_scalar::<f32>() as f64;
-                }
-            }
-            Some(s) => {
-                if let Some(g) = self.grads.remove::<D>(param.id) {
-                    self.grads.register(param.id, g.mul_scalar(s));
-                }
-            }
-        }
-    }
-}
-
-/// Moves the gradients of `module`'s parameters out of `grads` into a set of their own (to step
-/// them with another learning rate).
-pub fn take_grads<M: Module>(module: &M, grads: &mut GradientsParams) -> GradientsParams {
-    struct Take<'a> {
-        from: &'a mut GradientsParams,
-        to: GradientsParams,
-    }
-    impl ModuleVisitor for Take<'_> {
-        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-            if let Some(g) = self.from.remove::<D>(param.id) {
-                self.to.register(param.id, g);
-            }
-        }
-    }
-    let mut take = Take { from: grads, to: GradientsParams::new() };
-    module.visit(&mut take);
-    take.to
-}
-
-/// Sums gradient sets of one module — the data-parallel replicas' — onto `device`: the reduce
-/// of an all-reduce, done on the owner of the weights.
-pub fn sum_grads<M: Module>(module: &M, sets: Vec<GradientsParams>, device: &Device) -> GradientsParams {
-    struct Sum<'a> {
-        sets: Vec<GradientsParams>,
-        out: GradientsParams,
-        device: &'a Device,
-    }
-    impl ModuleVisitor for Sum<'_> {
-        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-            let mut acc: Option<Tensor<D>> = None;
-            for g in self.sets.iter_mut() {
-                if let Some(t) = g.remove::<D>(param.id) {
-                    let t = t.to_device(self.device);
-                    acc = Some(match acc {
-                        Some(a) => a + t,
-                        None => t,
-                    });
-                }
-            }
-            if let Some(a) = acc {
-                self.out.register(param.id, a);
-            }
-        }
-    }
-    let mut sum = Sum { sets, out: GradientsParams::new(), device };
-    module.visit(&mut sum);
-    sum.out
 }
 
 /// One replica's share of a step: its losses and gradients, weighted by its share of the batch
@@ -454,83 +382,10 @@ pub fn step_grads(
     })
 }
 
-/// Clips the gradients to `max_norm` (global) and returns the norm before clipping.
-pub fn clip_grad_norm<M: Module>(model: &M, grads: &mut GradientsParams, max_norm: f64) -> f64 {
-    let mut v = GradNorm { grads, sum_sq: 0.0, scale: None };
-    model.visit(&mut v);
-    let norm = v.sum_sq.sqrt();
-    if norm > max_norm && norm.is_finite() {
-        let mut s = GradNorm { grads: v.grads, sum_sq: 0.0, scale: Some(max_norm / (norm + 1e-6)) };
-        model.visit(&mut s);
-    }
-    norm
-}
-
-/// The model a run starts from: random (structural init: zero adaRMS gates, as LeRobot), or a
-/// pretrained π0.5 checkpoint whose action projections are re-initialised for our action space.
-pub fn initial_model(cfg: &TrainConfig, device: &Device) -> Result<Pi05> {
-    let mcfg = cfg.model_config();
-    let model = match &cfg.init_checkpoint {
-        // From scratch the state-bin tokens start from a smooth code of their value (a
-        // pretrained Gemma reads numbers; random rows would not); see `BuiltinVocab::number_code`.
-        None => {
-            let model = Pi05::new(&mcfg, &Weights::random(cfg.seed, device))?;
-            match cfg.state_token_init.as_str() {
-                "number" => model.with_token_rows(
-                    BuiltinVocab::FIRST_BIN as usize,
-                    &BuiltinVocab::number_code(mcfg.paligemma.width),
-                ),
-                _ => model,
-            }
-        }
-        Some(path) => {
-            let mut map = pidrive_model::weights::read_safetensors(path)
-                .with_context(|| format!("init checkpoint {}", path.display()))?;
-            let dropped: Vec<String> = map
-                .keys()
-                .filter(|k| k.starts_with("action_in_proj.") || k.starts_with("action_out_proj."))
-                .cloned()
-                .collect();
-            for k in &dropped {
-                map.remove(k);
-            }
-            Pi05::new_reinit(&mcfg, map, &["action_in_proj.", "action_out_proj."], cfg.seed, device)?
-        }
-    };
-    let mut model = model.prepare_finetune(&cfg.finetune_mode().map_err(anyhow::Error::msg)?, cfg.seed);
-    if cfg.freeze_vision {
-        model.vision = model.vision.no_grad();
-    }
-    Ok(model)
-}
-
-pub fn optimizer(cfg: &TrainConfig) -> ModuleOptimizer {
-    optimizer_with(cfg.beta1, cfg.beta2, cfg.weight_decay)
-}
-
-/// AdamW (ε = 1e-8), as every trainer uses it.
-pub fn optimizer_with(beta1: f64, beta2: f64, weight_decay: f64) -> ModuleOptimizer {
-    AdamWConfig::new()
-        .with_beta_1(beta1 as f32)
-        .with_beta_2(beta2 as f32)
-        .with_epsilon(1e-8)
-        .with_weight_decay(weight_decay as f32)
-        .init()
-}
-
-/// What a run ends with.
-#[derive(Clone, Debug, serde::Serialize)]
-pub struct TrainSummary {
-    pub steps: usize,
-    pub final_train_loss: f64,
-    pub best_eval_loss: Option<f64>,
-    pub wall_s: f64,
-}
-
 /// The eval flow loss on fixed (noise, time) draws of the first `cfg.eval_batches` val batches.
 pub fn eval_loss(
     model: &Pi05,
-    val: &[Prepared],
+    val: &[LoadedSample],
     cfg: &TrainConfig,
     norm: &ModelNorm,
     tokenizer: &dyn Tokenizer,
@@ -550,12 +405,6 @@ pub fn eval_loss(
         n += 1;
     }
     Ok(total / n.max(1) as f64)
-}
-
-pub(crate) fn append_jsonl(path: &Path, value: &serde_json::Value) -> Result<()> {
-    let mut f = std::fs::OpenOptions::new().create(true).append(true).open(path)?;
-    writeln!(f, "{value}")?;
-    Ok(())
 }
 
 /// Runs (or resumes) behavior cloning into `run`. `stop_after` ends early after that many
@@ -592,17 +441,16 @@ pub fn train(
         let raw = train_data
             .iter()
             .map(|p| {
-                crate::vision::scene_labels(&p.sample)
-                    .with_context(|| format!("{}: no lane to label", p.sample.clip_id))
+                crate::scene::scene_labels(&p.sample).with_context(|| format!("{}: no lane to label", p.sample.clip_id))
             })
             .collect::<Result<Vec<_>>>()?;
-        let stats = crate::vision::SceneStats::fit(&raw)?;
+        let stats = crate::scene::SceneStats::fit(&raw)?;
         Some(raw.iter().map(|l| stats.standardise(l)).collect::<Vec<_>>())
     } else {
         None
     };
     let mut scene_head = match scene {
-        Some(_) => Some(crate::vision::scene_head(cfg.seed, mcfg.paligemma.width, &device)?),
+        Some(_) => Some(crate::scene::scene_head(cfg.seed, mcfg.paligemma.width, &device)?),
         None => None,
     };
     let mut model = initial_model(cfg, &device)?;
@@ -612,7 +460,7 @@ pub fn train(
     if resume && let Some(dir) = checkpoint::latest(run)? {
         (model, optim, state) = checkpoint::restore(&dir, cfg, model, optim)?;
         if let Some(head) = scene_head.take() {
-            scene_head = Some(crate::vision::load_head(head, &dir)?);
+            scene_head = Some(crate::scene::load_head(head, &dir)?);
         }
         // Metrics after the checkpoint belong to the lost part of the run.
         truncate_metrics(&metrics, state.step)?;
@@ -632,10 +480,11 @@ pub fn train(
     std::fs::write(run.join("norm_stats.json"), serde_json::to_string_pretty(&norm)?)?;
 
     let end = stop_after.map_or(cfg.steps, |s| s.min(cfg.steps));
-    let bar = if show_progress { ProgressBar::new(cfg.steps as u64) } else { ProgressBar::hidden() };
-    bar.set_style(
-        ProgressStyle::with_template("bc {bar:40} {pos}/{len} steps  loss {msg}  eta {eta}").expect("template"),
-    );
+    let bar = if show_progress {
+        crate::progress::bar(cfg.steps as u64, "bc", "steps", "loss")
+    } else {
+        ProgressBar::hidden()
+    };
     bar.set_position(state.step as u64);
     let opts = BatchOptions {
         command_dropout: cfg.command_dropout,
@@ -700,7 +549,7 @@ pub fn train(
             let sps = batch.batch_size() as f64 / t.elapsed().as_secs_f64();
             append_jsonl(
                 &metrics,
-                &serde_json::json!({"step": state.step, "train/loss": loss_value, "train/meta_loss": meta_value, "train/scene_loss": scene_value, "lr": lr, "grad_norm": grad_norm, "samples_per_s": sps}),
+                &serde_json::json!({"step": state.step, "train/loss": loss_value, "train/meta_loss": meta_value, "train/scene_loss": scene_value, "train/lr": lr, "train/grad_norm": grad_norm, "train/samples_per_s": sps}),
             )?;
             bar.set_position(state.step as u64);
             bar.set_message(format!("{loss_value:.4}"));
@@ -735,7 +584,7 @@ pub fn train(
                                 .save_file(dir.join("ema.bpk"))
                                 .map_err(|err| anyhow::anyhow!("saving the weight average: {err:?}"))?;
                         }
-                        scene_head.as_ref().map_or(Ok(()), |h| crate::vision::save_head(h, dir))
+                        scene_head.as_ref().map_or(Ok(()), |h| crate::scene::save_head(h, dir))
                     },
                 )?;
                 if improved {
@@ -752,9 +601,4 @@ pub fn train(
         best_eval_loss: state.best_eval_loss,
         wall_s: started.elapsed().as_secs_f64(),
     })
-}
-
-/// Drops the metrics after `step` (they belong to the lost part of a resumed run).
-pub(crate) fn truncate_metrics(path: &Path, step: usize) -> Result<()> {
-    checkpoint::retain_steps(path, |s| s <= step)
 }

@@ -63,7 +63,7 @@ pub struct TrainConfig {
     #[serde(default = "one")]
     pub vision_lr_scale: f64,
     /// Weight of the scene-label loss of the backbone (`bc::scene_loss`: a linear head on the
-    /// last prompt token regresses `vision::scene_labels`); 0 turns it off (openpi's BC has none).
+    /// last prompt token regresses `scene::scene_labels`); 0 turns it off (openpi's BC has none).
     #[serde(default)]
     pub scene_loss_weight: f64,
     /// Photometric augmentation of the training images (`data::color_jitter`: brightness ±30%,

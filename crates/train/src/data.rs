@@ -23,20 +23,25 @@ use std::path::Path;
 
 /// A sample in memory, image already at the model's resolution.
 #[derive(Clone, Debug)]
-pub struct Prepared {
+pub struct LoadedSample {
     pub sample: Sample,
     /// RGB8, `size × size × 3`.
     pub rgb: Vec<u8>,
 }
 
 /// Loads a whole split into memory at the model's image size.
-pub fn load_split(dir: &Path, split: &str, image_size: usize, limit: Option<usize>) -> anyhow::Result<Vec<Prepared>> {
+pub fn load_split(
+    dir: &Path,
+    split: &str,
+    image_size: usize,
+    limit: Option<usize>,
+) -> anyhow::Result<Vec<LoadedSample>> {
     let reader = SplitReader::open(dir, split)?;
     let mut out = Vec::with_capacity(reader.len());
     for s in reader.iter() {
         let s = s?;
         let (w, h, rgb) = decode_png(&s.image_png).map_err(|e| anyhow::anyhow!("{}: {e}", s.clip_id))?;
-        out.push(Prepared { rgb: resize_rgb(w, h, &rgb, image_size), sample: s });
+        out.push(LoadedSample { rgb: resize_rgb(w, h, &rgb, image_size), sample: s });
         if limit.is_some_and(|l| out.len() >= l) {
             break;
         }
@@ -234,7 +239,7 @@ pub fn batch_indices(n: usize, batch: usize, seed: u64, step: usize) -> Vec<usiz
 
 /// Assembles a batch from `indices` with randomness from `rng`.
 pub fn assemble(
-    data: &[Prepared],
+    data: &[LoadedSample],
     indices: &[usize],
     cfg: &Pi05Config,
     norm: &ModelNorm,

@@ -1,4 +1,4 @@
-//! Flow-DPO, the paper's ablation (§3.2.2, SPEC §4).
+//! Flow-DPO, the paper's ablation (§3.2.2, DESIGN.md §5.3).
 //!
 //! One step: `scenes_per_step` training scenes; `candidates` chunks each from the frozen BC policy
 //! (the preference data is the reference's, as in DPO; seeded per (seed, step) so a resumed run
@@ -14,19 +14,20 @@
 //! anchor loss, so the paper's failure mode — the margin grows because L_FM(a⁻) is inflated
 //! rather than L_FM(a⁺) lowered — shows in the `lfm.png` figure.
 
-use crate::bc::{append_jsonl, clip_grad_norm, optimizer_with, truncate_metrics};
 use crate::checkpoint::{self, PostState};
 use crate::config::layered;
-use crate::data::{BatchOptions, HostBatch, Prepared, assemble, batch_indices, load_split, step_rng};
+use crate::data::{BatchOptions, HostBatch, LoadedSample, assemble, batch_indices, load_split, step_rng};
 use crate::judge::{HttpJudge, Judge, JudgeCache, JudgeScene, SafetyJudge, Verdict};
+use crate::optim::{clip_grad_norm, optimizer_with};
 use crate::rollout::{
     Candidate, Exploration, FlowDraws, eval_json, evaluate_model, sample_group, score_candidates, surrogate,
 };
+use crate::runlog::{append_jsonl, truncate_metrics};
 use anyhow::{Context, Result, bail};
 use burn::module::Module;
 use burn::optim::GradientsParams;
 use burn::prelude::*;
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::ProgressBar;
 use pidrive_core::reward::RewardConfig;
 use pidrive_eval::EvalClip;
 use pidrive_model::Pi05;
@@ -226,12 +227,12 @@ pub struct DpoSummary {
 /// A judged preference: the scene's row in the step's batch, a⁺, a⁻.
 type Pair = (usize, Candidate, Candidate);
 
-struct Run {
+struct DpoTrainer {
     cfg: DpoConfig,
     model: Pi05,
     reference: Pi05,
     norm: ModelNorm,
-    train: Vec<Prepared>,
+    train: Vec<LoadedSample>,
     val: Vec<EvalClip>,
     device: Device,
     inner: Device,
@@ -240,7 +241,7 @@ struct Run {
     dir: PathBuf,
 }
 
-impl Run {
+impl DpoTrainer {
     fn scenes(&self, step: usize) -> Result<(Vec<usize>, HostBatch)> {
         let cfg = &self.cfg;
         let idx = batch_indices(self.train.len(), cfg.scenes_per_step, cfg.seed ^ 0x0064_706f, step);
@@ -391,10 +392,10 @@ impl Run {
         let lr = cfg.lr_at(step);
         self.model = optim.step(lr, self.model.clone(), grads);
         m.extend(values.iter().map(|(k, v)| (k.to_string(), *v)));
-        m.push(("loss".into(), loss_value));
-        m.push(("grad_norm".into(), gn));
-        m.push(("lr".into(), lr));
-        m.push(("update_scenes_per_s".into(), idx.len() as f64 / (t0.elapsed().as_secs_f64() - judge_s)));
+        m.push(("train/loss".into(), loss_value));
+        m.push(("train/grad_norm".into(), gn));
+        m.push(("train/lr".into(), lr));
+        m.push(("train/update_scenes_per_s".into(), idx.len() as f64 / (t0.elapsed().as_secs_f64() - judge_s)));
         Ok(m)
     }
 }
@@ -426,7 +427,7 @@ pub fn train(
         .into_iter()
         .map(|p| EvalClip { sample: p.sample, rgb: p.rgb })
         .collect();
-    let mut r = Run {
+    let mut r = DpoTrainer {
         cfg: cfg.clone(),
         model,
         reference,
@@ -457,10 +458,11 @@ pub fn train(
     std::fs::write(run.join("config.toml"), cfg.to_toml())?;
     std::fs::write(run.join("norm_stats.json"), serde_json::to_string_pretty(&r.norm)?)?;
     let end = stop_after.map_or(cfg.steps, |s| s.min(cfg.steps));
-    let bar = if show_progress { ProgressBar::new(cfg.steps as u64) } else { ProgressBar::hidden() };
-    bar.set_style(
-        ProgressStyle::with_template("dpo {bar:40} {pos}/{len} steps  margin {msg}  eta {eta}").expect("template"),
-    );
+    let bar = if show_progress {
+        crate::progress::bar(cfg.steps as u64, "dpo", "steps", "margin")
+    } else {
+        ProgressBar::hidden()
+    };
     bar.set_position(state.step as u64);
     let (mut pairs, mut skipped) = (0usize, 0usize);
     let toml_text = cfg.to_toml();

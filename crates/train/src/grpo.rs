@@ -1,4 +1,4 @@
-//! Flow-GRPO post-training (paper §3.2.1, SPEC §4).
+//! Flow-GRPO post-training (paper §3.2.1, DESIGN.md §5.2).
 //!
 //! One step:
 //! 1. `scenes_per_step` training scenes (seeded order, as BC); `group_size` candidates each from
@@ -20,19 +20,20 @@
 //! `--resume` continues exactly. A non-finite reward, ratio or loss stops the run and keeps the
 //! last good checkpoint.
 
-use crate::bc::{append_jsonl, clip_grad_norm, optimizer_with, truncate_metrics};
 use crate::checkpoint::{self, PostState};
 use crate::config::layered;
-use crate::data::{BatchOptions, HostBatch, Prepared, assemble, batch_indices, load_split, step_rng};
+use crate::data::{BatchOptions, HostBatch, LoadedSample, assemble, batch_indices, load_split, step_rng};
+use crate::optim::{clip_grad_norm, optimizer_with};
 use crate::rollout::{
     Exploration, FlowDraws, clipped_objective, eval_json, evaluate_model, group_advantages, sample_group,
     score_candidates, surrogate,
 };
+use crate::runlog::{append_jsonl, truncate_metrics};
 use anyhow::{Context, Result, bail};
 use burn::module::Module;
 use burn::optim::GradientsParams;
 use burn::prelude::*;
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::ProgressBar;
 use pidrive_core::reward::RewardConfig;
 use pidrive_eval::EvalClip;
 use pidrive_model::Pi05;
@@ -262,7 +263,7 @@ impl StepMetrics {
 }
 
 /// The models and data of a run.
-pub struct Trainer {
+pub struct GrpoTrainer {
     pub cfg: GrpoConfig,
     /// The trained policy (autodiff device).
     pub model: Pi05,
@@ -270,13 +271,13 @@ pub struct Trainer {
     /// model, so the KL is exactly zero at the reference).
     pub reference: Pi05,
     pub norm: ModelNorm,
-    pub train: Vec<Prepared>,
+    pub train: Vec<LoadedSample>,
     pub val: Vec<EvalClip>,
     pub device: Device,
     pub inner: Device,
 }
 
-impl Trainer {
+impl GrpoTrainer {
     pub fn new(cfg: &GrpoConfig) -> Result<Self> {
         let inner = crate::config::single_device(&cfg.device).map_err(anyhow::Error::msg)?;
         let device = inner.clone().autodiff();
@@ -438,14 +439,14 @@ impl Trainer {
             loss_last = loss_value;
         }
         let update_s = t1.elapsed().as_secs_f64();
-        m.push("kl", kl_first);
-        m.push("clip_frac", clip_sum / cfg.epochs as f64);
-        m.push("max_abs_log_ratio", ratio_dev);
-        m.push("loss", loss_last);
-        m.push("grad_norm", gn_sum / cfg.epochs as f64);
-        m.push("lr", lr);
-        m.push("rollout_scenes_per_s", s as f64 / rollout_s);
-        m.push("update_scenes_per_s", s as f64 / update_s);
+        m.push("grpo/kl", kl_first);
+        m.push("grpo/clip_frac", clip_sum / cfg.epochs as f64);
+        m.push("grpo/max_abs_log_ratio", ratio_dev);
+        m.push("train/loss", loss_last);
+        m.push("train/grad_norm", gn_sum / cfg.epochs as f64);
+        m.push("train/lr", lr);
+        m.push("train/rollout_scenes_per_s", s as f64 / rollout_s);
+        m.push("train/update_scenes_per_s", s as f64 / update_s);
         Ok(m)
     }
 
@@ -465,7 +466,7 @@ pub fn train(
 ) -> Result<GrpoSummary> {
     let started = Instant::now();
     std::fs::create_dir_all(run)?;
-    let mut trainer = Trainer::new(cfg)?;
+    let mut trainer = GrpoTrainer::new(cfg)?;
     let mut optim = optimizer_with(cfg.beta1, cfg.beta2, cfg.weight_decay);
     let mut state = PostState { step: 0, best_score: None, best_step: None };
     let metrics = run.join("metrics.jsonl");
@@ -482,10 +483,11 @@ pub fn train(
     std::fs::write(run.join("norm_stats.json"), serde_json::to_string_pretty(&trainer.norm)?)?;
 
     let end = stop_after.map_or(cfg.steps, |s| s.min(cfg.steps));
-    let bar = if show_progress { ProgressBar::new(cfg.steps as u64) } else { ProgressBar::hidden() };
-    bar.set_style(
-        ProgressStyle::with_template("grpo {bar:40} {pos}/{len} steps  reward {msg}  eta {eta}").expect("template"),
-    );
+    let bar = if show_progress {
+        crate::progress::bar(cfg.steps as u64, "grpo", "steps", "reward")
+    } else {
+        ProgressBar::hidden()
+    };
     bar.set_position(state.step as u64);
     let mut last_reward = f64::NAN;
     let toml_text = cfg.to_toml();

@@ -3,7 +3,7 @@
 //! flow-loss surrogate shared by GRPO and DPO), `dpo` (the Flow-DPO ablation) and `judge`
 //! (its preference judges and their on-disk cache), `checkpoint` (atomic checkpoints, exact resume, policy
 //! loading), `vision` (pre-training the vision tower on scene labels), `ema` (the moving average
-//! of the trained weights).
+//! of the trained weights), `progress` (bars on a terminal, plain lines in a log).
 pub mod bc;
 pub mod checkpoint;
 pub mod config;
@@ -11,8 +11,13 @@ pub mod data;
 pub mod dpo;
 pub mod ema;
 pub mod grpo;
+pub mod init;
 pub mod judge;
+pub mod optim;
+pub mod progress;
 pub mod rollout;
+pub mod runlog;
+pub mod scene;
 pub mod vision;
 
 pub use config::TrainConfig;

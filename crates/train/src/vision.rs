@@ -18,110 +18,29 @@
 //! labels yet): their route is the realised path, so there the lane labels are the ego's own
 //! future and the lead is always absent — use a pre-trained SigLIP (`init_checkpoint`) instead.
 
-use crate::bc::{append_jsonl, clip_grad_norm, initial_model, optimizer_with, truncate_metrics};
 use crate::checkpoint::{self, TrainState};
 use crate::config::{TrainConfig, layered, warmup_cosine};
-use crate::data::{Prepared, batch_indices, load_split, push_chw};
+use crate::data::{LoadedSample, batch_indices, load_split, push_chw};
+use crate::init::initial_model;
+use crate::optim::{clip_grad_norm, optimizer_with};
+use crate::runlog::{TrainSummary, append_jsonl, truncate_metrics};
+use crate::scene::{N_LABELS, SCENE_LABELS, SceneStats, load_head, save_head, scene_head, scene_labels};
 use anyhow::{Context, Result};
 use burn::module::Module;
 use burn::optim::GradientsParams;
 use burn::prelude::*;
-use indicatif::{ProgressBar, ProgressStyle};
-use pidrive_core::geometry::Vec2;
-use pidrive_core::sample::Sample;
+use indicatif::ProgressBar;
+use pidrive_model::Pi05;
 use pidrive_model::nn::Linear;
 use pidrive_model::policy::ModelNorm;
-use pidrive_model::{Pi05, Weights};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-/// The regression targets, in this order.
-pub const SCENE_LABELS: [&str; N_LABELS] = [
-    "lane_y_10m",
-    "lane_y_20m",
-    "lane_y_30m",
-    "lane_y_40m",
-    "lane_y_60m",
-    "lead_present",
-    "lead_distance_m",
-    "lead_decel_mps2",
-];
-
-/// How many scene labels there are.
-pub const N_LABELS: usize = 8;
-
-/// An agent (of any kind) counts as the lead when its centre is within this lateral distance of
-/// the lane's centre line and 0–`LEAD_RANGE_M` ahead along it.
-const LEAD_LATERAL_M: f64 = 2.0;
-/// Farther leads (and none) read as this distance.
-pub const LEAD_RANGE_M: f64 = 80.0;
-
-/// What the camera sees and the state does not: the lane centre's lateral offset (m, left
-/// positive) at 10, 20, 30, 40 and 60 m of arc ahead of the point nearest the ego, whether an
-/// agent is in the lane ahead at t0 (0/1), the nearest one's distance along the lane (capped
-/// at `LEAD_RANGE_M`), and how hard it is braking over the first second (m/s², 0 when it is not
-/// or there is none: in the synthetic world a braking car's lit brake lamps show it). The lane
-/// is `lane_reference`, else the route; `None` when neither has two points.
-pub fn scene_labels(sample: &Sample) -> Option<[f32; N_LABELS]> {
-    let scene = &sample.scene;
-    let lane = scene.lane_reference.as_ref().filter(|l| l.points.len() >= 2).unwrap_or(&scene.route);
-    if lane.points.len() < 2 {
-        return None;
-    }
-    let s0 = lane.project(Vec2::new(0.0, 0.0)).s_m;
-    let mut out = [0.0f32; N_LABELS];
-    for (o, ahead) in out.iter_mut().zip([10.0, 20.0, 30.0, 40.0, 60.0]) {
-        *o = lane.point_at(s0 + ahead).0.y as f32;
-    }
-    let lead = scene
-        .agents
-        .iter()
-        .filter_map(|a| {
-            let p = a.pose_at(0.0);
-            let proj = lane.project(p.position());
-            let ahead = proj.s_m - s0;
-            (ahead > 0.0 && ahead <= LEAD_RANGE_M && proj.d_m.abs() < LEAD_LATERAL_M).then_some((ahead, a))
-        })
-        .min_by(|a, b| a.0.total_cmp(&b.0));
-    out[5] = lead.is_some() as u8 as f32;
-    out[6] = lead.map_or(LEAD_RANGE_M, |l| l.0) as f32;
-    out[7] = lead.map_or(0.0, |(_, a)| {
-        // Mean speeds over [0, 0.5] and [0.5, 1] s; their difference over 0.5 s.
-        let speed = |t0: f64, t1: f64| a.pose_at(t1).position().dist(a.pose_at(t0).position()) / (t1 - t0);
-        ((speed(0.0, 0.5) - speed(0.5, 1.0)) / 0.5).max(0.0)
-    }) as f32;
-    Some(out)
-}
-
-/// Per-label mean and standard deviation over the train split (the loss is on standardised labels).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct SceneStats {
-    pub names: Vec<String>,
-    pub mean: Vec<f64>,
-    pub std: Vec<f64>,
-}
-
-impl SceneStats {
-    pub fn fit(labels: &[[f32; N_LABELS]]) -> Result<Self> {
-        anyhow::ensure!(labels.len() >= 2, "scene statistics need at least two labelled samples");
-        let n = labels.len() as f64;
-        let mean: Vec<f64> = (0..N_LABELS).map(|j| labels.iter().map(|l| l[j] as f64).sum::<f64>() / n).collect();
-        let std = (0..N_LABELS)
-            .map(|j| (labels.iter().map(|l| (l[j] as f64 - mean[j]).powi(2)).sum::<f64>() / n).sqrt().max(1e-3))
-            .collect();
-        Ok(Self { names: SCENE_LABELS.iter().map(|s| s.to_string()).collect(), mean, std })
-    }
-
-    pub fn standardise(&self, l: &[f32; N_LABELS]) -> [f32; N_LABELS] {
-        std::array::from_fn(|j| ((l[j] as f64 - self.mean[j]) / self.std[j]) as f32)
-    }
-}
-
 /// `pidrive train vision`'s configuration (preset → TOML file → `--set`, saved with every checkpoint).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct VisionConfig {
+pub struct VisionPretrainConfig {
     /// Model preset; the whole model is written, only the tower and projector train.
     pub preset: String,
     pub data: PathBuf,
@@ -151,7 +70,7 @@ pub struct VisionConfig {
     pub device: String,
 }
 
-impl VisionConfig {
+impl VisionPretrainConfig {
     pub fn preset(name: &str) -> Result<Self, String> {
         let bc = TrainConfig::preset(name)?;
         let base = Self {
@@ -251,23 +170,8 @@ pub fn constant_share(tokens: Tensor<3>) -> Tensor<1> {
     mean.square().sum() / tokens.square().mean_dim(0).sum().add_scalar(1e-12)
 }
 
-/// A fresh linear head `[d_in] → [N_LABELS]` (seeded; its parameter ids are its own).
-pub fn scene_head(seed: u64, d_in: usize, device: &Device) -> Result<Linear> {
-    Ok(Linear::new(&Weights::random(seed ^ 0x5ce7e, device).root().pp("scene_head"), d_in, N_LABELS, true)?)
-}
-
-/// Writes a scene head into a checkpoint directory (`scene_head.bpk`, for resume).
-pub fn save_head(head: &Linear, dir: &Path) -> Result<()> {
-    head.clone().save_file(dir.join("scene_head.bpk")).map_err(|e| anyhow::anyhow!("saving the scene head: {e:?}"))
-}
-
-/// Loads a checkpoint's scene head into `head` (same shape).
-pub fn load_head(head: Linear, dir: &Path) -> Result<Linear> {
-    head.try_load_file(dir.join("scene_head.bpk")).map_err(|e| anyhow::anyhow!("loading the scene head: {e:?}"))
-}
-
 /// The images of `indices`, `[B, 3, S, S]` in [−1, 1].
-fn images(data: &[Prepared], indices: &[usize], size: usize, device: &Device) -> Tensor<4> {
+fn images(data: &[LoadedSample], indices: &[usize], size: usize, device: &Device) -> Tensor<4> {
     let mut out = Vec::with_capacity(indices.len() * 3 * size * size);
     for &i in indices {
         push_chw(&data[i].rgb, &mut out);
@@ -286,7 +190,7 @@ fn labelled(
     split: &str,
     size: usize,
     limit: Option<usize>,
-) -> Result<(Vec<Prepared>, Vec<[f32; N_LABELS]>)> {
+) -> Result<(Vec<LoadedSample>, Vec<[f32; N_LABELS]>)> {
     let mut data = load_split(dir, split, size, limit)?;
     let mut labels = Vec::with_capacity(data.len());
     data.retain(|p| match scene_labels(&p.sample) {
@@ -303,9 +207,9 @@ fn labelled(
 /// Validation loss (mean squared error on standardised labels) and R² per label.
 fn evaluate(
     p: &ScenePretrainer,
-    data: &[Prepared],
+    data: &[LoadedSample],
     labels: &[[f32; N_LABELS]],
-    cfg: &VisionConfig,
+    cfg: &VisionPretrainConfig,
     device: &Device,
 ) -> (f64, [f64; N_LABELS]) {
     let size = p.model.cfg.vision.image_size;
@@ -337,12 +241,12 @@ pub fn model_path(run: &Path) -> Result<PathBuf> {
 
 /// Runs (or resumes) vision pre-training into `run`; `stop_after` ends early (tests).
 pub fn train(
-    cfg: &VisionConfig,
+    cfg: &VisionPretrainConfig,
     run: &Path,
     resume: bool,
     stop_after: Option<usize>,
     show_progress: bool,
-) -> Result<crate::bc::TrainSummary> {
+) -> Result<TrainSummary> {
     let started = Instant::now();
     std::fs::create_dir_all(run)?;
     let device = crate::config::single_device(&cfg.device).map_err(anyhow::Error::msg)?.autodiff();
@@ -375,10 +279,11 @@ pub fn train(
     std::fs::write(run.join("scene_stats.json"), serde_json::to_string_pretty(&stats)?)?;
 
     let end = stop_after.map_or(cfg.steps, |s| s.min(cfg.steps));
-    let bar = if show_progress { ProgressBar::new(cfg.steps as u64) } else { ProgressBar::hidden() };
-    bar.set_style(
-        ProgressStyle::with_template("vision {bar:40} {pos}/{len} steps  loss {msg}  eta {eta}").expect("template"),
-    );
+    let bar = if show_progress {
+        crate::progress::bar(cfg.steps as u64, "vision", "steps", "loss")
+    } else {
+        ProgressBar::hidden()
+    };
     bar.set_position(state.step as u64);
     let mut last_loss = f64::NAN;
     for step in state.step..end {
@@ -404,7 +309,7 @@ pub fn train(
         let sps = idx.len() as f64 / t.elapsed().as_secs_f64();
         append_jsonl(
             &metrics,
-            &serde_json::json!({"step": state.step, "train/loss": loss_value, "train/constant_share": share_value, "lr": lr, "grad_norm": grad_norm, "samples_per_s": sps}),
+            &serde_json::json!({"step": state.step, "train/loss": loss_value, "train/constant_share": share_value, "train/lr": lr, "train/grad_norm": grad_norm, "train/samples_per_s": sps}),
         )?;
         bar.set_position(state.step as u64);
         bar.set_message(format!("{loss_value:.4}"));
@@ -432,7 +337,7 @@ pub fn train(
         }
     }
     bar.finish();
-    Ok(crate::bc::TrainSummary {
+    Ok(TrainSummary {
         steps: state.step,
         final_train_loss: last_loss,
         best_eval_loss: state.best_eval_loss,

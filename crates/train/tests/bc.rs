@@ -55,18 +55,39 @@ fn two_steps_then_resume_to_four_equals_four_straight() {
     resume_is_exact(&[]);
 }
 
-/// The same with the from-scratch options: the meta-action loss and a frozen vision tower (full
-/// fine-tune, so freezing is what keeps SigLIP fixed), two flow draws per sample, the tower's
-/// own learning rate, the scene-label loss (its head resumes too), and two data-parallel
-/// replicas with colour-jittered images, and the weight average (exported, and resumed from
-/// its own record).
+// The same with each of the from-scratch options, one test each: the meta-action loss and a
+// frozen vision tower (full fine-tune, so freezing is what keeps SigLIP fixed), two flow draws per
+// sample, the tower's own learning rate, the scene-label loss (its head resumes too), two
+// data-parallel replicas with colour-jittered images, and the weight average (exported, and
+// resumed from its own record).
+
 #[test]
-fn resume_is_exact_with_the_meta_loss_frozen_vision_and_flow_draws() {
+fn resume_is_exact_with_the_meta_loss_and_frozen_vision() {
     resume_is_exact(&["finetune=\"full\"", "meta_loss_weight=0.5", "freeze_vision=true"]);
+}
+
+#[test]
+fn resume_is_exact_with_flow_draws_and_random_state_tokens() {
     resume_is_exact(&["flow_draws=2", "state_token_init=\"random\""]);
+}
+
+#[test]
+fn resume_is_exact_with_the_towers_own_learning_rate() {
     resume_is_exact(&["finetune=\"full\"", "vision_lr_scale=0.1"]);
+}
+
+#[test]
+fn resume_is_exact_with_the_scene_loss() {
     resume_is_exact(&["finetune=\"full\"", "freeze_vision=true", "scene_loss_weight=0.5"]);
+}
+
+#[test]
+fn resume_is_exact_with_two_replicas_and_colour_jitter() {
     resume_is_exact(&["data_parallel=2", "color_jitter=true"]);
+}
+
+#[test]
+fn resume_is_exact_with_the_weight_average() {
     resume_is_exact(&["ema_decay=0.9"]);
 }
 
@@ -134,7 +155,7 @@ fn a_pretrained_checkpoint_initialises_everything_but_the_action_projections() {
     let mut cfg = config(&data);
     cfg.init_checkpoint = Some(path);
     cfg.finetune = "full".into();
-    let model = pidrive_train::bc::initial_model(&cfg, &device).unwrap();
+    let model = pidrive_train::init::initial_model(&cfg, &device).unwrap();
     assert_eq!(model.action_in_proj.weight.dims(), [2, cfg.model_config().action_expert.width]);
     assert_eq!(model.action_out_proj.weight.dims(), [cfg.model_config().action_expert.width, 2]);
     let same = |a: Tensor<2>, b: Tensor<2>| (a - b).abs().max().into_scalar::<f32>() == 0.0;
@@ -150,7 +171,7 @@ fn a_frozen_vision_tower_stays_at_its_init_while_the_projector_trains() {
     dataset(&data);
     let cfg = config_with(&data, &["finetune=\"full\"", "freeze_vision=true"]);
     let device = burn::prelude::Device::flex();
-    let init = pidrive_train::bc::initial_model(&cfg, &device).unwrap();
+    let init = pidrive_train::init::initial_model(&cfg, &device).unwrap();
     let run = tmp.path().join("run");
     train(&cfg, &run, false, None, false).unwrap();
     let trained = load_policy(&run, &device).unwrap().model;
@@ -180,7 +201,7 @@ fn vision_lr_scale_scales_the_towers_first_step_and_nothing_else() {
     let step = |scale: &str| {
         let sets = ["finetune=\"full\"", "steps=1", "meta_loss_weight=1.0", &format!("vision_lr_scale={scale}")];
         let cfg = config_with(&data, &sets);
-        let init = pidrive_train::bc::initial_model(&cfg, &device).unwrap();
+        let init = pidrive_train::init::initial_model(&cfg, &device).unwrap();
         let run = tmp.path().join(format!("run-{scale}"));
         train(&cfg, &run, false, None, false).unwrap();
         let after = load_policy(&run, &device).unwrap().model;

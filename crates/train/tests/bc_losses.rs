@@ -141,15 +141,14 @@ fn the_scene_loss_regresses_the_labels_from_the_backbone_and_never_trains_the_ex
     let b = batch(&m, tmp.path());
     let losses = batch_loss(&m, &b, 1, false, (1.5, 1.0), &mut step_rng(0, 4, 0), &device).unwrap();
     let prefix_out = losses.prefix_out.expect("one draw keeps the prefix outputs");
-    let head = pidrive_train::vision::scene_head(0, m.cfg.paligemma.width, &device).unwrap();
+    let head = pidrive_train::scene::scene_head(0, m.cfg.paligemma.width, &device).unwrap();
     // With a zero head the loss is the mean square of the targets.
     let zero = pidrive_model::nn::Linear {
         weight: burn::module::Param::from_tensor(head.weight.val().zeros_like()),
         bias: None,
         lora: None,
     };
-    let labels: Vec<f32> =
-        (0..b.batch_size() * pidrive_train::vision::N_LABELS).map(|i| (i % 5) as f32 - 2.0).collect();
+    let labels: Vec<f32> = (0..b.batch_size() * pidrive_train::scene::N_LABELS).map(|i| (i % 5) as f32 - 2.0).collect();
     let want = labels.iter().map(|v| v * v).sum::<f32>() / labels.len() as f32;
     let at_zero = pidrive_train::bc::scene_loss(&zero, prefix_out.clone(), &b, &labels, &device).into_scalar::<f32>();
     assert!((at_zero - want).abs() < 1e-5, "{at_zero} vs {want}");
@@ -209,7 +208,7 @@ fn color_jitter_changes_only_the_colours_and_is_identity_at_unit_factors() {
 
 #[test]
 fn the_curvature_weight_reweights_the_flow_loss_channels_and_keeps_its_scale() {
-    use pidrive_train::bc::{batch_loss_weighted, flow_mean};
+    use pidrive_train::bc::{batch_loss_weighted, channel_weighted_mean};
     use pidrive_train::config::TrainConfig;
     let (_tmp, device, model, b) = model_and_batch();
     let rng = || rand_chacha::ChaCha8Rng::seed_from_u64(11);
@@ -225,9 +224,9 @@ fn the_curvature_weight_reweights_the_flow_loss_channels_and_keeps_its_scale() {
     let channel =
         |c: usize| values.iter().skip(c).step_by(2).map(|&x| x as f64).sum::<f64>() / (values.len() / 2) as f64;
     let (accel, curvature) = (channel(0), channel(1));
-    let weighted = flow_mean(per.clone(), Some(&[0.4, 1.6])).into_scalar::<f32>() as f64;
+    let weighted = channel_weighted_mean(per.clone(), Some(&[0.4, 1.6])).into_scalar::<f32>() as f64;
     assert!((weighted - (0.4 * accel + 1.6 * curvature) / 2.0).abs() < 1e-5 * weighted.abs().max(1.0));
-    assert_eq!(flow_mean(per.clone(), None).into_scalar::<f32>(), per.mean().into_scalar::<f32>());
+    assert_eq!(channel_weighted_mean(per.clone(), None).into_scalar::<f32>(), per.mean().into_scalar::<f32>());
     // Through the batch loss, on one draw and on several (the cached-prefix path).
     for draws in [1, 2] {
         let plain = batch_loss_weighted(&model, &b, draws, false, (1.5, 1.0), None, &mut rng(), &device).unwrap();

@@ -59,7 +59,7 @@ fn safety_judged_dpo_logs_every_diagnostic_and_the_anchor_switches_on() {
         assert!((first["dpo/loss"].as_f64().unwrap() - std::f64::consts::LN_2).abs() < 1e-6);
         assert!(first["lfm/pos_policy"] == first["lfm/pos_ref"]);
         // The anchor enters the loss only when λ > 0.
-        let loss_minus_dpo = first["loss"].as_f64().unwrap() - first["dpo/loss"].as_f64().unwrap();
+        let loss_minus_dpo = first["train/loss"].as_f64().unwrap() - first["dpo/loss"].as_f64().unwrap();
         let anchor = first["anchor/loss"].as_f64().unwrap();
         let want = lambda.parse::<f64>().unwrap() * anchor;
         assert!(

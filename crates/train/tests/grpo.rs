@@ -4,7 +4,7 @@ use burn::prelude::*;
 use pidrive_model::prompt::BuiltinVocab;
 use pidrive_train::checkpoint::latest;
 use pidrive_train::data::{BatchOptions, assemble, step_rng};
-use pidrive_train::grpo::{GrpoConfig, Trainer, train};
+use pidrive_train::grpo::{GrpoConfig, GrpoTrainer, train};
 use pidrive_train::rollout::{FlowDraws, surrogate};
 use std::path::Path;
 
@@ -22,7 +22,7 @@ fn config(data: &Path, init: &Path, extra: &[&str]) -> GrpoConfig {
 fn at_the_old_policy_the_ratio_is_exactly_one_and_at_the_reference_the_kl_is_zero() {
     let tmp = tempfile::tempdir().unwrap();
     let (data, bc) = fixture(tmp.path());
-    let trainer = Trainer::new(&config(&data, &bc, &[])).unwrap();
+    let trainer = GrpoTrainer::new(&config(&data, &bc, &[])).unwrap();
     let opts = BatchOptions::plain((1.5, 1.0));
     let host = assemble(
         &trainer.train,
@@ -97,10 +97,10 @@ fn two_steps_then_resume_to_four_equals_four_straight_and_every_term_is_logged()
         "reward/cmd",
         "reward/ref",
         "reward/total",
-        "kl",
-        "clip_frac",
-        "grad_norm",
-        "lr",
+        "grpo/kl",
+        "grpo/clip_frac",
+        "train/grad_norm",
+        "train/lr",
         "rollout_scenes_per_s",
         "update_scenes_per_s",
     ];
@@ -114,7 +114,7 @@ fn two_steps_then_resume_to_four_equals_four_straight_and_every_term_is_logged()
         rows.iter().filter(|r| r.get("eval/ade").is_some()).map(|r| r["step"].as_u64().unwrap()).collect();
     assert_eq!(evals, vec![0, 2, 4]);
     // The run moved the policy: the KL is positive after the first update.
-    assert!(rows.iter().filter(|r| r["step"].as_u64() > Some(1)).any(|r| r["kl"].as_f64().unwrap_or(0.0) > 0.0));
+    assert!(rows.iter().filter(|r| r["step"].as_u64() > Some(1)).any(|r| r["grpo/kl"].as_f64().unwrap_or(0.0) > 0.0));
     // A GRPO checkpoint loads as a policy.
     pidrive_train::checkpoint::load_policy(&split, &Device::flex()).unwrap();
 }

@@ -10,7 +10,8 @@ use pidrive_core::scene::{AgentKind, AgentTrack};
 use pidrive_sim::{Camera, SynthConfig, synthesize};
 use pidrive_train::TrainConfig;
 use pidrive_train::checkpoint::latest;
-use pidrive_train::vision::{LEAD_RANGE_M, VisionConfig, model_path, scene_labels, train};
+use pidrive_train::scene::{LEAD_RANGE_M, scene_labels};
+use pidrive_train::vision::{VisionPretrainConfig, model_path, train};
 use std::path::Path;
 
 fn agent(x: f64, y: f64) -> AgentTrack {
@@ -55,14 +56,14 @@ fn a_bad_config_is_an_error_not_a_panic() {
     let dir = tempfile::tempdir().unwrap();
     let file = dir.path().join("v.toml");
     std::fs::write(&file, "preset = \"nope\"\n").unwrap();
-    assert!(VisionConfig::resolve("tiny", Some(&file), &[]).is_err());
-    assert!(VisionConfig::resolve("tiny", None, &["nope=1".into()]).unwrap_err().contains("unknown key"));
-    assert!(VisionConfig::resolve("tiny", None, &["center_weight=-1".into()]).is_err());
+    assert!(VisionPretrainConfig::resolve("tiny", Some(&file), &[]).is_err());
+    assert!(VisionPretrainConfig::resolve("tiny", None, &["nope=1".into()]).unwrap_err().contains("unknown key"));
+    assert!(VisionPretrainConfig::resolve("tiny", None, &["center_weight=-1".into()]).is_err());
 }
 
-fn config(data: &Path) -> VisionConfig {
+fn config(data: &Path) -> VisionPretrainConfig {
     let sets = [format!("data=\"{}\"", data.display()), "save_every=1".into()];
-    VisionConfig::resolve("debug", None, &sets).unwrap()
+    VisionPretrainConfig::resolve("debug", None, &sets).unwrap()
 }
 
 fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
@@ -92,10 +93,10 @@ fn resume_is_exact_and_bc_starts_from_the_pretrained_tower() {
     let device = Device::flex();
     let mut bc = TrainConfig::resolve("debug", None, &[format!("data=\"{}\"", data.display())]).unwrap();
     bc.finetune = "full".into();
-    let scratch = pidrive_train::bc::initial_model(&bc, &device).unwrap();
+    let scratch = pidrive_train::init::initial_model(&bc, &device).unwrap();
     bc.init_checkpoint = Some(model_path(&straight).unwrap());
     bc.freeze_vision = true;
-    let started = pidrive_train::bc::initial_model(&bc, &device).unwrap();
+    let started = pidrive_train::init::initial_model(&bc, &device).unwrap();
     // The checkpoint BC starts from (the latest; `best/` may be an earlier one).
     let written = model_path(&straight).unwrap();
     let trained = pidrive_train::checkpoint::load_policy(written.parent().unwrap(), &device).unwrap().model;

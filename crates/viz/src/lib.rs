@@ -1,5 +1,5 @@
-//! Pictures: the clip preview (camera frame beside a top-down view). Fonts are read from the
-//! system's DejaVu Sans (Debian `fonts-dejavu-core`), registered once for plotters' `ab_glyph`.
+//! Pictures: the clip preview (camera frame beside a top-down view). The font is DejaVu Sans,
+//! embedded by the `dejavu` crate and registered once for plotters' `ab_glyph`.
 
 use pidrive_core::geometry::{Pose2, Vec2};
 use pidrive_core::sample::Sample;
@@ -10,7 +10,7 @@ use std::sync::OnceLock;
 
 #[derive(Debug, thiserror::Error)]
 pub enum VizError {
-    #[error("no font: {0} (HINT: apt-get install fonts-dejavu-core, or set PIDRIVE_FONT to a .ttf file)")]
+    #[error("no font: {0} (unset PIDRIVE_FONT to use the embedded DejaVu Sans)")]
     Font(String),
     #[error("decoding the camera frame: {0}")]
     Png(String),
@@ -20,26 +20,20 @@ pub enum VizError {
     NoData { path: String, keys: String },
 }
 
-const FONT_CANDIDATES: [&str; 3] = [
-    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
-    "/usr/share/fonts/dejavu/DejaVuSans.ttf",
-    "/usr/share/fonts/TTF/DejaVuSans.ttf",
-];
-
-/// Registers the sans-serif font once.
+/// Registers the sans-serif font once: DejaVu Sans, embedded in the binary by the `dejavu` crate
+/// (no system font is read). `PIDRIVE_FONT` names a .ttf file to use instead.
 pub fn ensure_font() -> Result<(), VizError> {
     static FONT: OnceLock<Result<(), String>> = OnceLock::new();
     FONT.get_or_init(|| {
-        let mut candidates: Vec<String> = std::env::var("PIDRIVE_FONT").into_iter().collect();
-        candidates.extend(FONT_CANDIDATES.iter().map(|s| s.to_string()));
-        for path in &candidates {
-            if let Ok(bytes) = std::fs::read(path) {
-                let leaked: &'static [u8] = Box::leak(bytes.into_boxed_slice());
-                return plotters::style::register_font("sans-serif", FontStyle::Normal, leaked)
-                    .map_err(|_| format!("{path} is not a usable font"));
+        let (bytes, name): (&'static [u8], String) = match std::env::var("PIDRIVE_FONT") {
+            Ok(path) => {
+                let bytes = std::fs::read(&path).map_err(|e| format!("PIDRIVE_FONT={path}: {e}"))?;
+                (Box::leak(bytes.into_boxed_slice()), path)
             }
-        }
-        Err(format!("none of {candidates:?} exists"))
+            Err(_) => (dejavu::sans::regular(), "the embedded DejaVu Sans".to_string()),
+        };
+        plotters::style::register_font("sans-serif", FontStyle::Normal, bytes)
+            .map_err(|_| format!("{name} is not a usable font"))
     })
     .clone()
     .map_err(VizError::Font)
@@ -92,7 +86,7 @@ fn square_extent(
 }
 
 /// Top-down coordinates: lateral to the right of the picture is −y; forward is up.
-fn td(p: Vec2) -> (f64, f64) {
+fn top_down(p: Vec2) -> (f64, f64) {
     (-p.y, p.x)
 }
 
@@ -121,7 +115,7 @@ pub fn preview(sample: &Sample, out: &Path) -> Result<(), VizError> {
     left.draw(&element).map_err(|e| draw_err(e.to_string()))?;
 
     // Extent: the future and history, with margins.
-    let pts: Vec<(f64, f64)> = sample.history.iter().chain(&sample.future).map(|p| td(p.position())).collect();
+    let pts: Vec<(f64, f64)> = sample.history.iter().chain(&sample.future).map(|p| top_down(p.position())).collect();
     let (xr, yr) = square_extent(&pts, 15.0, (-20.0, 20.0, -25.0, 30.0));
     let xr_span = xr.end - xr.start;
     let mut chart = ChartBuilder::on(&right)
@@ -142,14 +136,14 @@ pub fn preview(sample: &Sample, out: &Path) -> Result<(), VizError> {
     match &sample.scene.drivable_area {
         DrivableArea::Polygons { polygons } => {
             for poly in polygons {
-                let p: Vec<(f64, f64)> = poly.points.iter().map(|v| td(*v)).collect();
+                let p: Vec<(f64, f64)> = poly.points.iter().map(|v| top_down(*v)).collect();
                 chart
                     .draw_series(std::iter::once(Polygon::new(p, road.filled())))
                     .map_err(|e| draw_err(e.to_string()))?;
             }
         }
         DrivableArea::Corridor { centreline, half_width_m, .. } => {
-            let p: Vec<(f64, f64)> = centreline.points.iter().map(|v| td(*v)).collect();
+            let p: Vec<(f64, f64)> = centreline.points.iter().map(|v| top_down(*v)).collect();
             let stroke = ((*half_width_m * 2.0) * panel as f64 / xr_span) as u32;
             chart
                 .draw_series(std::iter::once(PathElement::new(p, road.stroke_width(stroke.max(1)))))
@@ -157,13 +151,13 @@ pub fn preview(sample: &Sample, out: &Path) -> Result<(), VizError> {
         }
     }
     if let Some(lane) = &sample.scene.lane_reference {
-        let p: Vec<(f64, f64)> = lane.points.iter().map(|v| td(*v)).collect();
+        let p: Vec<(f64, f64)> = lane.points.iter().map(|v| top_down(*v)).collect();
         chart
             .draw_series(std::iter::once(PathElement::new(p, RGBColor(150, 150, 150).stroke_width(1))))
             .map_err(|e| draw_err(e.to_string()))?
             .label("lane reference");
     }
-    let route: Vec<(f64, f64)> = sample.scene.route.points.iter().map(|v| td(*v)).collect();
+    let route: Vec<(f64, f64)> = sample.scene.route.points.iter().map(|v| top_down(*v)).collect();
     chart
         .draw_series(std::iter::once(PathElement::new(route, RGBColor(120, 120, 220).stroke_width(2))))
         .map_err(|e| draw_err(e.to_string()))?
@@ -176,10 +170,10 @@ pub fn preview(sample: &Sample, out: &Path) -> Result<(), VizError> {
             length_m: l,
             width_m: w,
         };
-        b.corners().iter().map(|c| td(*c)).collect()
+        b.corners().iter().map(|c| top_down(*c)).collect()
     };
     for agent in &sample.scene.agents {
-        let trail: Vec<(f64, f64)> = agent.poses.iter().map(|p| td(p.position())).collect();
+        let trail: Vec<(f64, f64)> = agent.poses.iter().map(|p| top_down(p.position())).collect();
         chart
             .draw_series(std::iter::once(PathElement::new(trail, RGBColor(230, 150, 120).stroke_width(1))))
             .map_err(|e| draw_err(e.to_string()))?;
@@ -191,18 +185,18 @@ pub fn preview(sample: &Sample, out: &Path) -> Result<(), VizError> {
             .map_err(|e| draw_err(e.to_string()))?;
     }
     let ego = sample.scene.ego.footprint(Pose2::default());
-    let ego_box: Vec<(f64, f64)> = ego.corners().iter().map(|c| td(*c)).collect();
+    let ego_box: Vec<(f64, f64)> = ego.corners().iter().map(|c| top_down(*c)).collect();
     chart
         .draw_series(std::iter::once(Polygon::new(ego_box, RGBColor(40, 40, 40).filled())))
         .map_err(|e| draw_err(e.to_string()))?;
-    let history: Vec<(f64, f64)> = sample.history.iter().map(|p| td(p.position())).collect();
+    let history: Vec<(f64, f64)> = sample.history.iter().map(|p| top_down(p.position())).collect();
     chart
         .draw_series(std::iter::once(PathElement::new(history, BLUE.stroke_width(3))))
         .map_err(|e| draw_err(e.to_string()))?
         .label("history 1.6 s")
         .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLUE));
     let mut future: Vec<(f64, f64)> = vec![(0.0, 0.0)];
-    future.extend(sample.future.iter().map(|p| td(p.position())));
+    future.extend(sample.future.iter().map(|p| top_down(p.position())));
     chart
         .draw_series(std::iter::once(PathElement::new(future, GREEN.stroke_width(3))))
         .map_err(|e| draw_err(e.to_string()))?
@@ -339,9 +333,9 @@ pub fn plot_paths(
     let draw_err = |e: String| VizError::Draw { path: shown.clone(), message: e };
     let root = BitMapBackend::new(out, (720, 720)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| draw_err(e.to_string()))?;
-    let mut pts: Vec<(f64, f64)> = sample.future.iter().map(|p| td(p.position())).collect();
+    let mut pts: Vec<(f64, f64)> = sample.future.iter().map(|p| top_down(p.position())).collect();
     for (_, t, _) in preds {
-        pts.extend(t.iter().map(|p| td(p.position())));
+        pts.extend(t.iter().map(|p| top_down(p.position())));
     }
     let (xr, yr) = square_extent(&pts, 8.0, (-10.0, 10.0, -10.0, 20.0));
     let mut chart = ChartBuilder::on(&root)
@@ -360,14 +354,14 @@ pub fn plot_paths(
         .map_err(|e| draw_err(e.to_string()))?;
     if let DrivableArea::Polygons { polygons } = &sample.scene.drivable_area {
         for poly in polygons {
-            let p: Vec<(f64, f64)> = poly.points.iter().map(|v| td(*v)).collect();
+            let p: Vec<(f64, f64)> = poly.points.iter().map(|v| top_down(*v)).collect();
             chart
                 .draw_series(std::iter::once(Polygon::new(p, RGBColor(215, 215, 215).filled())))
                 .map_err(|e| draw_err(e.to_string()))?;
         }
     }
     let mut gt = vec![(0.0, 0.0)];
-    gt.extend(sample.future.iter().map(|p| td(p.position())));
+    gt.extend(sample.future.iter().map(|p| top_down(p.position())));
     chart
         .draw_series(std::iter::once(PathElement::new(gt, BLACK.stroke_width(4))))
         .map_err(|e| draw_err(e.to_string()))?
@@ -385,7 +379,7 @@ pub fn plot_paths(
     for (i, (name, traj, ade)) in preds.iter().enumerate() {
         let c = palette[i % palette.len()];
         let mut line = vec![(0.0, 0.0)];
-        line.extend(traj.iter().map(|p| td(p.position())));
+        line.extend(traj.iter().map(|p| top_down(p.position())));
         chart
             .draw_series(std::iter::once(PathElement::new(line, c.stroke_width(2))))
             .map_err(|e| draw_err(e.to_string()))?
@@ -403,8 +397,27 @@ pub fn plot_paths(
     Ok(())
 }
 
-/// The value of `key` in a metrics JSON line, and the line's step.
+/// Metric keys as trainers write them, beside the bare names older runs' `metrics.jsonl` used:
+/// a figure asked for the new key reads the old one where the new one is absent.
+pub const LEGACY_METRIC_KEYS: [(&str, &str); 9] = [
+    ("train/lr", "lr"),
+    ("train/grad_norm", "grad_norm"),
+    ("train/samples_per_s", "samples_per_s"),
+    ("train/loss", "loss"),
+    ("train/rollout_scenes_per_s", "rollout_scenes_per_s"),
+    ("train/update_scenes_per_s", "update_scenes_per_s"),
+    ("grpo/kl", "kl"),
+    ("grpo/clip_frac", "clip_frac"),
+    ("grpo/max_abs_log_ratio", "max_abs_log_ratio"),
+];
+
+/// The value of `key` (or of its legacy name) in a metrics JSON line, and the line's step.
 fn metric_value(line: &str, key: &str) -> Option<(f64, f64)> {
+    let legacy = LEGACY_METRIC_KEYS.iter().find(|(new, _)| *new == key).map(|(_, old)| *old);
+    metric_value_exact(line, key).or_else(|| legacy.and_then(|old| metric_value_exact(line, old)))
+}
+
+fn metric_value_exact(line: &str, key: &str) -> Option<(f64, f64)> {
     let field = |name: &str| -> Option<f64> {
         let pos = line.find(&format!("\"{name}\":"))?;
         let rest = &line[pos + name.len() + 3..];
@@ -549,7 +562,7 @@ pub fn render_candidates(sample: &Sample, candidates: &[Vec<Pose2>], out: &Path)
         }
     }
 
-    let pts: Vec<(f64, f64)> = candidates.iter().flatten().map(|p| td(p.position())).collect();
+    let pts: Vec<(f64, f64)> = candidates.iter().flatten().map(|p| top_down(p.position())).collect();
     let (xr, yr) = square_extent(&pts, 10.0, (-20.0, 20.0, -10.0, 40.0));
     let mut chart = ChartBuilder::on(&right)
         .margin(8)
@@ -560,7 +573,7 @@ pub fn render_candidates(sample: &Sample, candidates: &[Vec<Pose2>], out: &Path)
     chart.configure_mesh().light_line_style(WHITE).draw().map_err(|e| draw_err(e.to_string()))?;
     if let DrivableArea::Polygons { polygons } = &sample.scene.drivable_area {
         for poly in polygons {
-            let p: Vec<(f64, f64)> = poly.points.iter().map(|v| td(*v)).collect();
+            let p: Vec<(f64, f64)> = poly.points.iter().map(|v| top_down(*v)).collect();
             chart
                 .draw_series(std::iter::once(Polygon::new(p, RGBColor(205, 205, 205).filled())))
                 .map_err(|e| draw_err(e.to_string()))?;
@@ -573,7 +586,7 @@ pub fn render_candidates(sample: &Sample, candidates: &[Vec<Pose2>], out: &Path)
             length_m: agent.length_m,
             width_m: agent.width_m,
         };
-        let corners: Vec<(f64, f64)> = b.corners().iter().map(|c| td(*c)).collect();
+        let corners: Vec<(f64, f64)> = b.corners().iter().map(|c| top_down(*c)).collect();
         chart
             .draw_series(std::iter::once(Polygon::new(corners, RGBColor(90, 90, 90).filled())))
             .map_err(|e| draw_err(e.to_string()))?;
@@ -581,7 +594,7 @@ pub fn render_candidates(sample: &Sample, candidates: &[Vec<Pose2>], out: &Path)
     for (i, traj) in candidates.iter().enumerate() {
         let colour = CANDIDATE_COLOURS[i % CANDIDATE_COLOURS.len()];
         let mut p: Vec<(f64, f64)> = vec![(0.0, 0.0)];
-        p.extend(traj.iter().map(|q| td(q.position())));
+        p.extend(traj.iter().map(|q| top_down(q.position())));
         let end = *p.last().expect("non-empty");
         chart
             .draw_series(std::iter::once(PathElement::new(p, colour.stroke_width(2))))
@@ -638,7 +651,7 @@ pub fn animate(
         left.draw(&element).map_err(|e| draw_err(e.to_string()))?;
         // Top-down, heading up: coordinates relative to the ego, rotated so it drives up.
         let origin = Pose2::new(f.ego.centre.x, f.ego.centre.y, f.ego.heading);
-        let local = |p: Vec2| td(origin.inverse_transform_point(p));
+        let local = |p: Vec2| top_down(origin.inverse_transform_point(p));
         let mut chart = ChartBuilder::on(&right)
             .margin(6)
             .build_cartesian_2d(-35.0..35.0, -20.0..50.0)

@@ -1,0 +1,112 @@
+//! Scene labels: what a front camera shows and the ego state does not, computed from a sample's
+//! scene context — the lane's lateral offset ahead, the lead's presence, distance and braking —
+//! with their train-split statistics and the linear head that regresses them. The vision
+//! pre-training stage (`vision`) trains the tower on them; BC's optional scene loss
+//! (`scene_loss_weight`) trains the backbone on them.
+
+use anyhow::Result;
+use burn::module::Module;
+use burn::prelude::*;
+use pidrive_core::geometry::Vec2;
+use pidrive_core::sample::Sample;
+use pidrive_model::Weights;
+use pidrive_model::nn::Linear;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// The regression targets, in this order.
+pub const SCENE_LABELS: [&str; N_LABELS] = [
+    "lane_y_10m",
+    "lane_y_20m",
+    "lane_y_30m",
+    "lane_y_40m",
+    "lane_y_60m",
+    "lead_present",
+    "lead_distance_m",
+    "lead_decel_mps2",
+];
+
+/// How many scene labels there are.
+pub const N_LABELS: usize = 8;
+
+/// An agent (of any kind) counts as the lead when its centre is within this lateral distance of
+/// the lane's centre line and 0–`LEAD_RANGE_M` ahead along it.
+const LEAD_LATERAL_M: f64 = 2.0;
+/// Farther leads (and none) read as this distance.
+pub const LEAD_RANGE_M: f64 = 80.0;
+
+/// What the camera sees and the state does not: the lane centre's lateral offset (m, left
+/// positive) at 10, 20, 30, 40 and 60 m of arc ahead of the point nearest the ego, whether an
+/// agent is in the lane ahead at t0 (0/1), the nearest one's distance along the lane (capped
+/// at `LEAD_RANGE_M`), and how hard it is braking over the first second (m/s², 0 when it is not
+/// or there is none: in the synthetic world a braking car's lit brake lamps show it). The lane
+/// is `lane_reference`, else the route; `None` when neither has two points.
+pub fn scene_labels(sample: &Sample) -> Option<[f32; N_LABELS]> {
+    let scene = &sample.scene;
+    let lane = scene.lane_reference.as_ref().filter(|l| l.points.len() >= 2).unwrap_or(&scene.route);
+    if lane.points.len() < 2 {
+        return None;
+    }
+    let s0 = lane.project(Vec2::new(0.0, 0.0)).s_m;
+    let mut out = [0.0f32; N_LABELS];
+    for (o, ahead) in out.iter_mut().zip([10.0, 20.0, 30.0, 40.0, 60.0]) {
+        *o = lane.point_at(s0 + ahead).0.y as f32;
+    }
+    let lead = scene
+        .agents
+        .iter()
+        .filter_map(|a| {
+            let p = a.pose_at(0.0);
+            let proj = lane.project(p.position());
+            let ahead = proj.s_m - s0;
+            (ahead > 0.0 && ahead <= LEAD_RANGE_M && proj.d_m.abs() < LEAD_LATERAL_M).then_some((ahead, a))
+        })
+        .min_by(|a, b| a.0.total_cmp(&b.0));
+    out[5] = lead.is_some() as u8 as f32;
+    out[6] = lead.map_or(LEAD_RANGE_M, |l| l.0) as f32;
+    out[7] = lead.map_or(0.0, |(_, a)| {
+        // Mean speeds over [0, 0.5] and [0.5, 1] s; their difference over 0.5 s.
+        let speed = |t0: f64, t1: f64| a.pose_at(t1).position().dist(a.pose_at(t0).position()) / (t1 - t0);
+        ((speed(0.0, 0.5) - speed(0.5, 1.0)) / 0.5).max(0.0)
+    }) as f32;
+    Some(out)
+}
+
+/// Per-label mean and standard deviation over the train split (the loss is on standardised labels).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SceneStats {
+    pub names: Vec<String>,
+    pub mean: Vec<f64>,
+    pub std: Vec<f64>,
+}
+
+impl SceneStats {
+    pub fn fit(labels: &[[f32; N_LABELS]]) -> Result<Self> {
+        anyhow::ensure!(labels.len() >= 2, "scene statistics need at least two labelled samples");
+        let n = labels.len() as f64;
+        let mean: Vec<f64> = (0..N_LABELS).map(|j| labels.iter().map(|l| l[j] as f64).sum::<f64>() / n).collect();
+        let std = (0..N_LABELS)
+            .map(|j| (labels.iter().map(|l| (l[j] as f64 - mean[j]).powi(2)).sum::<f64>() / n).sqrt().max(1e-3))
+            .collect();
+        Ok(Self { names: SCENE_LABELS.iter().map(|s| s.to_string()).collect(), mean, std })
+    }
+
+    pub fn standardise(&self, l: &[f32; N_LABELS]) -> [f32; N_LABELS] {
+        std::array::from_fn(|j| ((l[j] as f64 - self.mean[j]) / self.std[j]) as f32)
+    }
+}
+
+/// A fresh linear head `[d_in] → [N_LABELS]` (seeded; its parameter ids are its own).
+pub fn scene_head(seed: u64, d_in: usize, device: &Device) -> Result<Linear> {
+    Ok(Linear::new(&Weights::random(seed ^ 0x5ce7e, device).root().pp("scene_head"), d_in, N_LABELS, true)?)
+}
+
+/// Writes a scene head into a checkpoint directory (`scene_head.bpk`, for resume).
+pub fn save_head(head: &Linear, dir: &Path) -> Result<()> {
+    head.clone().save_file(dir.join("scene_head.bpk")).map_err(|e| anyhow::anyhow!("saving the scene head: {e:?}"))
+}
+
+/// Loads a checkpoint's scene head into `head` (same shape).
+pub fn load_head(head: Linear, dir: &Path) -> Result<Linear> {
+    head.try_load_file(dir.join("scene_head.bpk")).map_err(|e| anyhow::anyhow!("loading the scene head: {e:?}"))
+}
