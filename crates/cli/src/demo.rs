@@ -142,66 +142,168 @@ fn post_sets(bc: &Path, data: &Path, steps: usize, evals: usize, eval_scenes: us
     ]
 }
 
+/// A training stage of the demo: its run folder, its length and config, and the log lines that
+/// say whether it is reused or trained.
+struct Stage<'a> {
+    run: &'a Path,
+    steps: usize,
+    config_toml: String,
+    /// What a reused run is called ("the finished BC run").
+    reused: String,
+    /// What training it is ("behavior cloning, tiny preset, 60 steps").
+    training: String,
+}
+
+/// What running a stage did.
+struct StageRun {
+    /// Whether it trained (or resumed), rather than reusing a finished run.
+    trained: bool,
+    wall_s: f64,
+}
+
+impl Stage<'_> {
+    /// Reuses the run when it finished with the same config; otherwise trains it with `train`
+    /// (given whether to resume a stopped run).
+    fn run_or_reuse(&self, train: impl FnOnce(bool) -> Result<()>) -> Result<StageRun> {
+        let started = std::time::Instant::now();
+        let trained = !finished(self.run, self.steps, &self.config_toml)?;
+        if trained {
+            let resume = self.run.join("latest").exists();
+            eprintln!("[demo] {}{}", self.training, if resume { " (resuming)" } else { "" });
+            train(resume)?;
+        } else {
+            eprintln!("[demo] reusing {} in {}", self.reused, self.run.display());
+        }
+        Ok(StageRun { trained, wall_s: started.elapsed().as_secs_f64() })
+    }
+}
+
+/// The demo's runs, stage by stage.
+struct Runs {
+    data: PathBuf,
+    vision: StageRun,
+    bc: StageRun,
+    bc_figures: Vec<PathBuf>,
+    grpo: StageRun,
+    grpo_figures: Vec<PathBuf>,
+    dpo_wall_s: f64,
+    dpo_figures: Vec<(&'static str, Vec<PathBuf>)>,
+}
+
 pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
     let plan = DemoPlan::new(quick);
     std::fs::create_dir_all(out)?;
     let started = std::time::Instant::now();
-    let data = out.join("data");
-    if data_matches(&data, &plan, seed) {
-        eprintln!("[demo] reusing the data set in {}", data.display());
-    } else {
-        eprintln!("[demo] synthesising {} + {} + {} clips at {} px", plan.train, plan.val, plan.test, plan.image);
-        let cfg = pidrive_sim::SynthConfig {
-            camera: pidrive_sim::Camera::new(plan.image, plan.image, 70.0),
-            ..Default::default()
-        };
-        let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
-        crate::synth::run(
-            &data,
-            &[("train", plan.train), ("val", plan.val), ("test", plan.test)],
-            seed,
-            &cfg,
-            threads,
-            false,
-        )?;
-    }
+    let runs = train_stages(out, &plan, seed)?;
+    eprintln!("[demo] evaluating on the test split");
+    let args = eval_args(out, &runs.data, seed);
+    let report = crate::eval_cmd::run(&args)?;
+    // The same policies integrating their ODE from the prior's mean: one deterministic chunk per
+    // clip, without the spread a single draw pays for (DESIGN.md §6's protocol is the run above).
+    eprintln!("[demo] evaluating on the test split at noise scale 0 (deterministic)");
+    let det_args = crate::eval_cmd::EvalArgs {
+        out: out.join("eval_deterministic"),
+        noise_scale: DRIVE_NOISE_SCALE,
+        ..args.clone()
+    };
+    let det_report = crate::eval_cmd::run(&det_args)?;
+    eprintln!("[demo] closed-loop driving on {} routes (noise scale {DRIVE_NOISE_SCALE})", plan.drive_routes);
+    let drive_started = std::time::Instant::now();
+    let drive_report = crate::drive_cmd::run(&drive_args(out, &plan, &args.models, seed))?;
+    let drive_wall_s = drive_started.elapsed().as_secs_f64();
+    let mut json = serde_json::to_value(&report)?;
+    json["deterministic"] = serde_json::to_value(&det_report)?;
+    json["closed_loop"] = serde_json::to_value(&drive_report.closed_loop)?;
+    json["closed_loop_config"] = serde_json::to_value(&drive_report.config)?;
+    json["closed_loop_noise_scale"] = serde_json::to_value(drive_report.noise_scale)?;
+    std::fs::write(out.join("report.json"), serde_json::to_string_pretty(&json)?)?;
+    let md = report_markdown(out, &plan, quick, seed, &runs, started.elapsed().as_secs_f64(), drive_wall_s)?;
+    std::fs::write(out.join("REPORT.md"), &md)?;
+    println!("{md}");
+    Ok(())
+}
+
+/// Synthesis, vision pre-training, BC, GRPO and the two DPO variants, each reused when finished.
+fn train_stages(out: &Path, plan: &DemoPlan, seed: u64) -> Result<Runs> {
+    let data = synthesise_or_reuse(out, plan, seed)?;
     let data_arg = format!("data={:?}", data.display().to_string());
-    // Vision pre-training: SigLIP and the projector learn to read the lane ahead and the lead
-    // from the image (scene labels); a from-scratch tower trained by BC alone collapses to
-    // near-constant tokens (docs/results/bc-camera-2026-12-12.md, bc-vision-2026-12-13.md).
-    let vision = out.join("vision");
-    let vision_started = std::time::Instant::now();
-    let every = (plan.vision_steps / 4).max(1);
-    let vsets = vec![
-        data_arg.clone(),
+    let vision_dir = out.join("vision");
+    let vision = vision_stage(&vision_dir, plan, &data_arg, seed)?;
+    let bc_dir = out.join("bc");
+    if vision.trained && bc_dir.exists() {
+        // Trained from an older tower: stale, whatever its config says.
+        std::fs::remove_dir_all(&bc_dir)?;
+    }
+    let bc = bc_stage(&bc_dir, &vision_dir, plan, &data_arg, seed)?;
+    if bc.trained {
+        // Post-training started from an older BC policy is stale now.
+        for stale in ["grpo", "dpo", "dpo_anchored"] {
+            if out.join(stale).exists() {
+                std::fs::remove_dir_all(out.join(stale))?;
+            }
+        }
+    }
+    let bc_figures = pidrive_viz::plot_losses(&bc_dir.join("metrics.jsonl"), out)?;
+    let grpo_dir = out.join("grpo");
+    let grpo = grpo_stage(&grpo_dir, &bc_dir, &data, plan, seed)?;
+    let grpo_figures = crate::grpo_figures(&grpo_dir)?;
+    let dpo_started = std::time::Instant::now();
+    let mut dpo_figures = Vec::new();
+    for (name, lambda) in [("dpo", 0.0), ("dpo_anchored", DPO_ANCHOR)] {
+        let run = out.join(name);
+        dpo_stage(&run, name, lambda, &bc_dir, &data, plan, seed)?;
+        dpo_figures.push((name, crate::dpo_figures(&run)?));
+    }
+    let dpo_wall_s = dpo_started.elapsed().as_secs_f64();
+    Ok(Runs { data, vision, bc, bc_figures, grpo, grpo_figures, dpo_wall_s, dpo_figures })
+}
+
+/// The synthetic data set, reused when it has the plan's counts, seed, image size and world.
+fn synthesise_or_reuse(out: &Path, plan: &DemoPlan, seed: u64) -> Result<PathBuf> {
+    let data = out.join("data");
+    if data_matches(&data, plan, seed) {
+        eprintln!("[demo] reusing the data set in {}", data.display());
+        return Ok(data);
+    }
+    eprintln!("[demo] synthesising {} + {} + {} clips at {} px", plan.train, plan.val, plan.test, plan.image);
+    let cfg = pidrive_sim::SynthConfig {
+        camera: pidrive_sim::Camera::new(plan.image, plan.image, 70.0),
+        ..Default::default()
+    };
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let counts = [("train", plan.train), ("val", plan.val), ("test", plan.test)];
+    crate::synth::run(&data, &counts, seed, &cfg, threads, false)?;
+    Ok(data)
+}
+
+/// Vision pre-training: SigLIP and the projector learn to read the lane ahead and the lead from
+/// the image (scene labels); a from-scratch tower trained by BC alone collapses to near-constant
+/// tokens (docs/results/bc-camera-2026-12-12.md, bc-vision-2026-12-13.md).
+fn vision_stage(run: &Path, plan: &DemoPlan, data_arg: &str, seed: u64) -> Result<StageRun> {
+    let sets = vec![
+        data_arg.to_string(),
         format!("seed={seed}"),
         format!("steps={}", plan.vision_steps),
         format!("batch_size={}", plan.vision_batch),
         format!("warmup_steps={}", (plan.vision_steps / 10).max(1)),
-        format!("eval_every={every}"),
+        format!("eval_every={}", (plan.vision_steps / 4).max(1)),
         format!("save_every={}", (plan.vision_steps / 2).max(1)),
     ];
-    let vcfg =
-        pidrive_train::vision::VisionPretrainConfig::resolve("tiny", None, &vsets).map_err(anyhow::Error::msg)?;
-    let vision_fresh = !finished(&vision, plan.vision_steps, &vcfg.to_toml())?;
-    if vision_fresh {
-        let resume = vision.join("latest").exists();
-        eprintln!(
-            "[demo] vision pre-training on scene labels, {} steps × {}{}",
-            plan.vision_steps,
-            plan.vision_batch,
-            if resume { " (resuming)" } else { "" }
-        );
-        pidrive_train::vision::train(&vcfg, &vision, resume, None, true)?;
-    } else {
-        eprintln!("[demo] reusing the finished vision pre-training in {}", vision.display());
-    }
-    let vision_wall = vision_started.elapsed().as_secs_f64();
+    let cfg = pidrive_train::vision::VisionPretrainConfig::resolve("tiny", None, &sets).map_err(anyhow::Error::msg)?;
+    let stage = Stage {
+        run,
+        steps: plan.vision_steps,
+        config_toml: cfg.to_toml(),
+        reused: "the finished vision pre-training".into(),
+        training: format!("vision pre-training on scene labels, {} steps × {}", plan.vision_steps, plan.vision_batch),
+    };
+    stage.run_or_reuse(|resume| pidrive_train::vision::train(&cfg, run, resume, None, true).map(drop))
+}
 
-    let bc = out.join("bc");
-    let bc_started = std::time::Instant::now();
+/// Behavior cloning from the pre-trained tower.
+fn bc_stage(run: &Path, vision: &Path, plan: &DemoPlan, data_arg: &str, seed: u64) -> Result<StageRun> {
     let sets = vec![
-        data_arg,
+        data_arg.to_string(),
         format!("steps={}", plan.bc_steps),
         format!("batch_size={}", plan.bc_batch),
         format!("seed={seed}"),
@@ -217,86 +319,70 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
         // prompt token regressing the same labels) makes the backbone gather what the image
         // shows, so the policy drives partly from the camera (bc-vision-2026-12-13.md).
         "freeze_vision=true".into(),
-        format!("init_checkpoint={:?}", pidrive_train::vision::model_path(&vision)?.display().to_string()),
+        format!("init_checkpoint={:?}", pidrive_train::vision::model_path(vision)?.display().to_string()),
         "scene_loss_weight=1.0".into(),
     ];
     let cfg = pidrive_train::TrainConfig::resolve("tiny", None, &sets).map_err(anyhow::Error::msg)?;
-    if vision_fresh && bc.exists() {
-        // Trained from an older tower: stale, whatever its config says.
-        std::fs::remove_dir_all(&bc)?;
-    }
-    if finished(&bc, plan.bc_steps, &cfg.to_toml())? {
-        eprintln!("[demo] reusing the finished BC run in {}", bc.display());
-    } else {
-        let resume = bc.join("latest").exists();
-        eprintln!(
-            "[demo] behavior cloning, tiny preset, {} steps{}",
-            plan.bc_steps,
-            if resume { " (resuming)" } else { "" }
-        );
-        pidrive_train::bc::train(&cfg, &bc, resume, None, true)?;
-        // Post-training started from an older BC policy is stale now.
-        for stale in ["grpo", "dpo", "dpo_anchored"] {
-            if out.join(stale).exists() {
-                std::fs::remove_dir_all(out.join(stale))?;
-            }
-        }
-    }
-    let bc_wall = bc_started.elapsed().as_secs_f64();
-    let figures = pidrive_viz::plot_losses(&bc.join("metrics.jsonl"), out)?;
+    let stage = Stage {
+        run,
+        steps: plan.bc_steps,
+        config_toml: cfg.to_toml(),
+        reused: "the finished BC run".into(),
+        training: format!("behavior cloning, tiny preset, {} steps", plan.bc_steps),
+    };
+    stage.run_or_reuse(|resume| pidrive_train::bc::train(&cfg, run, resume, None, true).map(drop))
+}
 
-    let grpo = out.join("grpo");
-    let grpo_started = std::time::Instant::now();
-    let sets = post_sets(&bc, &data, plan.grpo_steps, 4, plan.val, seed);
+/// Flow-GRPO from the BC checkpoint.
+fn grpo_stage(run: &Path, bc: &Path, data: &Path, plan: &DemoPlan, seed: u64) -> Result<StageRun> {
+    let sets = post_sets(bc, data, plan.grpo_steps, 4, plan.val, seed);
     let cfg = pidrive_train::grpo::GrpoConfig::resolve(None, &sets).map_err(anyhow::Error::msg)?;
-    if finished(&grpo, plan.grpo_steps, &cfg.to_toml())? {
-        eprintln!("[demo] reusing the finished GRPO run in {}", grpo.display());
-    } else {
-        let resume = grpo.join("latest").exists();
-        eprintln!(
-            "[demo] Flow-GRPO from the BC checkpoint, {} steps of {} scenes × {} candidates{}",
-            plan.grpo_steps,
-            cfg.scenes_per_step,
-            cfg.group_size,
-            if resume { " (resuming)" } else { "" }
-        );
-        pidrive_train::grpo::train(&cfg, &grpo, resume, None, true)?;
-    }
-    let grpo_wall = grpo_started.elapsed().as_secs_f64();
-    let grpo_figures = crate::grpo_figures(&grpo)?;
+    let stage = Stage {
+        run,
+        steps: plan.grpo_steps,
+        config_toml: cfg.to_toml(),
+        reused: "the finished GRPO run".into(),
+        training: format!(
+            "Flow-GRPO from the BC checkpoint, {} steps of {} scenes × {} candidates",
+            plan.grpo_steps, cfg.scenes_per_step, cfg.group_size
+        ),
+    };
+    stage.run_or_reuse(|resume| pidrive_train::grpo::train(&cfg, run, resume, None, true).map(drop))
+}
 
-    let dpo_started = std::time::Instant::now();
-    let mut dpo_figures = Vec::new();
-    for (name, lambda) in [("dpo", 0.0), ("dpo_anchored", DPO_ANCHOR)] {
-        let run = out.join(name);
-        let mut sets = post_sets(&bc, &data, plan.dpo_steps, 2, plan.val, seed);
-        sets.push(format!("anchor_lambda={lambda:?}"));
-        let cfg = pidrive_train::dpo::DpoConfig::resolve(None, &sets).map_err(anyhow::Error::msg)?;
-        if finished(&run, plan.dpo_steps, &cfg.to_toml())? {
-            eprintln!("[demo] reusing the finished {name} run in {}", run.display());
-        } else {
-            let resume = run.join("latest").exists();
-            eprintln!(
-                "[demo] Flow-DPO ({name}: λ = {lambda}), safety judge, {} steps{}",
-                plan.dpo_steps,
-                if resume { " (resuming)" } else { "" }
-            );
-            pidrive_train::dpo::train(&cfg, &run, resume, None, true)?;
-        }
-        dpo_figures.push((name, crate::dpo_figures(&run)?));
-    }
-    let dpo_wall = dpo_started.elapsed().as_secs_f64();
-    eprintln!("[demo] evaluating on the test split");
-    let args = crate::eval_cmd::EvalArgs {
+/// One Flow-DPO variant (`lambda`: the imitation anchor's weight) from the BC checkpoint.
+fn dpo_stage(
+    run: &Path,
+    name: &str,
+    lambda: f64,
+    bc: &Path,
+    data: &Path,
+    plan: &DemoPlan,
+    seed: u64,
+) -> Result<StageRun> {
+    let mut sets = post_sets(bc, data, plan.dpo_steps, 2, plan.val, seed);
+    sets.push(format!("anchor_lambda={lambda:?}"));
+    let cfg = pidrive_train::dpo::DpoConfig::resolve(None, &sets).map_err(anyhow::Error::msg)?;
+    let stage = Stage {
+        run,
+        steps: plan.dpo_steps,
+        config_toml: cfg.to_toml(),
+        reused: format!("the finished {name} run"),
+        training: format!("Flow-DPO ({name}: λ = {lambda}), safety judge, {} steps", plan.dpo_steps),
+    };
+    stage.run_or_reuse(|resume| pidrive_train::dpo::train(&cfg, run, resume, None, true).map(drop))
+}
+
+/// The open-loop evaluation of every trained model on the test split, at noise scale 1.
+fn eval_args(out: &Path, data: &Path, seed: u64) -> crate::eval_cmd::EvalArgs {
+    crate::eval_cmd::EvalArgs {
         device: pidrive_model::DeviceSpec::Cpu,
-        data: data.clone(),
+        data: data.to_path_buf(),
         split: "test".into(),
-        models: vec![
-            format!("bc={}", bc.display()),
-            format!("grpo={}", grpo.display()),
-            format!("dpo={}", out.join("dpo").display()),
-            format!("dpo_anchored={}", out.join("dpo_anchored").display()),
-        ],
+        models: ["bc", "grpo", "dpo", "dpo_anchored"]
+            .iter()
+            .map(|name| format!("{name}={}", out.join(name).display()))
+            .collect(),
         out: out.join("eval"),
         seed,
         samples: 1,
@@ -306,22 +392,15 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
         save_trajectories: false,
         batch: 16,
         noise_scale: 1.0,
-    };
-    let report = crate::eval_cmd::run(&args)?;
-    // The same policies integrating their ODE from the prior's mean: one deterministic chunk per
-    // clip, without the spread a single draw pays for (DESIGN.md §6's protocol is the run above).
-    eprintln!("[demo] evaluating on the test split at noise scale 0 (deterministic)");
-    let det_args = crate::eval_cmd::EvalArgs {
-        out: out.join("eval_deterministic"),
-        noise_scale: DRIVE_NOISE_SCALE,
-        ..args.clone()
-    };
-    let det_report = crate::eval_cmd::run(&det_args)?;
-    eprintln!("[demo] closed-loop driving on {} routes (noise scale {DRIVE_NOISE_SCALE})", plan.drive_routes);
-    let drive_args = crate::drive_cmd::DriveArgs {
+    }
+}
+
+/// Closed-loop driving of `models` on the plan's routes, deterministically.
+fn drive_args(out: &Path, plan: &DemoPlan, models: &[String], seed: u64) -> crate::drive_cmd::DriveArgs {
+    crate::drive_cmd::DriveArgs {
         blank_camera: false,
         device: pidrive_model::DeviceSpec::Cpu,
-        models: args.models.clone(),
+        models: models.to_vec(),
         routes: plan.drive_routes,
         seed,
         rate: 10.0,
@@ -329,21 +408,49 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
         animate: 2,
         out: out.join("drive"),
         noise_scale: DRIVE_NOISE_SCALE,
-    };
-    let drive_started = std::time::Instant::now();
-    let drive_report = crate::drive_cmd::run(&drive_args)?;
-    let drive_wall = drive_started.elapsed().as_secs_f64();
-    let mut json = serde_json::to_value(&report)?;
-    json["deterministic"] = serde_json::to_value(&det_report)?;
-    json["closed_loop"] = serde_json::to_value(&drive_report.closed_loop)?;
-    json["closed_loop_config"] = serde_json::to_value(&drive_report.config)?;
-    json["closed_loop_noise_scale"] = serde_json::to_value(drive_report.noise_scale)?;
-    std::fs::write(out.join("report.json"), serde_json::to_string_pretty(&json)?)?;
-    // The report: both tables, all figures (paths relative to OUT).
+    }
+}
+
+/// `OUT/REPORT.md`: what ran and how long, both open-loop tables, the closed loop and every figure
+/// (paths relative to OUT).
+fn report_markdown(
+    out: &Path,
+    plan: &DemoPlan,
+    quick: bool,
+    seed: u64,
+    runs: &Runs,
+    total_s: f64,
+    drive_wall_s: f64,
+) -> Result<String> {
     let eval_md = std::fs::read_to_string(out.join("eval/REPORT.md"))?.replace("](figure2_", "](eval/figure2_");
     let det_md = std::fs::read_to_string(out.join("eval_deterministic/REPORT.md"))?
         .replace("](figure2_", "](eval_deterministic/figure2_");
-    let mut md = format!(
+    let mut md = report_header(plan, quick, seed, runs, total_s);
+    md.push_str(&eval_md);
+    md.push_str("\n## The same models, deterministic (noise scale 0)\n\n");
+    md.push_str(&det_md);
+    let drive_md = std::fs::read_to_string(out.join("drive/REPORT.md"))?;
+    md.push_str(&format!(
+        "\n**Closed loop** ({:.1} min): {drive_md}\nAnimations (camera beside top-down): {}\n",
+        drive_wall_s / 60.0,
+        animation_links(&out.join("drive"))?
+    ));
+    md.push_str("\n**Figure 1: BC flow-matching loss**\n\n");
+    push_figures(&mut md, &runs.bc_figures, "", "")?;
+    md.push_str("\n**GRPO: rollout reward terms, KL to BC and clip fraction, validation curves**\n\n");
+    push_figures(&mut md, &runs.grpo_figures, "grpo ", "grpo/")?;
+    for (run, figs) in &runs.dpo_figures {
+        md.push_str(&format!(
+            "\n**{run}: L_FM(a⁺), L_FM(a⁻) under policy and reference, margin, anchor; validation**\n\n"
+        ));
+        push_figures(&mut md, figs, &format!("{run} "), &format!("{run}/"))?;
+    }
+    Ok(md)
+}
+
+/// The report's first paragraphs: the command, the stage times and the recipe.
+fn report_header(plan: &DemoPlan, quick: bool, seed: u64, runs: &Runs, total_s: f64) -> String {
+    format!(
         "# π-Drive demo report\n\nCommand: `pidrive demo{}` · {} · total wall time {:.1} min (vision pre-training \
          {:.1} min, BC stage {:.1} min, GRPO {:.1} min, DPO {:.1} min) on {} cores.\n\n\
          Data: the embedded synthetic world, {} train / {} val / {} test clips at {} px (seed {seed}). \
@@ -356,18 +463,12 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
          built-in safety judge, naive (`dpo`, λ = 0) and with the imitation anchor (`dpo_anchored`, \
          λ = {DPO_ANCHOR}). Post-trained rows are each run's best-by-validation-reward checkpoint.\n\n",
         if quick { " --quick" } else { "" },
-        std::process::Command::new("date")
-            .arg("-u")
-            .arg("+%F %TZ")
-            .output()
-            .ok()
-            .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
-            .unwrap_or_default(),
-        started.elapsed().as_secs_f64() / 60.0,
-        vision_wall / 60.0,
-        bc_wall / 60.0,
-        grpo_wall / 60.0,
-        dpo_wall / 60.0,
+        utc_now(),
+        total_s / 60.0,
+        runs.vision.wall_s / 60.0,
+        runs.bc.wall_s / 60.0,
+        runs.grpo.wall_s / 60.0,
+        runs.dpo_wall_s / 60.0,
         std::thread::available_parallelism().map_or(1, |n| n.get()),
         plan.train,
         plan.val,
@@ -381,45 +482,36 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
         if plan.bc_ema_decay > 0.0 { format!("{}", plan.bc_ema_decay) } else { "off".into() },
         plan.grpo_steps,
         plan.dpo_steps
-    );
-    md.push_str(&eval_md);
-    md.push_str("\n## The same models, deterministic (noise scale 0)\n\n");
-    md.push_str(&det_md);
-    let drive_md = std::fs::read_to_string(out.join("drive/REPORT.md"))?;
-    md.push_str(&format!(
-        "\n**Closed loop** ({:.1} min): {drive_md}\nAnimations (camera beside top-down): {}\n",
-        drive_wall / 60.0,
-        std::fs::read_dir(out.join("drive"))?
-            .filter_map(|e| e.ok())
-            .map(|e| e.file_name().to_string_lossy().to_string())
-            .filter(|n| n.ends_with(".gif"))
-            .collect::<std::collections::BTreeSet<_>>()
-            .iter()
-            .map(|n| format!("[{n}](drive/{n})"))
-            .collect::<Vec<_>>()
-            .join(", ")
-    ));
-    md.push_str("\n**Figure 1: BC flow-matching loss**\n\n");
-    for f in &figures {
+    )
+}
+
+/// The date and time in UTC, as `date -u` prints it ("" where it cannot run).
+fn utc_now() -> String {
+    std::process::Command::new("date")
+        .arg("-u")
+        .arg("+%F %TZ")
+        .output()
+        .ok()
+        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+        .unwrap_or_default()
+}
+
+/// Links to the GIFs in the drive folder, sorted.
+fn animation_links(drive: &Path) -> Result<String> {
+    let names: std::collections::BTreeSet<String> = std::fs::read_dir(drive)?
+        .filter_map(|e| e.ok())
+        .map(|e| e.file_name().to_string_lossy().to_string())
+        .filter(|n| n.ends_with(".gif"))
+        .collect();
+    Ok(names.iter().map(|n| format!("[{n}](drive/{n})")).collect::<Vec<_>>().join(", "))
+}
+
+/// Appends an image line per figure: alt text `alt_prefix` + name, path `dir` + name.
+fn push_figures(md: &mut String, figures: &[PathBuf], alt_prefix: &str, dir: &str) -> Result<()> {
+    for f in figures {
         let name: PathBuf = f.file_name().context("figure name")?.into();
-        md.push_str(&format!("![{}]({})\n", name.display(), name.display()));
+        md.push_str(&format!("![{alt_prefix}{}]({dir}{})\n", name.display(), name.display()));
     }
-    md.push_str("\n**GRPO: rollout reward terms, KL to BC and clip fraction, validation curves**\n\n");
-    for f in &grpo_figures {
-        let name: PathBuf = f.file_name().context("figure name")?.into();
-        md.push_str(&format!("![grpo {}](grpo/{})\n", name.display(), name.display()));
-    }
-    for (run, figs) in &dpo_figures {
-        md.push_str(&format!(
-            "\n**{run}: L_FM(a⁺), L_FM(a⁻) under policy and reference, margin, anchor; validation**\n\n"
-        ));
-        for f in figs {
-            let name: PathBuf = f.file_name().context("figure name")?.into();
-            md.push_str(&format!("![{run} {}]({run}/{})\n", name.display(), name.display()));
-        }
-    }
-    std::fs::write(out.join("REPORT.md"), &md)?;
-    println!("{md}");
     Ok(())
 }
 

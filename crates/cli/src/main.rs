@@ -58,32 +58,7 @@ enum Command {
         seed: u64,
     },
     /// Synthesise the embedded default data set: train/val/test Parquet shards.
-    Synth {
-        #[arg(long)]
-        out: PathBuf,
-        #[arg(long, default_value_t = 2000)]
-        train: usize,
-        #[arg(long, default_value_t = 200)]
-        val: usize,
-        #[arg(long, default_value_t = 200)]
-        test: usize,
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        /// Camera image width and height in pixels.
-        #[arg(long, default_value_t = 224)]
-        width: u32,
-        #[arg(long, default_value_t = 224)]
-        height: u32,
-        /// Horizontal field of view, degrees.
-        #[arg(long, default_value_t = 70.0)]
-        fov: f64,
-        /// Worker threads (default: all cores).
-        #[arg(long)]
-        threads: Option<usize>,
-        /// Print the data set's statistics (also written to OUT/stats.json).
-        #[arg(long)]
-        stats: bool,
-    },
+    Synth(SynthArgs),
     /// Import a real data set into shards: `pai` (NVIDIA PhysicalAI-Autonomous-Vehicles).
     Import {
         #[command(subcommand)]
@@ -122,6 +97,34 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+}
+
+#[derive(clap::Args)]
+struct SynthArgs {
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, default_value_t = 2000)]
+    train: usize,
+    #[arg(long, default_value_t = 200)]
+    val: usize,
+    #[arg(long, default_value_t = 200)]
+    test: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Camera image width and height in pixels.
+    #[arg(long, default_value_t = 224)]
+    width: u32,
+    #[arg(long, default_value_t = 224)]
+    height: u32,
+    /// Horizontal field of view, degrees.
+    #[arg(long, default_value_t = 70.0)]
+    fov: f64,
+    /// Worker threads (default: all cores).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Print the data set's statistics (also written to OUT/stats.json).
+    #[arg(long)]
+    stats: bool,
 }
 
 #[derive(Subcommand)]
@@ -207,98 +210,9 @@ fn main() -> Result<()> {
     keep_freed_memory();
     match Cli::parse().command {
         Command::Demo { out, quick, seed } => demo::run(&out, quick, seed)?,
-        Command::Synth { out, train, val, test, seed, width, height, fov, threads, stats } => {
-            if width == 0 || height == 0 {
-                bail!("--width and --height must be positive");
-            }
-            let cfg =
-                pidrive_sim::SynthConfig { camera: pidrive_sim::Camera::new(width, height, fov), ..Default::default() };
-            let threads = threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-            let t = std::time::Instant::now();
-            let st = synth::run(&out, &[("train", train), ("val", val), ("test", test)], seed, &cfg, threads, stats)?;
-            let secs = t.elapsed().as_secs_f64();
-            println!(
-                "wrote {} clips to {} in {secs:.1} s ({:.0} clips/s)",
-                st.clips,
-                out.display(),
-                st.clips as f64 / secs
-            );
-        }
-        Command::Import { command: ImportCommand::Pai(args) } => {
-            let s = import_cmd::run(&args)?;
-            println!("{}", serde_json::to_string_pretty(&s)?);
-            println!(
-                "imported {} of {} planned clips ({} failed: {}/failures.jsonl; {} without local chunks) into {} \
-                 samples; {:.2} clips/s this run",
-                s.clips_imported,
-                s.clips_planned,
-                s.clips_failed,
-                args.out.display(),
-                s.clips_without_local_chunks,
-                s.samples,
-                s.clips_per_s
-            );
-        }
-        Command::Train { command: TrainCommand::Bc { preset, run: RunArgs { config, sets, out, resume } } } => {
-            let cfg =
-                pidrive_train::TrainConfig::resolve(&preset, config.as_deref(), &sets).map_err(anyhow::Error::msg)?;
-            let summary = pidrive_train::bc::train(&cfg, &out, resume, None, true)?;
-            pidrive_viz::plot_losses(&out.join("metrics.jsonl"), &out)?;
-            println!("{}", serde_json::to_string_pretty(&summary)?);
-        }
-        Command::Train { command: TrainCommand::Vision { preset, run: RunArgs { config, sets, out, resume } } } => {
-            let cfg = pidrive_train::vision::VisionPretrainConfig::resolve(&preset, config.as_deref(), &sets)
-                .map_err(anyhow::Error::msg)?;
-            let summary = pidrive_train::vision::train(&cfg, &out, resume, None, true)?;
-            pidrive_viz::plot_losses(&out.join("metrics.jsonl"), &out)?;
-            println!("{}", serde_json::to_string_pretty(&summary)?);
-            println!("model (BC's init_checkpoint): {}", pidrive_train::vision::model_path(&out)?.display());
-        }
-        Command::Train { command: TrainCommand::Grpo { init, data, run: RunArgs { config, sets, out, resume } } } => {
-            let mut all = vec![format!("init={}", toml_string(&init))];
-            if let Some(d) = data {
-                all.push(format!("data={}", toml_string(&d)));
-            }
-            all.extend(sets);
-            let cfg = pidrive_train::grpo::GrpoConfig::resolve(config.as_deref(), &all).map_err(anyhow::Error::msg)?;
-            let summary = pidrive_train::grpo::train(&cfg, &out, resume, None, true)?;
-            grpo_figures(&out)?;
-            println!("{}", serde_json::to_string_pretty(&summary)?);
-        }
-        Command::Train {
-            command:
-                TrainCommand::Dpo {
-                    init,
-                    judge,
-                    judge_url,
-                    judge_model,
-                    anchor,
-                    data,
-                    run: RunArgs { config, sets, out, resume },
-                },
-        } => {
-            let mut all = vec![format!("init={}", toml_string(&init))];
-            if let Some(j) = judge {
-                all.push(format!("judge={}", toml_quote(&j)));
-            }
-            if let Some(d) = data {
-                all.push(format!("data={}", toml_string(&d)));
-            }
-            if let Some(u) = judge_url {
-                all.push(format!("judge_url={}", toml_quote(&u)));
-            }
-            if let Some(m) = judge_model {
-                all.push(format!("judge_model={}", toml_quote(&m)));
-            }
-            if let Some(l) = anchor {
-                all.push(format!("anchor_lambda={l:?}"));
-            }
-            all.extend(sets);
-            let cfg = pidrive_train::dpo::DpoConfig::resolve(config.as_deref(), &all).map_err(anyhow::Error::msg)?;
-            let summary = pidrive_train::dpo::train(&cfg, &out, resume, None, true)?;
-            dpo_figures(&out)?;
-            println!("{}", serde_json::to_string_pretty(&summary)?);
-        }
+        Command::Synth(args) => synth_cmd(&args)?,
+        Command::Import { command: ImportCommand::Pai(args) } => import_pai(&args)?,
+        Command::Train { command } => train_cmd(command)?,
         Command::Drive(args) => {
             drive_cmd::run(&args)?;
             println!("{}", std::fs::read_to_string(args.out.join("REPORT.md"))?);
@@ -308,36 +222,141 @@ fn main() -> Result<()> {
             println!("{}", std::fs::read_to_string(args.out.join("REPORT.md"))?);
         }
         Command::Serve(args) => serve_cmd::run(&args)?,
-        Command::Plot { run } => {
-            let metrics = std::fs::read_to_string(run.join("metrics.jsonl"))
-                .with_context(|| format!("{}/metrics.jsonl", run.display()))?;
-            let written = if metrics.contains("\"reward/total\"") {
-                grpo_figures(&run)?
-            } else if metrics.contains("\"dpo/margin\"") || metrics.contains("\"judge/pairs\"") {
-                dpo_figures(&run)?
-            } else {
-                pidrive_viz::plot_losses(&run.join("metrics.jsonl"), &run)?
-            };
-            for p in written {
-                println!("wrote {}", p.display());
-            }
-        }
+        Command::Plot { run } => plot(&run)?,
         Command::Model { command } => model_cmd::run(command)?,
         Command::Bench { command } => bench::run(command)?,
-        Command::Preview { dir, clip, out } => {
-            let manifest = pidrive_data::Manifest::load(&dir)?;
-            for split in manifest.splits.keys() {
-                let reader = pidrive_data::SplitReader::open(&dir, split)?;
-                if let Some(sample) = reader.find(&clip)? {
-                    pidrive_viz::preview(&sample, &out).with_context(|| format!("drawing {}", out.display()))?;
-                    println!("wrote {}", out.display());
-                    return Ok(());
-                }
-            }
-            bail!("clip {clip:?} not found in {}", dir.display());
-        }
+        Command::Preview { dir, clip, out } => preview(&dir, &clip, &out)?,
     }
     Ok(())
+}
+
+/// `pidrive synth`.
+fn synth_cmd(a: &SynthArgs) -> Result<()> {
+    if a.width == 0 || a.height == 0 {
+        bail!("--width and --height must be positive");
+    }
+    let cfg =
+        pidrive_sim::SynthConfig { camera: pidrive_sim::Camera::new(a.width, a.height, a.fov), ..Default::default() };
+    let threads = a.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let t = std::time::Instant::now();
+    let counts = [("train", a.train), ("val", a.val), ("test", a.test)];
+    let st = synth::run(&a.out, &counts, a.seed, &cfg, threads, a.stats)?;
+    let secs = t.elapsed().as_secs_f64();
+    println!("wrote {} clips to {} in {secs:.1} s ({:.0} clips/s)", st.clips, a.out.display(), st.clips as f64 / secs);
+    Ok(())
+}
+
+/// `pidrive import pai`.
+fn import_pai(args: &import_cmd::PaiArgs) -> Result<()> {
+    let s = import_cmd::run(args)?;
+    println!("{}", serde_json::to_string_pretty(&s)?);
+    println!(
+        "imported {} of {} planned clips ({} failed: {}/failures.jsonl; {} without local chunks) into {} \
+         samples; {:.2} clips/s this run",
+        s.clips_imported,
+        s.clips_planned,
+        s.clips_failed,
+        args.out.display(),
+        s.clips_without_local_chunks,
+        s.samples,
+        s.clips_per_s
+    );
+    Ok(())
+}
+
+/// `pidrive train bc | vision | grpo | dpo`: the run, its figures and its summary.
+fn train_cmd(command: TrainCommand) -> Result<()> {
+    let summary = match command {
+        TrainCommand::Bc { preset, run: RunArgs { config, sets, out, resume } } => {
+            let cfg =
+                pidrive_train::TrainConfig::resolve(&preset, config.as_deref(), &sets).map_err(anyhow::Error::msg)?;
+            let summary = pidrive_train::bc::train(&cfg, &out, resume, None, true)?;
+            pidrive_viz::plot_losses(&out.join("metrics.jsonl"), &out)?;
+            serde_json::to_string_pretty(&summary)?
+        }
+        TrainCommand::Vision { preset, run: RunArgs { config, sets, out, resume } } => {
+            let cfg = pidrive_train::vision::VisionPretrainConfig::resolve(&preset, config.as_deref(), &sets)
+                .map_err(anyhow::Error::msg)?;
+            let summary = pidrive_train::vision::train(&cfg, &out, resume, None, true)?;
+            pidrive_viz::plot_losses(&out.join("metrics.jsonl"), &out)?;
+            let model = pidrive_train::vision::model_path(&out)?;
+            format!("{}\nmodel (BC's init_checkpoint): {}", serde_json::to_string_pretty(&summary)?, model.display())
+        }
+        TrainCommand::Grpo { init, data, run: RunArgs { config, sets, out, resume } } => {
+            let mut all = vec![format!("init={}", toml_string(&init))];
+            if let Some(d) = data {
+                all.push(format!("data={}", toml_string(&d)));
+            }
+            all.extend(sets);
+            let cfg = pidrive_train::grpo::GrpoConfig::resolve(config.as_deref(), &all).map_err(anyhow::Error::msg)?;
+            let summary = pidrive_train::grpo::train(&cfg, &out, resume, None, true)?;
+            grpo_figures(&out)?;
+            serde_json::to_string_pretty(&summary)?
+        }
+        TrainCommand::Dpo {
+            init,
+            judge,
+            judge_url,
+            judge_model,
+            anchor,
+            data,
+            run: RunArgs { config, sets, out, resume },
+        } => {
+            let mut all = vec![format!("init={}", toml_string(&init))];
+            if let Some(j) = judge {
+                all.push(format!("judge={}", toml_quote(&j)));
+            }
+            if let Some(d) = data {
+                all.push(format!("data={}", toml_string(&d)));
+            }
+            for (key, value) in [("judge_url", judge_url), ("judge_model", judge_model)] {
+                if let Some(v) = value {
+                    all.push(format!("{key}={}", toml_quote(&v)));
+                }
+            }
+            if let Some(l) = anchor {
+                all.push(format!("anchor_lambda={l:?}"));
+            }
+            all.extend(sets);
+            let cfg = pidrive_train::dpo::DpoConfig::resolve(config.as_deref(), &all).map_err(anyhow::Error::msg)?;
+            let summary = pidrive_train::dpo::train(&cfg, &out, resume, None, true)?;
+            dpo_figures(&out)?;
+            serde_json::to_string_pretty(&summary)?
+        }
+    };
+    println!("{summary}");
+    Ok(())
+}
+
+/// `pidrive plot`: a run's figures, by what its metrics hold (GRPO, DPO, or a loss curve).
+fn plot(run: &std::path::Path) -> Result<()> {
+    let metrics = std::fs::read_to_string(run.join("metrics.jsonl"))
+        .with_context(|| format!("{}/metrics.jsonl", run.display()))?;
+    let written = if metrics.contains("\"reward/total\"") {
+        grpo_figures(run)?
+    } else if metrics.contains("\"dpo/margin\"") || metrics.contains("\"judge/pairs\"") {
+        dpo_figures(run)?
+    } else {
+        pidrive_viz::plot_losses(&run.join("metrics.jsonl"), run)?
+    };
+    for p in written {
+        println!("wrote {}", p.display());
+    }
+    Ok(())
+}
+
+/// `pidrive preview`: the clip's picture, from whichever split holds it.
+fn preview(dir: &std::path::Path, clip: &str, out: &std::path::Path) -> Result<()> {
+    let manifest = pidrive_data::Manifest::load(dir)?;
+    for split in manifest.splits.keys() {
+        let reader = pidrive_data::SplitReader::open(dir, split)?;
+        if let Some(sample) = reader.find(clip)? {
+            pidrive_viz::preview(&sample, out).with_context(|| format!("drawing {}", out.display()))?;
+            println!("wrote {}", out.display());
+            return Ok(());
+        }
+    }
+    bail!("clip {clip:?} not found in {}", dir.display());
 }
 
 /// A path as a TOML string literal (for `--set`).

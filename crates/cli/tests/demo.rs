@@ -6,11 +6,12 @@ use std::process::Command;
 fn quick_demo_writes_the_report_contract() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("demo");
-    let status = Command::new(env!("CARGO_BIN_EXE_pidrive"))
+    // Its log (stage lines, progress every 5%) is shown only if it fails.
+    let first = Command::new(env!("CARGO_BIN_EXE_pidrive"))
         .args(["demo", "--quick", "--out", out.to_str().unwrap()])
-        .status()
+        .output()
         .unwrap();
-    assert!(status.success());
+    assert!(first.status.success(), "the quick demo failed:\n{}", String::from_utf8_lossy(&first.stderr));
     for f in [
         "REPORT.md",
         "report.json",

@@ -32,7 +32,7 @@ use pidrive_model::policy::{Policy, PolicyInput};
 use pidrive_sim::expert::Expert;
 use pidrive_sim::render::{Camera, Palette, RgbImage, render};
 use pidrive_sim::scenario::{Scenario, ScenarioConfig, generate};
-use pidrive_sim::world::{EgoMotion, World};
+use pidrive_sim::world::{EgoMotion, StepReport, World};
 use pidrive_sim::{Lighting, ScenarioKind, mix_seed};
 use serde::Serialize;
 use std::time::Instant;
@@ -250,161 +250,18 @@ pub fn drive(
     anyhow::ensure!(cfg.rate_hz > 0.0 && cfg.rate_hz <= 10.0, "rate_hz must be in (0, 10]");
     let exec = ((1.0 / cfg.rate_hz) / DT_S).round().max(1.0) as usize;
     let budget = (cfg.time_factor * cfg.duration_s / DT_S).round() as usize;
-    let image_size = match driver {
-        Driver::Policy(p) | Driver::Blind(p) => p.model.cfg.vision.image_size,
-        _ => 64,
-    };
-    let camera = camera_for(image_size);
-    let inv = InverseConfig::default();
-    let mut eps: Vec<Episode> = routes
-        .iter()
-        .map(|r| {
-            let (mut world, mut expert) = start(&r.scenario, r.seed);
-            let mut poses = vec![world.ego.pose];
-            for _ in 0..WARMUP_STEPS {
-                expert_step(&mut world, &mut expert);
-                poses.push(world.ego.pose);
-            }
-            let start_m = world.report().route_progress_m;
-            Episode {
-                world,
-                expert,
-                poses,
-                plan: Vec::new(),
-                plan_poses: Vec::new(),
-                cursor: 0,
-                done: None,
-                ticks: 0,
-                start_m,
-                best_rc: 0.0,
-                frames: Vec::new(),
-            }
-        })
-        .collect();
-    let (mut model_s, mut replans) = (0.0, 0usize);
+    let mut eps: Vec<Episode> = routes.iter().map(start_episode).collect();
+    let mut clock = ModelClock::default();
     for tick in 0..budget {
         let active: Vec<usize> = (0..eps.len()).filter(|&i| eps[i].done.is_none()).collect();
         if active.is_empty() {
             break;
         }
-        // Replan.
         if tick % exec == 0 {
-            let t = Instant::now();
-            let plans: Vec<Vec<[f64; 2]>> = match driver {
-                Driver::Expert => vec![Vec::new(); active.len()],
-                Driver::ConstantVelocity => vec![vec![[0.0, 0.0]; exec]; active.len()],
-                Driver::Policy(policy) | Driver::Blind(policy) => {
-                    let blind = matches!(driver, Driver::Blind(_));
-                    let mut rgb = Vec::new();
-                    let mut states = Vec::new();
-                    let mut commands = Vec::new();
-                    for &i in &active {
-                        let e = &eps[i];
-                        let route = &routes[i];
-                        let origin = *e.poses.last().expect("history");
-                        let hist: Vec<Pose2> =
-                            e.poses[e.poses.len() - HISTORY..].iter().map(|p| origin.relative(*p)).collect();
-                        states.push(EgoState::from_history(&hist, &inv)?);
-                        let progress = e.world.ego_on_route().s_m;
-                        commands.push(route.scenario.command_at(progress));
-                        if blind {
-                            // Nothing to render: every pixel 0 (→ −1.0), as `evaluate`'s ablation.
-                            rgb.push(vec![0; image_size * image_size * 3]);
-                            continue;
-                        }
-                        let palette = Palette::for_lighting(route.scenario.lighting, route.scenario.palette_tint);
-                        let img = render(
-                            &camera,
-                            &e.world.network,
-                            &e.world.vehicles,
-                            &e.world.ego,
-                            route.scenario.lighting,
-                            &palette,
-                        );
-                        rgb.push(img.data);
-                    }
-                    let t_model = Instant::now();
-                    let chunks = plan_batch(policy, &rgb, &states, &commands, cfg.seed, &active, tick, device)?;
-                    model_s += t_model.elapsed().as_secs_f64();
-                    chunks
-                }
-            };
-            if !matches!(driver, Driver::Policy(_) | Driver::Blind(_)) {
-                model_s += t.elapsed().as_secs_f64();
-            }
-            replans += active.len();
-            for (&i, plan) in active.iter().zip(plans) {
-                let e = &mut eps[i];
-                e.plan_poses = pidrive_core::kinematics::action_to_traj(&plan, e.world.ego.speed_mps, DT_S)
-                    .iter()
-                    .map(|p| e.world.ego.pose.compose(*p))
-                    .collect();
-                e.plan = plan;
-                e.cursor = 0;
-            }
+            replan(driver, &mut eps, routes, &active, tick, exec, cfg, device, &mut clock)?;
         }
-        // Execute one 10 Hz step.
         for &i in &active {
-            let route = &routes[i];
-            let e = &mut eps[i];
-            let report = match driver {
-                Driver::Expert => {
-                    let t = Instant::now();
-                    let r = expert_step(&mut e.world, &mut e.expert);
-                    model_s += t.elapsed().as_secs_f64() / 2.0;
-                    r
-                }
-                _ => {
-                    let [a, k] = e.plan.get(e.cursor).copied().unwrap_or([0.0, 0.0]);
-                    e.cursor += 1;
-                    let motion = EgoMotion::Control { accel_mps2: a, curvature_per_m: k };
-                    // Two 20 Hz substeps (the 10 Hz pose stream stays uniform for the comfort
-                    // metrics); an infraction in either counts.
-                    let first = e.world.step(motion, DT_S / 2.0);
-                    let mut r = e.world.step(motion, DT_S / 2.0);
-                    r.collision = r.collision.or(first.collision);
-                    r.off_road |= first.off_road;
-                    r
-                }
-            };
-            e.poses.push(e.world.ego.pose);
-            e.ticks += 1;
-            if route.index < cfg.record_routes {
-                let palette = Palette::for_lighting(route.scenario.lighting, route.scenario.palette_tint);
-                let cam = render(
-                    &camera_for(128),
-                    &e.world.network,
-                    &e.world.vehicles,
-                    &e.world.ego,
-                    route.scenario.lighting,
-                    &palette,
-                );
-                e.frames.push(Frame {
-                    time_s: e.world.time_s,
-                    camera: cam,
-                    ego: e.world.ego.pose,
-                    vehicles: e.world.vehicles.iter().map(|v| v.footprint()).collect(),
-                    plan: e.plan_poses.clone(),
-                    command: route.scenario.command_at(report.route_progress_m),
-                });
-            }
-            let gained = report.route_progress_m - e.start_m;
-            let goal = (route.goal_m - route.start_m).max(1.0);
-            let rc = (gained / goal).clamp(0.0, 1.0);
-            let (vehicle, stat) = match report.collision.map(|c| c.1) {
-                Some(AgentKind::Static) => (false, true),
-                Some(_) => (true, false),
-                None => (false, false),
-            };
-            // Reaching the goal does not end a route: the world goes on (a car parked just past
-            // the expert's stopping point is still there) until the budget, an infraction, or
-            // the end of the mapped route.
-            e.best_rc = e.best_rc.max(rc);
-            let out_of_time = e.ticks >= budget;
-            if vehicle || stat || report.off_road || report.route_completed || out_of_time {
-                let rc = if report.route_completed { 1.0 } else { e.best_rc };
-                e.done = Some(finish(e, rc, vehicle, stat, report.off_road, rc < 1.0 && out_of_time, route));
-            }
+            execute_step(driver, &mut eps[i], &routes[i], cfg, budget, &mut clock);
         }
     }
     for (e, r) in eps.iter_mut().zip(routes) {
@@ -414,9 +271,189 @@ pub fn drive(
         }
     }
     let results: Vec<RouteResult> = eps.into_iter().map(|e| e.done.expect("finished")).collect();
-    let infer_ms = model_s * 1e3 / replans.max(1) as f64;
+    let infer_ms = clock.model_s * 1e3 / clock.replans.max(1) as f64;
     let summary = summarise(&results, infer_ms, cfg.rate_hz);
     Ok((results, summary))
+}
+
+/// The driver's time: seconds spent choosing controls, and route-replans made.
+#[derive(Default)]
+struct ModelClock {
+    model_s: f64,
+    replans: usize,
+}
+
+/// A route's world after the expert's warm-up (the 16-pose history the policy needs).
+fn start_episode(r: &Route) -> Episode {
+    let (mut world, mut expert) = start(&r.scenario, r.seed);
+    let mut poses = vec![world.ego.pose];
+    for _ in 0..WARMUP_STEPS {
+        expert_step(&mut world, &mut expert);
+        poses.push(world.ego.pose);
+    }
+    let start_m = world.report().route_progress_m;
+    Episode {
+        world,
+        expert,
+        poses,
+        plan: Vec::new(),
+        plan_poses: Vec::new(),
+        cursor: 0,
+        done: None,
+        ticks: 0,
+        start_m,
+        best_rc: 0.0,
+        frames: Vec::new(),
+    }
+}
+
+/// A new plan for every active route: one batched policy call (or the baseline's plan), each
+/// plan's poses for the animation, its cursor reset.
+#[allow(clippy::too_many_arguments)]
+fn replan(
+    driver: &Driver,
+    eps: &mut [Episode],
+    routes: &[Route],
+    active: &[usize],
+    tick: usize,
+    exec: usize,
+    cfg: &DriveConfig,
+    device: &Device,
+    clock: &mut ModelClock,
+) -> Result<()> {
+    let t = Instant::now();
+    let plans: Vec<Vec<[f64; 2]>> = match driver {
+        Driver::Expert => vec![Vec::new(); active.len()],
+        Driver::ConstantVelocity => vec![vec![[0.0, 0.0]; exec]; active.len()],
+        Driver::Policy(policy) | Driver::Blind(policy) => {
+            let inputs = policy_inputs(policy, matches!(driver, Driver::Blind(_)), eps, routes, active)?;
+            let t_model = Instant::now();
+            let chunks =
+                plan_batch(policy, &inputs.rgb, &inputs.states, &inputs.commands, cfg.seed, active, tick, device)?;
+            clock.model_s += t_model.elapsed().as_secs_f64();
+            chunks
+        }
+    };
+    if !matches!(driver, Driver::Policy(_) | Driver::Blind(_)) {
+        clock.model_s += t.elapsed().as_secs_f64();
+    }
+    clock.replans += active.len();
+    for (&i, plan) in active.iter().zip(plans) {
+        let e = &mut eps[i];
+        e.plan_poses = pidrive_core::kinematics::action_to_traj(&plan, e.world.ego.speed_mps, DT_S)
+            .iter()
+            .map(|p| e.world.ego.pose.compose(*p))
+            .collect();
+        e.plan = plan;
+        e.cursor = 0;
+    }
+    Ok(())
+}
+
+/// What the policy sees of each active route: the camera frame, the state from its last 16
+/// executed poses, and the route planner's command.
+struct PolicyInputs {
+    rgb: Vec<Vec<u8>>,
+    states: Vec<EgoState>,
+    commands: Vec<Command>,
+}
+
+fn policy_inputs(
+    policy: &Policy,
+    blind: bool,
+    eps: &[Episode],
+    routes: &[Route],
+    active: &[usize],
+) -> Result<PolicyInputs> {
+    let image_size = policy.model.cfg.vision.image_size;
+    let camera = camera_for(image_size);
+    let inv = InverseConfig::default();
+    let mut inputs = PolicyInputs { rgb: Vec::new(), states: Vec::new(), commands: Vec::new() };
+    for &i in active {
+        let (e, route) = (&eps[i], &routes[i]);
+        let origin = *e.poses.last().expect("history");
+        let hist: Vec<Pose2> = e.poses[e.poses.len() - HISTORY..].iter().map(|p| origin.relative(*p)).collect();
+        inputs.states.push(EgoState::from_history(&hist, &inv)?);
+        inputs.commands.push(route.scenario.command_at(e.world.ego_on_route().s_m));
+        if blind {
+            // Nothing to render: every pixel 0 (→ −1.0), as `evaluate`'s ablation.
+            inputs.rgb.push(vec![0; image_size * image_size * 3]);
+            continue;
+        }
+        inputs.rgb.push(render_view(&camera, e, route).data);
+    }
+    Ok(inputs)
+}
+
+/// The route's world through `camera`, in the scenario's light.
+fn render_view(camera: &Camera, e: &Episode, route: &Route) -> RgbImage {
+    let palette = Palette::for_lighting(route.scenario.lighting, route.scenario.palette_tint);
+    render(camera, &e.world.network, &e.world.vehicles, &e.world.ego, route.scenario.lighting, &palette)
+}
+
+/// One 10 Hz step of a route: the expert's control, or the plan's next (a, κ) as two 20 Hz world
+/// substeps (the 10 Hz pose stream stays uniform for the comfort metrics; an infraction in
+/// either counts); then the frame (recorded routes) and the route's end, if this is it.
+fn execute_step(
+    driver: &Driver,
+    e: &mut Episode,
+    route: &Route,
+    cfg: &DriveConfig,
+    budget: usize,
+    clock: &mut ModelClock,
+) {
+    let report = match driver {
+        Driver::Expert => {
+            let t = Instant::now();
+            let r = expert_step(&mut e.world, &mut e.expert);
+            clock.model_s += t.elapsed().as_secs_f64() / 2.0;
+            r
+        }
+        _ => {
+            let [a, k] = e.plan.get(e.cursor).copied().unwrap_or([0.0, 0.0]);
+            e.cursor += 1;
+            let motion = EgoMotion::Control { accel_mps2: a, curvature_per_m: k };
+            let first = e.world.step(motion, DT_S / 2.0);
+            let mut r = e.world.step(motion, DT_S / 2.0);
+            r.collision = r.collision.or(first.collision);
+            r.off_road |= first.off_road;
+            r
+        }
+    };
+    e.poses.push(e.world.ego.pose);
+    e.ticks += 1;
+    if route.index < cfg.record_routes {
+        let camera = render_view(&camera_for(128), e, route);
+        e.frames.push(Frame {
+            time_s: e.world.time_s,
+            camera,
+            ego: e.world.ego.pose,
+            vehicles: e.world.vehicles.iter().map(|v| v.footprint()).collect(),
+            plan: e.plan_poses.clone(),
+            command: route.scenario.command_at(report.route_progress_m),
+        });
+    }
+    end_if_over(e, route, &report, budget);
+}
+
+/// Ends the route on a collision, leaving the road, the end of the mapped route or the time
+/// budget. Reaching the goal does not end it: the world goes on (a car parked just past the
+/// expert's stopping point is still there).
+fn end_if_over(e: &mut Episode, route: &Route, report: &StepReport, budget: usize) {
+    let gained = report.route_progress_m - e.start_m;
+    let goal = (route.goal_m - route.start_m).max(1.0);
+    let rc = (gained / goal).clamp(0.0, 1.0);
+    let (vehicle, stat) = match report.collision.map(|c| c.1) {
+        Some(AgentKind::Static) => (false, true),
+        Some(_) => (true, false),
+        None => (false, false),
+    };
+    e.best_rc = e.best_rc.max(rc);
+    let out_of_time = e.ticks >= budget;
+    if vehicle || stat || report.off_road || report.route_completed || out_of_time {
+        let rc = if report.route_completed { 1.0 } else { e.best_rc };
+        e.done = Some(finish(e, rc, vehicle, stat, report.off_road, rc < 1.0 && out_of_time, route));
+    }
 }
 
 fn finish(

@@ -308,8 +308,48 @@ pub fn import(opts: &ImportOptions, labels: &LabelPipeline, bar: &ProgressBar) -
     }
     let index = load_clip_index(&opts.root, opts.split_name.as_deref())?;
     let mut summary = ImportSummary { clips_in_index: index.len(), ..Default::default() };
+    let clips = local_clips(opts, &features, index, &mut summary)?;
+    summary.clips_planned = clips.len();
+    let mut units = Vec::new();
+    for (split, group) in group_by_split(&clips) {
+        for (index, part) in group.chunks(opts.clips_per_shard).enumerate() {
+            units.push(Unit { split: split.clone(), index, clips: part.to_vec() });
+        }
+    }
+    std::fs::create_dir_all(&opts.out).map_err(|e| io_err(&opts.out, e))?;
+    let plan = pin_plan(opts, labels, &clips)?;
 
-    // Which chunks are here.
+    bar.set_length(clips.len() as u64);
+    let ctx = Context { opts, features: &features, labels, temp_dir: opts.out.join("tmp") };
+    let records = resumed_records(opts, &units, bar, &mut summary)?;
+    let (run_units, run_clips) = run_units_in_parallel(&ctx, &units, &records, bar)?;
+    let records: Vec<UnitRecord> =
+        records.into_iter().map(|r| r.into_inner().unwrap().expect("every unit done")).collect();
+    let (splits, failures) = add_up_records(&records, &mut summary);
+    summary.units_run = run_units;
+    summary.clips_run = run_clips;
+    summary.elapsed_s = started.elapsed().as_secs_f64();
+    summary.clips_per_s = summary.clips_run as f64 / summary.elapsed_s.max(1e-9);
+    write_atomic(&opts.out.join("failures.jsonl"), &failures)?;
+    write_atomic(&opts.out.join("import_summary.json"), &serde_json::to_string_pretty(&summary).expect("summary"))?;
+    let manifest = Manifest {
+        schema_version: SCHEMA_VERSION,
+        source: "physical_ai_av".into(),
+        generator: serde_json::json!({"importer": "pidrive import pai", "plan": plan, "summary": summary}),
+        splits,
+    };
+    manifest.save(&opts.out).map_err(|e| io_err(&opts.out, e))?;
+    Ok(summary)
+}
+
+/// The index's clips of the asked splits whose chunk files are here, sorted by (split, chunk,
+/// clip) and cut to `limit`; the others are counted in `summary`.
+fn local_clips(
+    opts: &ImportOptions,
+    features: &Features,
+    index: Vec<ClipEntry>,
+    summary: &mut ImportSummary,
+) -> Result<Vec<ClipEntry>, ImportError> {
     let mut chunk_ok: BTreeMap<i64, bool> = BTreeMap::new();
     let mut clips = Vec::new();
     for c in index {
@@ -346,16 +386,16 @@ pub fn import(opts: &ImportOptions, labels: &LabelPipeline, bar: &ProgressBar) -
     if let Some(n) = opts.limit {
         clips.truncate(n);
     }
-    summary.clips_planned = clips.len();
-    let mut units = Vec::new();
-    for (split, group) in group_by_split(&clips) {
-        for (index, part) in group.chunks(opts.clips_per_shard).enumerate() {
-            units.push(Unit { split: split.clone(), index, clips: part.to_vec() });
-        }
-    }
+    Ok(clips)
+}
 
-    // The plan's fingerprint: a resumed import must be the same import.
-    std::fs::create_dir_all(&opts.out).map_err(|e| io_err(&opts.out, e))?;
+/// The plan's fingerprint (options, labeller, clip list), written on a first run and required
+/// equal on a resumed one: a resumed import must be the same import.
+fn pin_plan(
+    opts: &ImportOptions,
+    labels: &LabelPipeline,
+    clips: &[ClipEntry],
+) -> Result<serde_json::Value, ImportError> {
     let mut fingerprinted = opts.clone();
     fingerprinted.threads = 0;
     fingerprinted.out = PathBuf::new();
@@ -382,11 +422,17 @@ pub fn import(opts: &ImportOptions, labels: &LabelPipeline, bar: &ProgressBar) -
         Ok(_) => {}
         Err(_) => write_atomic(&plan_path, &plan_text)?,
     }
+    Ok(plan)
+}
 
-    bar.set_length(clips.len() as u64);
-    let ctx = Context { opts, features: &features, labels, temp_dir: opts.out.join("tmp") };
+/// One slot per unit, filled with the records of units an earlier run finished.
+fn resumed_records(
+    opts: &ImportOptions,
+    units: &[Unit],
+    bar: &ProgressBar,
+    summary: &mut ImportSummary,
+) -> Result<Vec<Mutex<Option<UnitRecord>>>, ImportError> {
     let records: Vec<Mutex<Option<UnitRecord>>> = units.iter().map(|_| Mutex::new(None)).collect();
-    // Finished units first.
     for (u, slot) in units.iter().zip(&records) {
         let marker = opts.out.join(u.marker());
         if let Ok(text) = std::fs::read_to_string(&marker) {
@@ -399,12 +445,23 @@ pub fn import(opts: &ImportOptions, labels: &LabelPipeline, bar: &ProgressBar) -
             *slot.lock().unwrap() = Some(rec);
         }
     }
+    Ok(records)
+}
+
+/// Runs the units without a record on `opts.threads` threads (the first error stops them all);
+/// the units and clips this run did.
+fn run_units_in_parallel(
+    ctx: &Context,
+    units: &[Unit],
+    records: &[Mutex<Option<UnitRecord>>],
+    bar: &ProgressBar,
+) -> Result<(usize, usize), ImportError> {
     let next = AtomicUsize::new(0);
     let stop = AtomicBool::new(false);
     let error: Mutex<Option<ImportError>> = Mutex::new(None);
     let (run_units, run_clips) = (AtomicUsize::new(0), AtomicUsize::new(0));
     std::thread::scope(|scope| {
-        for _ in 0..opts.threads.max(1).min(units.len().max(1)) {
+        for _ in 0..ctx.opts.threads.max(1).min(units.len().max(1)) {
             scope.spawn(|| {
                 loop {
                     let i = next.fetch_add(1, Ordering::SeqCst);
@@ -429,15 +486,19 @@ pub fn import(opts: &ImportOptions, labels: &LabelPipeline, bar: &ProgressBar) -
             });
         }
     });
-    let _ = std::fs::remove_dir(opts.out.join("tmp"));
+    let _ = std::fs::remove_dir(ctx.opts.out.join("tmp"));
     if let Some(e) = error.into_inner().unwrap() {
         return Err(e);
     }
+    Ok((run_units.into_inner(), run_clips.into_inner()))
+}
 
-    // Manifest, failures and summary from every unit's record.
+/// The manifest's splits and the failure log (JSON lines) from every unit's record, with the
+/// summary's counts added up.
+fn add_up_records(records: &[UnitRecord], summary: &mut ImportSummary) -> (BTreeMap<String, SplitEntry>, String) {
     let mut splits: BTreeMap<String, SplitEntry> = BTreeMap::new();
     let mut failures = String::new();
-    for rec in records.into_iter().map(|r| r.into_inner().unwrap().expect("every unit done")) {
+    for rec in records {
         summary.clips_imported += rec.clips_ok;
         summary.clips_failed += rec.failures.len();
         summary.samples += rec.rows;
@@ -465,20 +526,7 @@ pub fn import(opts: &ImportOptions, labels: &LabelPipeline, bar: &ProgressBar) -
             summary.shards += 1;
         }
     }
-    summary.units_run = run_units.into_inner();
-    summary.clips_run = run_clips.into_inner();
-    summary.elapsed_s = started.elapsed().as_secs_f64();
-    summary.clips_per_s = summary.clips_run as f64 / summary.elapsed_s.max(1e-9);
-    write_atomic(&opts.out.join("failures.jsonl"), &failures)?;
-    write_atomic(&opts.out.join("import_summary.json"), &serde_json::to_string_pretty(&summary).expect("summary"))?;
-    let manifest = Manifest {
-        schema_version: SCHEMA_VERSION,
-        source: "physical_ai_av".into(),
-        generator: serde_json::json!({"importer": "pidrive import pai", "plan": plan, "summary": summary}),
-        splits,
-    };
-    manifest.save(&opts.out).map_err(|e| io_err(&opts.out, e))?;
-    Ok(summary)
+    (splits, failures)
 }
 
 fn group_by_split(clips: &[ClipEntry]) -> Vec<(String, Vec<ClipEntry>)> {

@@ -5,13 +5,13 @@
 //! next sub-seed; rejections are counted and reported by `--stats`, never hidden.
 
 use crate::expert::Expert;
-use crate::render::{Camera, Palette, render};
-use crate::scenario::{ScenarioConfig, generate};
+use crate::render::{Camera, Palette, RgbImage, render};
+use crate::scenario::{Scenario, ScenarioConfig, generate};
 use crate::world::World;
 use pidrive_core::geometry::{Polygon, Polyline, Pose2, Vec2};
 use pidrive_core::kinematics::{DT_S, HISTORY, HORIZON, InverseConfig, traj_to_action};
 use pidrive_core::sample::{CameraInfo, Sample};
-use pidrive_core::scene::{AgentTrack, DrivableArea, EgoGeometry, EgoState, SceneContext};
+use pidrive_core::scene::{AgentTrack, Command, DrivableArea, EgoGeometry, EgoState, SceneContext};
 use serde::{Deserialize, Serialize};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -92,140 +92,22 @@ struct Recording {
 /// Simulates one clip. `clip_id` and `split` are copied into the sample.
 pub fn synthesize(seed: u64, clip_id: &str, split: &str, cfg: &SynthConfig) -> Result<(Sample, ClipStats), SynthError> {
     let t0_index = (cfg.scenario.t0_s / DT_S).round() as usize;
-    let last_index = t0_index + HORIZON;
-    let first_checked = t0_index + 1 - HISTORY;
     let (mut rejected_collision, mut rejected_off_road) = (0, 0);
     for attempt in 0..cfg.max_attempts {
         let sub_seed = mix_seed(seed ^ (attempt as u64).wrapping_mul(0xA24B_AED4_963E_E407));
         let sc = generate(sub_seed, None, &cfg.scenario);
-        let mut world = World::new(sc.network.clone(), sc.vehicles.clone(), sc.ego, sc.route.clone());
-        let mut expert =
-            Expert::new(sc.style.clone(), sc.speed_limit_mps, mix_seed(sub_seed), 0.0, sc.ego.curvature_per_m);
-        let mut rec = Recording {
-            ego: vec![world.ego.pose],
-            vehicles: world.vehicles.iter().map(|v| (v.id, v.length_m, v.width_m, vec![v.pose()])).collect(),
-        };
-        let mut image = None;
-        let mut command = None;
-        let mut failed = None;
-        for k in 1..=last_index {
-            // The expert decides at 20 Hz; records are at 10 Hz.
-            let mut report = Default::default();
-            for _ in 0..2 {
-                let motion = expert.control(&world, DT_S / 2.0);
-                report = world.step(motion, DT_S / 2.0);
-                if k >= first_checked && (report.collision.is_some() || report.off_road) {
-                    break;
-                }
-            }
-            if k >= first_checked {
-                if report.collision.is_some() {
-                    failed = Some(true);
-                    break;
-                }
-                if report.off_road {
-                    failed = Some(false);
-                    break;
-                }
-            }
-            rec.ego.push(world.ego.pose);
-            for (v, r) in world.vehicles.iter().zip(rec.vehicles.iter_mut()) {
-                r.3.push(v.pose());
-            }
-            if k == t0_index {
-                let palette = Palette::for_lighting(sc.lighting, sc.palette_tint);
-                image = Some(render(&cfg.camera, &world.network, &world.vehicles, &world.ego, sc.lighting, &palette));
-                command = Some(sc.command_at(report.route_progress_m));
-            }
-        }
-        match failed {
-            Some(true) => {
+        let (rec, image, command) = match simulate(&sc, sub_seed, cfg, t0_index) {
+            Ok(done) => done,
+            Err(Rejected::Collision) => {
                 rejected_collision += 1;
                 continue;
             }
-            Some(false) => {
+            Err(Rejected::OffRoad) => {
                 rejected_off_road += 1;
                 continue;
             }
-            None => {}
-        }
-        let (image, command) = (image.expect("t0 rendered"), command.expect("t0 reached"));
-
-        let origin = rec.ego[t0_index];
-        let history: Vec<Pose2> =
-            rec.ego[t0_index + 1 - HISTORY..=t0_index].iter().map(|p| round_pose(origin.relative(*p))).collect();
-        let future: Vec<Pose2> =
-            rec.ego[t0_index + 1..=last_index].iter().map(|p| round_pose(origin.relative(*p))).collect();
-        let inv = InverseConfig::default();
-        let fit =
-            traj_to_action(&history, &future, None, &inv).map_err(|source| SynthError::Kinematics { seed, source })?;
-        let ego_state =
-            EgoState::from_history(&history, &inv).map_err(|source| SynthError::Kinematics { seed, source })?;
-        let back = pidrive_core::kinematics::action_to_traj(&fit.actions, fit.v0_mps, DT_S);
-        let fit_ade = pidrive_core::metrics::ade(&back, &future);
-
-        // Scene context in the t0 frame.
-        let centre = origin.position();
-        let to_local = |p: Vec2| round_vec(origin.inverse_transform_point(p));
-        let polygons = sc
-            .network
-            .polygons_near(centre, cfg.context_radius_m)
-            .into_iter()
-            .map(|poly| Polygon::new(poly.points.into_iter().map(to_local).collect()))
-            .collect();
-        let agents = rec
-            .vehicles
-            .iter()
-            .filter(|(_, _, _, poses)| poses[t0_index].position().dist(centre) < cfg.context_radius_m)
-            .map(|(id, l, w, poses)| AgentTrack {
-                id: *id,
-                kind: pidrive_core::scene::AgentKind::Vehicle,
-                length_m: r3(*l),
-                width_m: r3(*w),
-                poses: poses[t0_index..=last_index].iter().map(|p| round_pose(origin.relative(*p))).collect(),
-            })
-            .collect();
-        let crop = |path: &crate::path::Path| -> Polyline {
-            let s = path.project(centre).s_m;
-            let sub = path.sub_path(s - 20.0, s + cfg.context_radius_m + 40.0).unwrap_or_else(|| path.clone());
-            Polyline::new(sub.points().into_iter().map(to_local).collect())
         };
-        let scene = SceneContext {
-            drivable_area: DrivableArea::Polygons { polygons },
-            agents,
-            route: crop(&sc.route),
-            lane_reference: Some(crop(&sc.lane_reference)),
-            ego: EgoGeometry::default(),
-        };
-        let cam = &cfg.camera;
-        let f = cam.focal_px();
-        let sample = Sample {
-            clip_id: clip_id.to_string(),
-            split: split.to_string(),
-            source: "synthetic".into(),
-            scenario: sc.kind.as_str().into(),
-            is_night: sc.lighting == crate::render::Lighting::Night,
-            command,
-            command_source: "route_planner".into(),
-            image_png: image.encode_png(),
-            camera: CameraInfo {
-                width: cam.width,
-                height: cam.height,
-                fx_px: f,
-                fy_px: f,
-                cx_px: cam.width as f64 / 2.0,
-                cy_px: cam.height as f64 / 2.0,
-                forward_m: cam.forward_m,
-                height_m: cam.height_m,
-                pitch_rad: cam.pitch_rad,
-            },
-            history,
-            future,
-            actions: fit.actions.iter().map(|a| [(a[0] * 1e6).round() / 1e6, (a[1] * 1e8).round() / 1e8]).collect(),
-            v0_mps: (fit.v0_mps * 1e6).round() / 1e6,
-            ego_state,
-            scene,
-        };
+        let (sample, fit_ade) = build_sample(seed, clip_id, split, cfg, &sc, &rec, t0_index, image, command)?;
         let stats = ClipStats {
             scenario: sc.kind.as_str().into(),
             command: command.as_str().into(),
@@ -239,4 +121,159 @@ pub fn synthesize(seed: u64, clip_id: &str, split: &str, cfg: &SynthConfig) -> R
         return Ok((sample, stats));
     }
     Err(SynthError::NoValidScenario { seed, attempts: cfg.max_attempts })
+}
+
+/// Why a simulated scenario is not a clip: the expert collided or left the road within the
+/// clip's window (history and future).
+enum Rejected {
+    Collision,
+    OffRoad,
+}
+
+/// The expert drives the scenario up to t0 + the horizon (it decides at 20 Hz; records are at
+/// 10 Hz): the recording, the camera frame at t0 and the route planner's command there.
+fn simulate(
+    sc: &Scenario,
+    sub_seed: u64,
+    cfg: &SynthConfig,
+    t0_index: usize,
+) -> Result<(Recording, RgbImage, Command), Rejected> {
+    let last_index = t0_index + HORIZON;
+    let first_checked = t0_index + 1 - HISTORY;
+    let mut world = World::new(sc.network.clone(), sc.vehicles.clone(), sc.ego, sc.route.clone());
+    let mut expert = Expert::new(sc.style.clone(), sc.speed_limit_mps, mix_seed(sub_seed), 0.0, sc.ego.curvature_per_m);
+    let mut rec = Recording {
+        ego: vec![world.ego.pose],
+        vehicles: world.vehicles.iter().map(|v| (v.id, v.length_m, v.width_m, vec![v.pose()])).collect(),
+    };
+    let mut at_t0 = None;
+    for k in 1..=last_index {
+        let mut report = Default::default();
+        for _ in 0..2 {
+            let motion = expert.control(&world, DT_S / 2.0);
+            report = world.step(motion, DT_S / 2.0);
+            if k >= first_checked && (report.collision.is_some() || report.off_road) {
+                break;
+            }
+        }
+        if k >= first_checked {
+            if report.collision.is_some() {
+                return Err(Rejected::Collision);
+            }
+            if report.off_road {
+                return Err(Rejected::OffRoad);
+            }
+        }
+        rec.ego.push(world.ego.pose);
+        for (v, r) in world.vehicles.iter().zip(rec.vehicles.iter_mut()) {
+            r.3.push(v.pose());
+        }
+        if k == t0_index {
+            let palette = Palette::for_lighting(sc.lighting, sc.palette_tint);
+            let image = render(&cfg.camera, &world.network, &world.vehicles, &world.ego, sc.lighting, &palette);
+            at_t0 = Some((image, sc.command_at(report.route_progress_m)));
+        }
+    }
+    let (image, command) = at_t0.expect("t0 reached");
+    Ok((rec, image, command))
+}
+
+/// The sample of a recording at t0 (history, future, the fitted actions, the ego state, the
+/// scene context, all in the t0 frame), and the fit's ADE against the recorded future.
+#[allow(clippy::too_many_arguments)]
+fn build_sample(
+    seed: u64,
+    clip_id: &str,
+    split: &str,
+    cfg: &SynthConfig,
+    sc: &Scenario,
+    rec: &Recording,
+    t0_index: usize,
+    image: RgbImage,
+    command: Command,
+) -> Result<(Sample, f64), SynthError> {
+    let last_index = t0_index + HORIZON;
+    let origin = rec.ego[t0_index];
+    let history: Vec<Pose2> =
+        rec.ego[t0_index + 1 - HISTORY..=t0_index].iter().map(|p| round_pose(origin.relative(*p))).collect();
+    let future: Vec<Pose2> =
+        rec.ego[t0_index + 1..=last_index].iter().map(|p| round_pose(origin.relative(*p))).collect();
+    let inv = InverseConfig::default();
+    let fit =
+        traj_to_action(&history, &future, None, &inv).map_err(|source| SynthError::Kinematics { seed, source })?;
+    let ego_state = EgoState::from_history(&history, &inv).map_err(|source| SynthError::Kinematics { seed, source })?;
+    let back = pidrive_core::kinematics::action_to_traj(&fit.actions, fit.v0_mps, DT_S);
+    let fit_ade = pidrive_core::metrics::ade(&back, &future);
+    let sample = Sample {
+        clip_id: clip_id.to_string(),
+        split: split.to_string(),
+        source: "synthetic".into(),
+        scenario: sc.kind.as_str().into(),
+        is_night: sc.lighting == crate::render::Lighting::Night,
+        command,
+        command_source: "route_planner".into(),
+        image_png: image.encode_png(),
+        camera: camera_info(&cfg.camera),
+        history,
+        future,
+        actions: fit.actions.iter().map(|a| [(a[0] * 1e6).round() / 1e6, (a[1] * 1e8).round() / 1e8]).collect(),
+        v0_mps: (fit.v0_mps * 1e6).round() / 1e6,
+        ego_state,
+        scene: scene_context(sc, rec, origin, t0_index, cfg),
+    };
+    Ok((sample, fit_ade))
+}
+
+/// The scene context in the t0 frame: road polygons and agents within `context_radius_m`, the
+/// route and the lane reference cropped around the ego.
+fn scene_context(sc: &Scenario, rec: &Recording, origin: Pose2, t0_index: usize, cfg: &SynthConfig) -> SceneContext {
+    let last_index = t0_index + HORIZON;
+    let centre = origin.position();
+    let to_local = |p: Vec2| round_vec(origin.inverse_transform_point(p));
+    let polygons = sc
+        .network
+        .polygons_near(centre, cfg.context_radius_m)
+        .into_iter()
+        .map(|poly| Polygon::new(poly.points.into_iter().map(to_local).collect()))
+        .collect();
+    let agents = rec
+        .vehicles
+        .iter()
+        .filter(|(_, _, _, poses)| poses[t0_index].position().dist(centre) < cfg.context_radius_m)
+        .map(|(id, l, w, poses)| AgentTrack {
+            id: *id,
+            kind: pidrive_core::scene::AgentKind::Vehicle,
+            length_m: r3(*l),
+            width_m: r3(*w),
+            poses: poses[t0_index..=last_index].iter().map(|p| round_pose(origin.relative(*p))).collect(),
+        })
+        .collect();
+    let crop = |path: &crate::path::Path| -> Polyline {
+        let s = path.project(centre).s_m;
+        let sub = path.sub_path(s - 20.0, s + cfg.context_radius_m + 40.0).unwrap_or_else(|| path.clone());
+        Polyline::new(sub.points().into_iter().map(to_local).collect())
+    };
+    SceneContext {
+        drivable_area: DrivableArea::Polygons { polygons },
+        agents,
+        route: crop(&sc.route),
+        lane_reference: Some(crop(&sc.lane_reference)),
+        ego: EgoGeometry::default(),
+    }
+}
+
+/// The pinhole camera as a sample records it.
+fn camera_info(cam: &Camera) -> CameraInfo {
+    let f = cam.focal_px();
+    CameraInfo {
+        width: cam.width,
+        height: cam.height,
+        fx_px: f,
+        fy_px: f,
+        cx_px: cam.width as f64 / 2.0,
+        cy_px: cam.height as f64 / 2.0,
+        forward_m: cam.forward_m,
+        height_m: cam.height_m,
+        pitch_rad: cam.pitch_rad,
+    }
 }

@@ -11,9 +11,10 @@ use crate::ema::Ema;
 use crate::init::initial_model;
 use crate::optim::{clip_grad_norm, optimizer, sum_grads, take_grads};
 use crate::runlog::{TrainSummary, append_jsonl, truncate_metrics};
+use crate::scene::N_LABELS;
 use anyhow::{Context, Result};
 use burn::module::{Module, ModuleVisitor, Param};
-use burn::optim::GradientsParams;
+use burn::optim::{GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
 use indicatif::ProgressBar;
 use pidrive_model::Pi05;
@@ -422,7 +423,6 @@ pub fn train(
     let replicas = Replicas::new(cfg)?;
     let device = replicas.devices[0].clone();
     let mcfg = cfg.model_config();
-    let tokenizer = BuiltinVocab::new();
     anyhow::ensure!(
         mcfg.vocab_size >= BuiltinVocab::SIZE,
         "preset {} has a vocabulary of {} < the built-in {}",
@@ -430,52 +430,14 @@ pub fn train(
         mcfg.vocab_size,
         BuiltinVocab::SIZE
     );
-
+    let tokenizer = BuiltinVocab::new();
     let train_data = load_split(&cfg.data, "train", mcfg.vision.image_size, None)?;
     let val_data = load_split(&cfg.data, "val", mcfg.vision.image_size, Some(cfg.eval_batches * cfg.batch_size))?;
     let samples: Vec<_> = train_data.iter().map(|p| p.sample.clone()).collect();
     let norm = ModelNorm::fit(&samples).context("normalisation stats of the train split")?;
-
-    // The scene-label targets (standardised over the train split) and their head.
-    let scene = if cfg.scene_loss_weight > 0.0 {
-        let raw = train_data
-            .iter()
-            .map(|p| {
-                crate::scene::scene_labels(&p.sample).with_context(|| format!("{}: no lane to label", p.sample.clip_id))
-            })
-            .collect::<Result<Vec<_>>>()?;
-        let stats = crate::scene::SceneStats::fit(&raw)?;
-        Some(raw.iter().map(|l| stats.standardise(l)).collect::<Vec<_>>())
-    } else {
-        None
-    };
-    let mut scene_head = match scene {
-        Some(_) => Some(crate::scene::scene_head(cfg.seed, mcfg.paligemma.width, &device)?),
-        None => None,
-    };
-    let mut model = initial_model(cfg, &device)?;
-    let mut optim = optimizer(cfg);
-    let mut state = TrainState { step: 0, best_eval_loss: None, best_step: None };
+    let scene = scene_targets(cfg, &train_data)?;
     let metrics = run.join("metrics.jsonl");
-    if resume && let Some(dir) = checkpoint::latest(run)? {
-        (model, optim, state) = checkpoint::restore(&dir, cfg, model, optim)?;
-        if let Some(head) = scene_head.take() {
-            scene_head = Some(crate::scene::load_head(head, &dir)?);
-        }
-        // Metrics after the checkpoint belong to the lost part of the run.
-        truncate_metrics(&metrics, state.step)?;
-    } else {
-        let _ = std::fs::remove_file(&metrics);
-    }
-    // The weight average starts at the (restored) model; a resume reloads it.
-    let mut ema = (cfg.ema_decay > 0.0).then(|| Ema::new(&model, cfg.ema_decay));
-    if let (Some(e), Some(dir)) = (ema.as_mut(), resume.then(|| checkpoint::latest(run)).transpose()?.flatten()) {
-        e.model = e
-            .model
-            .clone()
-            .try_load_file(dir.join("ema.bpk"))
-            .map_err(|err| anyhow::anyhow!("loading the weight average {}/ema.bpk: {err:?}", dir.display()))?;
-    }
+    let (mut learner, mut model) = Learner::start(cfg, run, resume, scene.is_some(), &device, &metrics)?;
     std::fs::write(run.join("config.toml"), cfg.to_toml())?;
     std::fs::write(run.join("norm_stats.json"), serde_json::to_string_pretty(&norm)?)?;
 
@@ -485,120 +447,229 @@ pub fn train(
     } else {
         ProgressBar::hidden()
     };
-    bar.set_position(state.step as u64);
+    bar.set_position(learner.state.step as u64);
     let opts = BatchOptions {
         command_dropout: cfg.command_dropout,
         color_jitter: cfg.color_jitter,
         ..BatchOptions::plain((cfg.time_beta_alpha, cfg.time_beta_beta))
     };
-
+    let run_ctx = RunContext { cfg, run, metrics: &metrics, norm: &norm, end };
+    let mut last_loss = f64::NAN;
     // Batches are assembled one step ahead on a second thread.
     let (tx, rx) = std::sync::mpsc::sync_channel::<Result<(usize, Vec<usize>, HostBatch)>>(2);
-    let mut last_loss = f64::NAN;
     std::thread::scope(|scope| -> Result<()> {
+        // Owned here, so that a failed step drops the receiver before the scope joins the batch
+        // thread, which then stops instead of waiting on a full channel.
+        let rx = rx;
         let (data, mcfg, norm, opts, tokenizer) = (&train_data, &mcfg, &norm, &opts, &tokenizer);
-        let first = state.step;
+        let first = learner.state.step;
         scope.spawn(move || {
             for step in first..end {
                 let idx = batch_indices(data.len(), cfg.batch_size, cfg.seed, step);
-                let b = assemble(
-                    data,
-                    &idx,
-                    mcfg,
-                    norm,
-                    tokenizer,
-                    opts,
-                    &mut step_rng(cfg.seed, TRAIN_STREAM, step as u64),
-                );
+                let rng = &mut step_rng(cfg.seed, TRAIN_STREAM, step as u64);
+                let b = assemble(data, &idx, mcfg, norm, tokenizer, opts, rng);
                 if tx.send(b.map(|b| (step, idx, b))).is_err() {
                     break;
                 }
             }
         });
-        for _ in state.step..end {
+        for _ in first..end {
             let (step, idx, batch) = rx.recv().context("data thread ended early")??;
-            let t = Instant::now();
             let labels: Option<Vec<f32>> = scene.as_ref().map(|table| idx.iter().flat_map(|&i| table[i]).collect());
-            let out = step_grads(&model, scene_head.as_ref(), &batch, labels.as_deref(), cfg, step, &replicas)?;
-            let (loss_value, meta_value, scene_value) = (out.flow, out.meta, out.scene);
-            anyhow::ensure!(
-                loss_value.is_finite(),
-                "step {step}: the training loss is {loss_value}; stopping (the last good checkpoint is kept under {})",
-                run.display()
-            );
-            let (mut grads, head_grads) = (out.model, out.head);
-            let grad_norm = clip_grad_norm(&model, &mut grads, cfg.grad_clip_norm);
-            let lr = cfg.lr_at(step);
-            // The head is clipped on its own (it is not part of the policy).
-            if let (Some(head), Some(mut g)) = (scene_head.take(), head_grads) {
-                clip_grad_norm(&head, &mut g, cfg.grad_clip_norm);
-                scene_head = Some(optim.step(lr, head, g));
-            }
-            if cfg.vision_lr_scale == 1.0 {
-                model = optim.step(lr, model, grads);
-            } else {
-                let vision = take_grads(&model.vision, &mut grads);
-                model = optim.step(lr * cfg.vision_lr_scale, model, vision);
-                model = optim.step(lr, model, grads);
-            }
-            if let Some(e) = ema.as_mut() {
-                e.update(&model, step);
-            }
-            state.step = step + 1;
-            last_loss = loss_value;
-            let sps = batch.batch_size() as f64 / t.elapsed().as_secs_f64();
-            append_jsonl(
-                &metrics,
-                &serde_json::json!({"step": state.step, "train/loss": loss_value, "train/meta_loss": meta_value, "train/scene_loss": scene_value, "train/lr": lr, "train/grad_norm": grad_norm, "train/samples_per_s": sps}),
-            )?;
-            bar.set_position(state.step as u64);
-            bar.set_message(format!("{loss_value:.4}"));
-            let eval_now = state.step.is_multiple_of(cfg.eval_every) || state.step == cfg.steps;
-            let mut improved = false;
-            // The policy: the weight average when there is one.
-            let policy = || ema.as_ref().map_or_else(|| model.valid(), |e| e.model.clone());
-            if eval_now {
-                let e = eval_loss(&policy(), &val_data, cfg, norm, tokenizer, &device.clone().without_autodiff())?;
-                append_jsonl(&metrics, &serde_json::json!({"step": state.step, "eval/loss": e}))?;
-                if state.best_eval_loss.is_none_or(|b| e < b) {
-                    state.best_eval_loss = Some(e);
-                    state.best_step = Some(state.step);
-                    improved = true;
-                }
-            }
-            if state.step.is_multiple_of(cfg.save_every) || state.step == end || improved {
-                let (toml_text, policy) = (cfg.to_toml(), policy());
-                let dir = checkpoint::save_policy(
-                    run,
-                    &model,
-                    &policy,
-                    &optim,
-                    state.step,
-                    &state,
-                    &toml_text,
-                    norm,
-                    |dir| {
-                        if let Some(e) = &ema {
-                            e.model
-                                .clone()
-                                .save_file(dir.join("ema.bpk"))
-                                .map_err(|err| anyhow::anyhow!("saving the weight average: {err:?}"))?;
-                        }
-                        scene_head.as_ref().map_or(Ok(()), |h| crate::scene::save_head(h, dir))
-                    },
-                )?;
-                if improved {
-                    checkpoint::mark_best(run, &dir)?;
-                }
-            }
+            (model, last_loss) = learner.step(&run_ctx, model, step, &batch, labels.as_deref(), &replicas)?;
+            bar.set_position(learner.state.step as u64);
+            bar.set_message(format!("{last_loss:.4}"));
+            let val_device = device.clone().without_autodiff();
+            learner.evaluate_and_checkpoint(&run_ctx, &model, &val_data, tokenizer, &val_device)?;
         }
         Ok(())
     })?;
     bar.finish();
     Ok(TrainSummary {
-        steps: state.step,
+        steps: learner.state.step,
         final_train_loss: last_loss,
-        best_eval_loss: state.best_eval_loss,
+        best_eval_loss: learner.state.best_eval_loss,
         wall_s: started.elapsed().as_secs_f64(),
     })
+}
+
+/// The scene-label targets of the train split, standardised over it, when the scene loss is on.
+fn scene_targets(cfg: &TrainConfig, train_data: &[LoadedSample]) -> Result<Option<Vec<[f32; N_LABELS]>>> {
+    if cfg.scene_loss_weight <= 0.0 {
+        return Ok(None);
+    }
+    let raw = train_data
+        .iter()
+        .map(|p| {
+            crate::scene::scene_labels(&p.sample).with_context(|| format!("{}: no lane to label", p.sample.clip_id))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let stats = crate::scene::SceneStats::fit(&raw)?;
+    Ok(Some(raw.iter().map(|l| stats.standardise(l)).collect()))
+}
+
+/// What every step of a run reads.
+struct RunContext<'a> {
+    cfg: &'a TrainConfig,
+    run: &'a Path,
+    metrics: &'a Path,
+    norm: &'a ModelNorm,
+    /// The step this invocation stops after.
+    end: usize,
+}
+
+/// What a BC run carries from step to step besides the model (which the optimiser takes by
+/// value each step, so that it updates the parameters in place).
+struct Learner {
+    /// The scene-label head, with the scene loss.
+    scene_head: Option<Linear>,
+    optim: ModuleOptimizer,
+    ema: Option<Ema>,
+    state: TrainState,
+}
+
+impl Learner {
+    /// A fresh start, or the latest checkpoint's state when resuming (its metrics after the
+    /// checkpoint dropped: they belong to the lost part of the run).
+    fn start(
+        cfg: &TrainConfig,
+        run: &Path,
+        resume: bool,
+        with_scene_head: bool,
+        device: &Device,
+        metrics: &Path,
+    ) -> Result<(Self, Pi05)> {
+        let mcfg = cfg.model_config();
+        let mut scene_head = if with_scene_head {
+            Some(crate::scene::scene_head(cfg.seed, mcfg.paligemma.width, device)?)
+        } else {
+            None
+        };
+        let (mut model, mut optim) = (initial_model(cfg, device)?, optimizer(cfg));
+        let mut state = TrainState { step: 0, best_eval_loss: None, best_step: None };
+        let latest = if resume { checkpoint::latest(run)? } else { None };
+        if let Some(dir) = &latest {
+            (model, optim, state) = checkpoint::restore(dir, cfg, model, optim)?;
+            if let Some(head) = scene_head.take() {
+                scene_head = Some(crate::scene::load_head(head, dir)?);
+            }
+            truncate_metrics(metrics, state.step)?;
+        } else {
+            let _ = std::fs::remove_file(metrics);
+        }
+        // The weight average starts at the (restored) model; a resume reloads it.
+        let mut ema = (cfg.ema_decay > 0.0).then(|| Ema::new(&model, cfg.ema_decay));
+        if let (Some(e), Some(dir)) = (ema.as_mut(), &latest) {
+            e.model = e
+                .model
+                .clone()
+                .try_load_file(dir.join("ema.bpk"))
+                .map_err(|err| anyhow::anyhow!("loading the weight average {}/ema.bpk: {err:?}", dir.display()))?;
+        }
+        Ok((Self { scene_head, optim, ema, state }, model))
+    }
+
+    /// One training step: the replicas' gradients, clipped and applied (the tower's at its own
+    /// rate, the scene head's clipped on its own), the average updated, the metrics line written.
+    /// Returns the updated model and the flow loss.
+    fn step(
+        &mut self,
+        ctx: &RunContext,
+        model: Pi05,
+        step: usize,
+        batch: &HostBatch,
+        labels: Option<&[f32]>,
+        replicas: &Replicas,
+    ) -> Result<(Pi05, f64)> {
+        let cfg = ctx.cfg;
+        let t = Instant::now();
+        let out = step_grads(&model, self.scene_head.as_ref(), batch, labels, cfg, step, replicas)?;
+        let (loss_value, meta_value, scene_value) = (out.flow, out.meta, out.scene);
+        anyhow::ensure!(
+            loss_value.is_finite(),
+            "step {step}: the training loss is {loss_value}; stopping (the last good checkpoint is kept under {})",
+            ctx.run.display()
+        );
+        let (mut grads, head_grads) = (out.model, out.head);
+        let grad_norm = clip_grad_norm(&model, &mut grads, cfg.grad_clip_norm);
+        let lr = cfg.lr_at(step);
+        if let (Some(head), Some(mut g)) = (self.scene_head.take(), head_grads) {
+            clip_grad_norm(&head, &mut g, cfg.grad_clip_norm);
+            self.scene_head = Some(self.optim.step(lr, head, g));
+        }
+        let model = if cfg.vision_lr_scale == 1.0 {
+            self.optim.step(lr, model, grads)
+        } else {
+            let vision = take_grads(&model.vision, &mut grads);
+            let model = self.optim.step(lr * cfg.vision_lr_scale, model, vision);
+            self.optim.step(lr, model, grads)
+        };
+        if let Some(e) = self.ema.as_mut() {
+            e.update(&model, step);
+        }
+        self.state.step = step + 1;
+        let sps = batch.batch_size() as f64 / t.elapsed().as_secs_f64();
+        append_jsonl(
+            ctx.metrics,
+            &serde_json::json!({"step": self.state.step, "train/loss": loss_value, "train/meta_loss": meta_value, "train/scene_loss": scene_value, "train/lr": lr, "train/grad_norm": grad_norm, "train/samples_per_s": sps}),
+        )?;
+        Ok((model, loss_value))
+    }
+
+    /// The policy: the weight average when there is one.
+    fn policy(&self, model: &Pi05) -> Pi05 {
+        self.ema.as_ref().map_or_else(|| model.valid(), |e| e.model.clone())
+    }
+
+    /// The eval loss every `eval_every` steps and at the end; a checkpoint every `save_every`
+    /// steps, at this invocation's end and whenever the eval loss improved (then also `best`).
+    fn evaluate_and_checkpoint(
+        &mut self,
+        ctx: &RunContext,
+        model: &Pi05,
+        val_data: &[LoadedSample],
+        tokenizer: &dyn Tokenizer,
+        val_device: &Device,
+    ) -> Result<()> {
+        let (cfg, step) = (ctx.cfg, self.state.step);
+        let mut improved = false;
+        if step.is_multiple_of(cfg.eval_every) || step == cfg.steps {
+            let e = eval_loss(&self.policy(model), val_data, cfg, ctx.norm, tokenizer, val_device)?;
+            append_jsonl(ctx.metrics, &serde_json::json!({"step": step, "eval/loss": e}))?;
+            if self.state.best_eval_loss.is_none_or(|b| e < b) {
+                self.state.best_eval_loss = Some(e);
+                self.state.best_step = Some(step);
+                improved = true;
+            }
+        }
+        if !(step.is_multiple_of(cfg.save_every) || step == ctx.end || improved) {
+            return Ok(());
+        }
+        let (ema, scene_head) = (&self.ema, &self.scene_head);
+        let extra = |dir: &Path| {
+            if let Some(e) = ema {
+                e.model
+                    .clone()
+                    .save_file(dir.join("ema.bpk"))
+                    .map_err(|err| anyhow::anyhow!("saving the weight average: {err:?}"))?;
+            }
+            scene_head.as_ref().map_or(Ok(()), |h| crate::scene::save_head(h, dir))
+        };
+        let (policy, toml_text) = (self.policy(model), cfg.to_toml());
+        let dir = checkpoint::save_policy(
+            ctx.run,
+            model,
+            &policy,
+            &self.optim,
+            step,
+            &self.state,
+            &toml_text,
+            ctx.norm,
+            extra,
+        )?;
+        if improved {
+            checkpoint::mark_best(ctx.run, &dir)?;
+        }
+        Ok(())
+    }
 }

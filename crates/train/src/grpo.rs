@@ -25,7 +25,7 @@ use crate::config::layered;
 use crate::data::{BatchOptions, HostBatch, LoadedSample, assemble, batch_indices, load_split, step_rng};
 use crate::optim::{clip_grad_norm, optimizer_with};
 use crate::rollout::{
-    Exploration, FlowDraws, clipped_objective, eval_json, evaluate_model, group_advantages, sample_group,
+    Candidate, Exploration, FlowDraws, clipped_objective, eval_json, evaluate_model, group_advantages, sample_group,
     score_candidates, surrogate,
 };
 use crate::runlog::{append_jsonl, truncate_metrics};
@@ -316,14 +316,40 @@ impl GrpoTrainer {
     /// run's optimiser.
     pub fn step(&mut self, step: usize, optim: &mut burn::optim::ModuleOptimizer) -> Result<StepMetrics> {
         let cfg = self.cfg.clone();
-        let (h, d) = (self.model.cfg.action_horizon, self.model.cfg.action_dim);
-        let g = cfg.group_size;
         let mut m = StepMetrics::default();
-
         // 1–2. Rollouts from θ_old, scored.
         let t0 = Instant::now();
         let (idx, host) = self.scenes(step)?;
         let s = idx.len();
+        let candidates = self.rollouts(step, &idx, &host)?;
+        let rollout_s = t0.elapsed().as_secs_f64();
+        let rewards: Vec<f64> = candidates.iter().map(|c| c.terms.total).collect();
+        if let Some(bad) = rewards.iter().find(|r| !r.is_finite()) {
+            bail!("step {step}: a reward is {bad}");
+        }
+        self.log_rollouts(&mut m, &idx, &candidates, &rewards);
+        // 3. Advantages.
+        let adv = group_advantages(&rewards, cfg.group_size, cfg.adv_eps);
+        // 4–5. Draws, surrogates, clipped epochs.
+        let t1 = Instant::now();
+        let u = self.update(step, &host, &candidates, &adv, optim)?;
+        let update_s = t1.elapsed().as_secs_f64();
+        m.push("grpo/kl", u.kl_first);
+        m.push("grpo/clip_frac", u.clip_sum / cfg.epochs as f64);
+        m.push("grpo/max_abs_log_ratio", u.ratio_dev);
+        m.push("train/loss", u.loss_last);
+        m.push("train/grad_norm", u.grad_norm_sum / cfg.epochs as f64);
+        m.push("train/lr", u.lr);
+        m.push("train/rollout_scenes_per_s", s as f64 / rollout_s);
+        m.push("train/update_scenes_per_s", s as f64 / update_s);
+        Ok(m)
+    }
+
+    /// G candidates per scene sampled from θ_old (ODE or SDE exploration), each scored by the
+    /// reward against its scene.
+    fn rollouts(&self, step: usize, idx: &[usize], host: &HostBatch) -> Result<Vec<Candidate>> {
+        let cfg = &self.cfg;
+        let (h, d, g, s) = (self.model.cfg.action_horizon, self.model.cfg.action_dim, cfg.group_size, idx.len());
         let old = self.model.valid();
         let obs_inner = host.observation(&self.inner);
         let mut rng = step_rng(cfg.seed, ROLLOUT_STREAM, step as u64);
@@ -334,21 +360,16 @@ impl GrpoTrainer {
         let mut candidates = Vec::with_capacity(s * g);
         for (j, &i) in idx.iter().enumerate() {
             let rows = &flat[j * g * h * d..(j + 1) * g * h * d];
-            candidates.extend(score_candidates(
-                &self.train[i].sample,
-                host.commands[j],
-                rows,
-                &self.norm,
-                h,
-                &reward_cfg,
-            )?);
+            let sample = &self.train[i].sample;
+            candidates.extend(score_candidates(sample, host.commands[j], rows, &self.norm, h, &reward_cfg)?);
         }
-        let rollout_s = t0.elapsed().as_secs_f64();
-        let rewards: Vec<f64> = candidates.iter().map(|c| c.terms.total).collect();
-        if let Some(bad) = rewards.iter().find(|r| !r.is_finite()) {
-            bail!("step {step}: a reward is {bad}");
-        }
-        let n = candidates.len() as f64;
+        Ok(candidates)
+    }
+
+    /// The rollouts' metrics: each reward term's mean, the within-group spread, the collision
+    /// rate and the ADE to the recorded future.
+    fn log_rollouts(&self, m: &mut StepMetrics, idx: &[usize], candidates: &[Candidate], rewards: &[f64]) {
+        let (g, s, n) = (self.cfg.group_size, idx.len(), candidates.len() as f64);
         for (key, _) in candidates[0].terms.log_entries() {
             let mean = candidates
                 .iter()
@@ -376,12 +397,21 @@ impl GrpoTrainer {
             })
             .sum();
         m.push("rollout/ade", ades / n);
+    }
 
-        // 3. Advantages.
-        let adv = group_advantages(&rewards, g, cfg.adv_eps);
-
-        // 4. Draws; old and reference surrogates on them.
-        let t1 = Instant::now();
+    /// The policy update: shared (t, ε) draws per candidate, θ_old's and the reference's
+    /// surrogates on them, then `epochs` of the clipped objective + β·KL.
+    fn update(
+        &mut self,
+        step: usize,
+        host: &HostBatch,
+        candidates: &[Candidate],
+        adv: &[f64],
+        optim: &mut burn::optim::ModuleOptimizer,
+    ) -> Result<UpdateStats> {
+        let cfg = self.cfg.clone();
+        let (h, d, g) = (self.model.cfg.action_horizon, self.model.cfg.action_dim, cfg.group_size);
+        let s = candidates.len() / g;
         let draws = FlowDraws::sample(
             s * g,
             cfg.flow_draws,
@@ -402,7 +432,7 @@ impl GrpoTrainer {
             &self.device,
         );
         let lr = cfg.lr_at(step);
-        let (mut kl_first, mut clip_sum, mut ratio_dev, mut loss_last, mut gn_sum) = (0.0, 0.0, 0.0f64, 0.0, 0.0);
+        let mut u = UpdateStats { lr, ..Default::default() };
         for epoch in 0..cfg.epochs {
             let sur = surrogate(&self.model, &obs, &scene_of, &actions, &draws);
             let log_ratio = l_old.clone() - sur.loss.clone();
@@ -410,7 +440,7 @@ impl GrpoTrainer {
             if let Some(bad) = lr_values.iter().find(|v| !v.is_finite()) {
                 bail!("step {step} epoch {epoch}: a log-ratio is {bad}");
             }
-            ratio_dev = ratio_dev.max(lr_values.iter().fold(0f64, |a, v| a.max(v.abs() as f64)));
+            u.ratio_dev = u.ratio_dev.max(lr_values.iter().fold(0f64, |a, v| a.max(v.abs() as f64)));
             let (pg, clip_frac) = clipped_objective(log_ratio, adv_t.clone(), cfg.clip_eps);
             let kl = match cfg.kl_estimator.as_str() {
                 "velocity" => (sur.velocity - v_ref.clone()).square().mean(),
@@ -432,28 +462,31 @@ impl GrpoTrainer {
             }
             self.model = optim.step(lr, self.model.clone(), grads);
             if epoch == 0 {
-                kl_first = kl_value;
+                u.kl_first = kl_value;
             }
-            clip_sum += clip_frac;
-            gn_sum += gn;
-            loss_last = loss_value;
+            u.clip_sum += clip_frac;
+            u.grad_norm_sum += gn;
+            u.loss_last = loss_value;
         }
-        let update_s = t1.elapsed().as_secs_f64();
-        m.push("grpo/kl", kl_first);
-        m.push("grpo/clip_frac", clip_sum / cfg.epochs as f64);
-        m.push("grpo/max_abs_log_ratio", ratio_dev);
-        m.push("train/loss", loss_last);
-        m.push("train/grad_norm", gn_sum / cfg.epochs as f64);
-        m.push("train/lr", lr);
-        m.push("train/rollout_scenes_per_s", s as f64 / rollout_s);
-        m.push("train/update_scenes_per_s", s as f64 / update_s);
-        Ok(m)
+        Ok(u)
     }
 
     /// Scores the current policy on the fixed validation scenes (one seeded sample each).
     pub fn evaluate(&self) -> Result<pidrive_eval::ModelSummary> {
         evaluate_model(&self.model, &self.norm, &self.val, self.cfg.seed, &self.inner)
     }
+}
+
+/// What a step's update did: the first epoch's KL, the clip fractions and gradient norms summed
+/// over the epochs, the largest |log ratio|, the last epoch's loss, the learning rate.
+#[derive(Default)]
+struct UpdateStats {
+    kl_first: f64,
+    clip_sum: f64,
+    ratio_dev: f64,
+    loss_last: f64,
+    grad_norm_sum: f64,
+    lr: f64,
 }
 
 /// Runs (or resumes) GRPO into `run`; `stop_after` ends early after that many steps (tests).
