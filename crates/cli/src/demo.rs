@@ -82,7 +82,8 @@ impl DemoPlan {
                 bc_curvature_loss_weight: 4.0,
                 grpo_steps: GRPO_STEPS,
                 dpo_steps: DPO_STEPS,
-                drive_routes: 18,
+                // Enough routes for a 95% interval of ±0.05 on the strict score.
+                drive_routes: 108,
                 drive_duration_s: 10.0,
             }
         }
@@ -195,6 +196,7 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
     std::fs::create_dir_all(out)?;
     let started = std::time::Instant::now();
     let runs = train_stages(out, &plan, seed)?;
+    // The final report: the test split and the test routes (recipes are chosen on val).
     eprintln!("[demo] evaluating on the test split");
     let args = eval_args(out, &runs.data, seed);
     let report = crate::eval_cmd::run(&args)?;
@@ -216,6 +218,8 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
     json["closed_loop"] = serde_json::to_value(&drive_report.closed_loop)?;
     json["closed_loop_config"] = serde_json::to_value(&drive_report.config)?;
     json["closed_loop_noise_scale"] = serde_json::to_value(drive_report.noise_scale)?;
+    json["closed_loop_paired_vs_bc"] = serde_json::to_value(&drive_report.paired_vs_bc)?;
+    json["machine"] = serde_json::to_value(&drive_report.machine)?;
     std::fs::write(out.join("report.json"), serde_json::to_string_pretty(&json)?)?;
     let md = report_markdown(out, &plan, quick, seed, &runs, started.elapsed().as_secs_f64(), drive_wall_s)?;
     std::fs::write(out.join("REPORT.md"), &md)?;
@@ -403,6 +407,7 @@ fn drive_args(out: &Path, plan: &DemoPlan, models: &[String], seed: u64) -> crat
         models: models.to_vec(),
         routes: plan.drive_routes,
         seed,
+        split: pidrive_eval::closed_loop::RouteSplit::Test,
         rate: 10.0,
         duration: plan.drive_duration_s,
         animate: 2,

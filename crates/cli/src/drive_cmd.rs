@@ -3,11 +3,12 @@
 use anyhow::{Context, Result};
 use clap::Args;
 use pidrive_eval::closed_loop::{
-    ClosedLoopSummary, DriveConfig, Driver, RouteResult, benchmark_routes, drive, markdown,
+    ClosedLoopSummary, DriveConfig, Driver, RouteResult, RouteSplit, benchmark_routes, drive, markdown,
+    markdown_by_kind,
 };
+use pidrive_eval::stats::{PairedDifference, RESAMPLES, paired_difference};
 use pidrive_model::policy::load_policy;
 use std::collections::BTreeMap;
-use std::io::Write;
 use std::path::PathBuf;
 
 #[derive(Args, Clone)]
@@ -21,6 +22,10 @@ pub struct DriveArgs {
     pub routes: usize,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Whose route seeds: `val` (development; the default), `test` (final reports only) or
+    /// `train` (closed-loop training); the three never share a route.
+    #[arg(long, default_value = "val")]
+    pub split: RouteSplit,
     /// Replanning rate, Hz (the ego executes 10/rate steps of each chunk).
     #[arg(long, default_value_t = 10.0)]
     pub rate: f64,
@@ -52,6 +57,11 @@ pub struct DriveReport {
     pub closed_loop: BTreeMap<String, ClosedLoopSummary>,
     /// The policies' sampling temperature (`--noise-scale`).
     pub noise_scale: f32,
+    /// Every driver's strict score minus `bc`'s on the same routes, with its 95% bootstrap
+    /// interval (when a model is named `bc`).
+    pub paired_vs_bc: BTreeMap<String, PairedDifference>,
+    /// The CPU and vector ISA the run was measured on.
+    pub machine: String,
 }
 
 pub fn run(args: &DriveArgs) -> Result<DriveReport> {
@@ -59,6 +69,7 @@ pub fn run(args: &DriveArgs) -> Result<DriveReport> {
     let cfg = DriveConfig {
         routes: args.routes,
         seed: args.seed,
+        split: args.split,
         rate_hz: args.rate,
         duration_s: args.duration,
         time_factor: 1.5,
@@ -88,39 +99,103 @@ pub fn run(args: &DriveArgs) -> Result<DriveReport> {
         eprintln!("driving {name} on {} routes", routes.len());
         let (results, summary) = drive(driver, &routes, &cfg, &device)?;
         for r in results.iter().filter(|r| !r.frames.is_empty()) {
-            let route = &routes[r.route];
-            let start = route.scenario.ego.pose.position();
-            let roads = route.scenario.network.polygons_near(start, 400.0);
-            let frames: Vec<pidrive_viz::AnimFrame> = r
-                .frames
-                .iter()
-                .step_by(2)
-                .map(|f| pidrive_viz::AnimFrame {
-                    camera: (f.camera.width, f.camera.height, f.camera.data.clone()),
-                    ego: pidrive_core::scene::EgoGeometry::default().footprint(f.ego),
-                    vehicles: f.vehicles.clone(),
-                    plan: f.plan.iter().map(|p| p.position()).collect(),
-                    title: format!(
-                        "{name} · route {} {} · {} · t {:.1} s · DS {:.2}",
-                        r.route, r.kind, f.command, f.time_s, r.driving_score
-                    ),
-                })
-                .collect();
-            // `bc (blank camera)` → `anim_bc_blank_camera_…`.
-            let stem: String = name.replace(['(', ')'], "").split_whitespace().collect::<Vec<_>>().join("_");
-            let path = args.out.join(format!("anim_{stem}_route{:02}_{}.gif", r.route, r.kind));
-            pidrive_viz::animate(&frames, &roads, &path, 200)?;
+            write_animation(name, r, &routes[r.route], &args.out)?;
         }
         rows.push((name.clone(), summary));
         per_route.push((name.clone(), results));
     }
-    let mut csv = String::from(
-        "driver,route,kind,night,route_completion,collision_vehicle,collision_static,off_road,timeout,completed,penalty,driving_score,driven_s,comfort,jerk_rms_mps3,mean_speed_mps\n",
+    std::fs::write(args.out.join("per_route.csv"), per_route_csv(&per_route))?;
+    let report = DriveReport {
+        config: cfg.clone(),
+        routes: routes
+            .iter()
+            .map(|r| {
+                serde_json::json!({"route": r.index, "kind": r.kind.as_str(), "night": r.night, "seed": r.seed,
+                    "goal_m": r.goal_m - r.start_m, "expert_redraws": r.redraws, "expert_stopped": r.expert_stopped})
+            })
+            .collect(),
+        closed_loop: rows.iter().cloned().collect(),
+        noise_scale: args.noise_scale,
+        paired_vs_bc: paired_vs_bc(&per_route),
+        machine: pidrive_eval::machine(),
+    };
+    std::fs::write(args.out.join("report.json"), serde_json::to_string_pretty(&report)?)?;
+    std::fs::write(args.out.join("REPORT.md"), report_markdown(&cfg, args.noise_scale, &rows, &per_route, &report))?;
+    Ok(report)
+}
+
+/// The drive's `REPORT.md`: what was driven and how it is scored, the summary table, the paired
+/// differences to BC and the per-kind table.
+fn report_markdown(
+    cfg: &DriveConfig,
+    noise_scale: f32,
+    rows: &[(String, ClosedLoopSummary)],
+    per_route: &[(String, Vec<RouteResult>)],
+    report: &DriveReport,
+) -> String {
+    let mut md = format!(
+        "Closed-loop driving on {} synthetic **{}** routes (seed {}), replanning at {} Hz, goal = the expert's \
+         progress in {} s after take-over (less {} m where it ended standing), budget {:.0} s. Driving score \
+         (strict, the headline) = 0 after an at-fault collision or leaving the road, else route completion × \
+         timeout 0.7 × (1 − time on an oncoming lane); DS (Bench2Drive) = route completion × vehicle collision \
+         0.6 × static 0.65 × off-road 0.65 × timeout 0.7. Leaving the route corridor ({} m for {:.1} s) ends a \
+         route (route deviation). 95% intervals: bootstrap over routes ({} resamples). Policies sample at noise \
+         scale {}. Machine: {}.\n\n",
+        cfg.routes,
+        cfg.split.as_str(),
+        cfg.seed,
+        cfg.rate_hz,
+        cfg.duration_s,
+        pidrive_eval::closed_loop::STOP_TOLERANCE_M,
+        cfg.duration_s * cfg.time_factor,
+        pidrive_eval::closed_loop::DEVIATION_M,
+        pidrive_eval::closed_loop::DEVIATION_STEPS as f64 * pidrive_core::kinematics::DT_S,
+        RESAMPLES,
+        noise_scale,
+        report.machine
     );
-    for (name, results) in &per_route {
+    md.push_str(&markdown(rows));
+    if !report.paired_vs_bc.is_empty() {
+        md.push_str("\n**Paired difference to BC** (strict driving score, same routes; 95% bootstrap interval)\n\n");
+        md.push_str("| driver | routes | mean difference | 95% CI |\n|---|---:|---:|---|\n");
+        for (name, d) in &report.paired_vs_bc {
+            md.push_str(&format!(
+                "| {name} | {} | {:+.3} | [{:+.3}, {:+.3}] |\n",
+                d.routes, d.mean, d.ci95[0], d.ci95[1]
+            ));
+        }
+    }
+    md.push_str(
+        "\n**By scenario kind**: strict score · route completion · routes ended by an at-fault collision (C), \
+         off-road (O), route deviation (D), timeout (T); W: routes with a wrong-lane entry\n\n",
+    );
+    md.push_str(&markdown_by_kind(per_route));
+    md
+}
+
+/// Every driver's strict score minus `bc`'s, route by route, with its bootstrap interval.
+fn paired_vs_bc(per_route: &[(String, Vec<RouteResult>)]) -> BTreeMap<String, PairedDifference> {
+    let Some((_, bc)) = per_route.iter().find(|(n, _)| n == "bc") else { return BTreeMap::new() };
+    let bc_scores: Vec<f64> = bc.iter().map(|r| r.driving_score).collect();
+    per_route
+        .iter()
+        .filter(|(n, _)| n != "bc")
+        .map(|(n, results)| {
+            let scores: Vec<f64> = results.iter().map(|r| r.driving_score).collect();
+            (n.clone(), paired_difference(&scores, &bc_scores, RESAMPLES, 0))
+        })
+        .collect()
+}
+
+/// `per_route.csv`: a row per driver and route.
+fn per_route_csv(per_route: &[(String, Vec<RouteResult>)]) -> String {
+    let mut csv = String::from(
+        "driver,route,kind,night,route_completion,collision_vehicle,collision_static,off_road,timeout,completed,penalty,driving_score,driven_s,comfort,jerk_rms_mps3,mean_speed_mps,driving_score_b2d,route_deviation,at_fault_collision,wrong_lane_count,wrong_lane_fraction\n",
+    );
+    for (name, results) in per_route {
         for r in results {
             csv.push_str(&format!(
-                "{name},{},{},{},{:.4},{},{},{},{},{},{:.3},{:.4},{:.1},{:.4},{:.4},{:.3}\n",
+                "{name},{},{},{},{:.4},{},{},{},{},{},{:.3},{:.4},{:.1},{:.4},{:.4},{:.3},{:.4},{},{},{},{:.4}\n",
                 r.route,
                 r.kind,
                 r.night,
@@ -135,37 +210,45 @@ pub fn run(args: &DriveArgs) -> Result<DriveReport> {
                 r.driven_s,
                 r.comfort,
                 r.jerk_rms_mps3,
-                r.mean_speed_mps
+                r.mean_speed_mps,
+                r.driving_score_b2d,
+                r.route_deviation,
+                r.at_fault_collision,
+                r.wrong_lane_count,
+                r.wrong_lane_fraction
             ));
         }
     }
-    std::fs::write(args.out.join("per_route.csv"), csv)?;
-    let report = DriveReport {
-        config: cfg.clone(),
-        routes: routes
-            .iter()
-            .map(|r| {
-                serde_json::json!({"route": r.index, "kind": r.kind.as_str(), "night": r.night, "seed": r.seed,
-                    "goal_m": r.goal_m - r.start_m, "expert_redraws": r.redraws})
-            })
-            .collect(),
-        closed_loop: rows.iter().cloned().collect(),
-        noise_scale: args.noise_scale,
-    };
-    std::fs::write(args.out.join("report.json"), serde_json::to_string_pretty(&report)?)?;
-    let mut md = std::fs::File::create(args.out.join("REPORT.md"))?;
-    writeln!(
-        md,
-        "Closed-loop driving on {} synthetic routes (seed {}), replanning at {} Hz, goal = the expert's progress in \
-         {} s after take-over, budget {:.0} s. Driving score = route completion × Bench2Drive multipliers \
-         (vehicle collision 0.6, static 0.65, off-road 0.65, timeout 0.7). Policies sample at noise scale {}.\n",
-        cfg.routes,
-        cfg.seed,
-        cfg.rate_hz,
-        cfg.duration_s,
-        cfg.duration_s * cfg.time_factor,
-        args.noise_scale
-    )?;
-    write!(md, "{}", markdown(&rows))?;
-    Ok(report)
+    csv
+}
+
+/// The GIF of a recorded route (camera beside top-down, every second frame).
+fn write_animation(
+    name: &str,
+    r: &RouteResult,
+    route: &pidrive_eval::closed_loop::Route,
+    out: &std::path::Path,
+) -> Result<()> {
+    let start = route.scenario.ego.pose.position();
+    let roads = route.scenario.network.polygons_near(start, 400.0);
+    let frames: Vec<pidrive_viz::AnimFrame> = r
+        .frames
+        .iter()
+        .step_by(2)
+        .map(|f| pidrive_viz::AnimFrame {
+            camera: (f.camera.width, f.camera.height, f.camera.data.clone()),
+            ego: pidrive_core::scene::EgoGeometry::default().footprint(f.ego),
+            vehicles: f.vehicles.clone(),
+            plan: f.plan.iter().map(|p| p.position()).collect(),
+            title: format!(
+                "{name} · route {} {} · {} · t {:.1} s · DS {:.2}",
+                r.route, r.kind, f.command, f.time_s, r.driving_score
+            ),
+        })
+        .collect();
+    // `bc (blank camera)` → `anim_bc_blank_camera_…`.
+    let stem: String = name.replace(['(', ')'], "").split_whitespace().collect::<Vec<_>>().join("_");
+    let path = out.join(format!("anim_{stem}_route{:02}_{}.gif", r.route, r.kind));
+    pidrive_viz::animate(&frames, &roads, &path, 200)?;
+    Ok(())
 }

@@ -12,7 +12,8 @@ use std::path::{Path, PathBuf};
 pub struct EvalArgs {
     #[arg(long)]
     pub data: PathBuf,
-    #[arg(long, default_value = "test")]
+    /// The split evaluated: `val` (development; the default) or `test` (final reports only).
+    #[arg(long, default_value = "val")]
     pub split: String,
     /// `NAME=CHECKPOINT` (a checkpoint or run directory), repeatable.
     #[arg(long = "model")]

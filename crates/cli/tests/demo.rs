@@ -52,11 +52,28 @@ fn quick_demo_writes_the_report_contract() {
     // The closed-loop section is keyed like `models`, plus the expert and constant velocity.
     for name in ["bc", "grpo", "dpo", "dpo_anchored", "expert", "constant_velocity"] {
         let c = &report["closed_loop"][name];
-        for key in ["driving_score", "route_completion", "collision_vehicle", "off_road", "timeout", "control_hz"] {
+        for key in [
+            "driving_score",
+            "driving_score_b2d",
+            "route_completion",
+            "collision_vehicle",
+            "at_fault_collision",
+            "off_road",
+            "route_deviation",
+            "wrong_lane",
+            "timeout",
+            "control_hz",
+        ] {
             assert!(c[key].as_f64().is_some_and(f64::is_finite), "closed_loop.{name}.{key} not a finite number in {c}");
         }
     }
     assert_eq!(report["closed_loop"]["expert"]["driving_score"], 1.0);
+    // The strict score's interval, and the paired differences to BC on the test routes.
+    let ci = &report["closed_loop"]["bc"]["driving_score_ci95"];
+    assert!(ci[0].as_f64().unwrap() <= ci[1].as_f64().unwrap(), "{ci}");
+    assert_eq!(report["closed_loop_config"]["split"], "test");
+    assert!(report["closed_loop_paired_vs_bc"]["grpo"]["mean"].is_number());
+    assert!(report["machine"].as_str().is_some_and(|m| m.contains("kernels")));
     // The deterministic evaluation (noise scale 0) has the same models and keys.
     assert_eq!(report["noise_scale"], 1.0);
     assert_eq!(report["deterministic"]["noise_scale"], 0.0);

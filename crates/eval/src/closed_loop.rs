@@ -12,14 +12,26 @@
 //! runs for the whole budget (reaching the goal early does not end it: the traffic is still
 //! there) unless an infraction ends it or the ego reaches the end of the mapped route.
 //!
-//! Metrics (Bench2Drive / CARLA leaderboard): route completion RC (progress towards the goal,
-//! capped at 1); infractions with their multipliers — vehicle collision 0.6, static collision
-//! 0.65, leaving the drivable area 0.65 (CARLA's layout collision: our roads have no kerbs to
-//! hit) — each of which ends the route, and timeout 0.7 (the budget ran out before the goal was
-//! ever reached);
-//! driving score DS = RC × Π multipliers. Comfort (NAVSIM bounds) and longitudinal jerk RMS on the
-//! executed 10 Hz trajectory; the model's time per replan (amortised over the routes, which step
-//! in lockstep so one batched call serves them all) and the control rate it allows.
+//! Route following (CARLA leaderboard semantics, DESIGN.md §7): progress counts along the
+//! commanded route only; leaving the route corridor (`DEVIATION_M` off the route for
+//! `DEVIATION_STEPS` steps: a wrong turn, straight on where the command turns, a lane change
+//! missed past its deadline) is a route deviation that ends the route; route completion RC
+//! counts progress only at steps with the ego in the route's lane (`IN_LANE_M`), so it stops
+//! where the ego left the route. Where the expert stopped (behind a stopped vehicle),
+//! stopping within `STOP_TOLERANCE_M` of its stop point completes the route. Driving with the
+//! footprint's centre on an oncoming lane outside junctions is a wrong-lane infraction (count and
+//! fraction of time).
+//!
+//! Two scores per route. The headline `driving_score` is the strict one, NAVSIM's closed-loop
+//! reading: an at-fault collision (the ego is at fault unless it was standing or was hit from
+//! behind) or leaving the drivable area zeroes it; otherwise DS = RC × timeout 0.7 (the budget
+//! ran out before the goal) × (1 − the wrong-lane fraction of time). `driving_score_b2d` is the
+//! Bench2Drive form: RC × vehicle collision 0.6 × static collision 0.65 × off-road 0.65 (CARLA's
+//! layout collision: our roads have no kerbs to hit) × timeout 0.7. Collisions and leaving the
+//! road end the route. Comfort (NAVSIM bounds) and longitudinal jerk RMS on the executed 10 Hz
+//! trajectory; the model's time per replan (amortised over the routes, which step in lockstep so
+//! one batched call serves them all) and the control rate it allows. Summaries carry a 95%
+//! bootstrap interval of the mean score over routes (`crate::stats`).
 
 use crate::clip_noise;
 use anyhow::Result;
@@ -43,6 +55,60 @@ pub const PENALTY_STATIC: f64 = 0.65;
 pub const PENALTY_OFF_ROAD: f64 = 0.65;
 pub const PENALTY_TIMEOUT: f64 = 0.7;
 
+/// Leaving the route corridor: farther than this from the route (m; a lane width is 3.2–3.8 m)…
+pub const DEVIATION_M: f64 = 3.0;
+/// Progress counts only at steps within this of the route (m: the ego's centre in the route's
+/// lane), so a deviated or off-road route's completion stops where it left the lane.
+pub const IN_LANE_M: f64 = 1.5;
+/// … for this many consecutive 10 Hz steps is a route deviation.
+pub const DEVIATION_STEPS: usize = 10;
+/// Where the expert ended standing, progress within this of its stop point completes the route.
+pub const STOP_TOLERANCE_M: f64 = 3.0;
+/// Below this speed the ego is standing: a collision then is not its fault.
+pub const STANDING_MPS: f64 = 0.5;
+
+/// Which route seeds a benchmark draws: validation routes for development, test routes for the
+/// final report, training routes for closed-loop training; the three never coincide.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RouteSplit {
+    #[default]
+    Val,
+    Test,
+    Train,
+}
+
+impl RouteSplit {
+    /// Mixed into every route seed of the split.
+    fn salt(self) -> u64 {
+        match self {
+            RouteSplit::Val => 0x7661_6c5f_726f_7574,
+            RouteSplit::Test => 0x7465_7374_5f72_6f75,
+            RouteSplit::Train => 0x7472_6169_6e5f_726f,
+        }
+    }
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            RouteSplit::Val => "val",
+            RouteSplit::Test => "test",
+            RouteSplit::Train => "train",
+        }
+    }
+}
+
+impl std::str::FromStr for RouteSplit {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "val" => Ok(RouteSplit::Val),
+            "test" => Ok(RouteSplit::Test),
+            "train" => Ok(RouteSplit::Train),
+            other => Err(format!("route split {other:?}: expected val, test or train")),
+        }
+    }
+}
+
 /// The scenario kinds of the benchmark, in route order.
 pub const ROUTE_KINDS: [ScenarioKind; 9] = [
     ScenarioKind::JunctionLeft,
@@ -60,6 +126,8 @@ pub const ROUTE_KINDS: [ScenarioKind; 9] = [
 pub struct DriveConfig {
     pub routes: usize,
     pub seed: u64,
+    /// Whose route seeds: validation (the default), test or training.
+    pub split: RouteSplit,
     /// Replanning rate (Hz); the ego executes 10/rate steps of each chunk.
     pub rate_hz: f64,
     /// The expert's drive after take-over that sets each route's goal.
@@ -71,7 +139,15 @@ pub struct DriveConfig {
 
 impl Default for DriveConfig {
     fn default() -> Self {
-        Self { routes: 18, seed: 0, rate_hz: 10.0, duration_s: 12.0, time_factor: 1.5, record_routes: 0 }
+        Self {
+            routes: 18,
+            seed: 0,
+            split: RouteSplit::Val,
+            rate_hz: 10.0,
+            duration_s: 12.0,
+            time_factor: 1.5,
+            record_routes: 0,
+        }
     }
 }
 
@@ -84,6 +160,9 @@ pub enum Driver<'a> {
     /// The policy with its camera blanked (every pixel 0 → −1.0, as `pidrive eval
     /// --blank-camera`): what it drives from the ego state and the command alone.
     Blind(&'a Policy),
+    /// A scripted controller: (the route's position in the driven list, its world) → (a, κ), held for
+    /// the replanning interval (tests, hand-written baselines).
+    Scripted(&'a (dyn Fn(usize, &World) -> [f64; 2] + Sync)),
 }
 
 /// One benchmark route, validated with the expert.
@@ -99,6 +178,16 @@ pub struct Route {
     pub goal_m: f64,
     /// Expert redraws before this route was clean.
     pub redraws: u32,
+    /// The expert ended its drive standing (behind a stopped vehicle or a queue).
+    pub expert_stopped: bool,
+}
+
+impl Route {
+    /// The route arc length that completes the route: the expert's progress, less
+    /// `STOP_TOLERANCE_M` where the expert ended standing.
+    pub fn goal_for_completion_m(&self) -> f64 {
+        if self.expert_stopped { self.goal_m - STOP_TOLERANCE_M } else { self.goal_m }
+    }
 }
 
 const WARMUP_STEPS: usize = HISTORY - 1;
@@ -121,48 +210,65 @@ fn expert_step(world: &mut World, expert: &mut Expert) -> pidrive_sim::world::St
     report
 }
 
-/// The seeded benchmark: route `i` is kind `ROUTE_KINDS[i % 9]`, night on odd `i`.
+/// The seeded benchmark: route `i` is kind `ROUTE_KINDS[i % 9]`, night on odd `i`, its seed a
+/// function of (`cfg.seed`, `cfg.split`, `i`, redraw).
 pub fn benchmark_routes(cfg: &DriveConfig) -> Vec<Route> {
-    let steps = (cfg.duration_s / DT_S).round() as usize;
     (0..cfg.routes)
         .map(|index| {
             let kind = ROUTE_KINDS[index % ROUTE_KINDS.len()];
             let night = index % 2 == 1;
             let scfg = ScenarioConfig { night_fraction: if night { 1.0 } else { 0.0 }, ..Default::default() };
-            for redraws in 0.. {
-                let seed =
-                    mix_seed(cfg.seed ^ mix_seed(index as u64) ^ (redraws as u64).wrapping_mul(0xA24B_AED4_963E_E407));
+            for redraws in 0u32.. {
+                let seed = route_seed(cfg, index, redraws);
                 let scenario = generate(seed, Some(kind), &scfg);
-                let (mut world, mut expert) = start(&scenario, seed);
-                let mut clean = true;
-                let mut start_m = 0.0;
-                let mut last = world.report();
-                for k in 0..WARMUP_STEPS + steps {
-                    last = expert_step(&mut world, &mut expert);
-                    if last.collision.is_some() || last.off_road {
-                        clean = false;
-                        break;
-                    }
-                    if k + 1 == WARMUP_STEPS {
-                        start_m = last.route_progress_m;
-                    }
-                }
+                let (route, clean) = route_from(index, seed, scenario, cfg);
                 if clean || redraws >= 30 {
-                    return Route {
-                        index,
-                        kind,
-                        night: scenario.lighting == Lighting::Night,
-                        seed,
-                        goal_m: last.route_progress_m,
-                        start_m,
-                        scenario,
-                        redraws,
-                    };
+                    return Route { redraws, ..route };
                 }
             }
             unreachable!()
         })
         .collect()
+}
+
+/// The seed of route `index`'s `redraws`-th draw in `cfg.split`.
+pub fn route_seed(cfg: &DriveConfig, index: usize, redraws: u32) -> u64 {
+    mix_seed(
+        cfg.seed ^ cfg.split.salt() ^ mix_seed(index as u64) ^ (redraws as u64).wrapping_mul(0xA24B_AED4_963E_E407),
+    )
+}
+
+/// A route from a scenario: the expert drives the warm-up and `duration_s` after take-over,
+/// which sets the start, the goal and whether the expert ended standing; and whether it drove
+/// cleanly (no collision, on the road, in its lane, in the route corridor).
+pub fn route_from(index: usize, seed: u64, scenario: Scenario, cfg: &DriveConfig) -> (Route, bool) {
+    let steps = (cfg.duration_s / DT_S).round() as usize;
+    let (mut world, mut expert) = start(&scenario, seed);
+    let mut clean = true;
+    let mut start_m = 0.0;
+    let mut last = world.report();
+    for k in 0..WARMUP_STEPS + steps {
+        last = expert_step(&mut world, &mut expert);
+        if last.collision.is_some() || last.off_road || last.wrong_lane || last.route_offset_m.abs() > DEVIATION_M {
+            clean = false;
+            break;
+        }
+        if k + 1 == WARMUP_STEPS {
+            start_m = last.route_progress_m;
+        }
+    }
+    let route = Route {
+        index,
+        kind: scenario.kind,
+        night: scenario.lighting == Lighting::Night,
+        seed,
+        goal_m: last.route_progress_m,
+        start_m,
+        expert_stopped: world.ego.speed_mps < STANDING_MPS,
+        scenario,
+        redraws: 0,
+    };
+    (route, clean)
 }
 
 /// A recorded frame (for the animations): the camera and the world state.
@@ -189,8 +295,19 @@ pub struct RouteResult {
     pub off_road: bool,
     pub timeout: bool,
     pub completed: bool,
+    /// The Bench2Drive multipliers' product.
     pub penalty: f64,
+    /// The strict score (NAVSIM's closed-loop reading; see the module doc).
     pub driving_score: f64,
+    /// RC × the Bench2Drive multipliers.
+    pub driving_score_b2d: f64,
+    /// The route ended by leaving the route corridor.
+    pub route_deviation: bool,
+    /// A collision the ego is at fault for (it was moving, and was not hit from behind).
+    pub at_fault_collision: bool,
+    /// Entries into an oncoming lane, and the fraction of the driven time spent there.
+    pub wrong_lane_count: usize,
+    pub wrong_lane_fraction: f64,
     pub driven_s: f64,
     pub comfort: f64,
     pub jerk_rms_mps3: f64,
@@ -203,7 +320,11 @@ pub struct RouteResult {
 #[derive(Clone, Debug, Serialize)]
 pub struct ClosedLoopSummary {
     pub routes: usize,
+    /// The strict score's mean over routes, and its 95% bootstrap interval.
     pub driving_score: f64,
+    pub driving_score_ci95: [f64; 2],
+    /// The Bench2Drive score's mean over routes.
+    pub driving_score_b2d: f64,
     pub route_completion: f64,
     /// Fractions of routes.
     pub collision_vehicle: f64,
@@ -211,6 +332,13 @@ pub struct ClosedLoopSummary {
     pub off_road: f64,
     pub timeout: f64,
     pub completed: f64,
+    pub route_deviation: f64,
+    pub at_fault_collision: f64,
+    /// Routes with a wrong-lane entry (fraction), entries per route, and the mean fraction of
+    /// driven time on an oncoming lane.
+    pub wrong_lane: f64,
+    pub wrong_lane_count: f64,
+    pub wrong_lane_time: f64,
     pub comfort: f64,
     pub jerk_rms_mps3: f64,
     /// Model time per replan per route (ms; amortised over the lockstep batch) and the control
@@ -233,6 +361,12 @@ struct Episode {
     start_m: f64,
     /// The best route completion so far.
     best_rc: f64,
+    /// Consecutive steps out of the route corridor.
+    deviation_steps: usize,
+    /// Steps and entries on an oncoming lane.
+    wrong_lane_steps: usize,
+    wrong_lane_count: usize,
+    in_wrong_lane: bool,
     frames: Vec<Frame>,
 }
 
@@ -267,7 +401,7 @@ pub fn drive(
     for (e, r) in eps.iter_mut().zip(routes) {
         if e.done.is_none() {
             let rc = e.best_rc;
-            e.done = Some(finish(e, rc, false, false, false, rc < 1.0, r));
+            e.done = Some(finish(e, rc, Ending { timeout: rc < 1.0, ..Default::default() }, r));
         }
     }
     let results: Vec<RouteResult> = eps.into_iter().map(|e| e.done.expect("finished")).collect();
@@ -303,6 +437,10 @@ fn start_episode(r: &Route) -> Episode {
         ticks: 0,
         start_m,
         best_rc: 0.0,
+        deviation_steps: 0,
+        wrong_lane_steps: 0,
+        wrong_lane_count: 0,
+        in_wrong_lane: false,
         frames: Vec::new(),
     }
 }
@@ -325,6 +463,7 @@ fn replan(
     let plans: Vec<Vec<[f64; 2]>> = match driver {
         Driver::Expert => vec![Vec::new(); active.len()],
         Driver::ConstantVelocity => vec![vec![[0.0, 0.0]; exec]; active.len()],
+        Driver::Scripted(control) => active.iter().map(|&i| vec![control(i, &eps[i].world); exec]).collect(),
         Driver::Policy(policy) | Driver::Blind(policy) => {
             let inputs = policy_inputs(policy, matches!(driver, Driver::Blind(_)), eps, routes, active)?;
             let t_model = Instant::now();
@@ -436,43 +575,88 @@ fn execute_step(
     end_if_over(e, route, &report, budget);
 }
 
-/// Ends the route on a collision, leaving the road, the end of the mapped route or the time
-/// budget. Reaching the goal does not end it: the world goes on (a car parked just past the
-/// expert's stopping point is still there).
+/// What ended a route (nothing: the budget ran out, or the world's end of the mapped route).
+#[derive(Clone, Copy, Default)]
+struct Ending {
+    vehicle: bool,
+    stat: bool,
+    off_road: bool,
+    timeout: bool,
+    deviation: bool,
+    at_fault: bool,
+}
+
+/// Books the step's route following and lane keeping, and ends the route on a collision,
+/// leaving the road, a route deviation, the end of the mapped route or the time budget.
+/// Reaching the goal does not end it: the world goes on (a car parked just past the expert's
+/// stopping point is still there).
 fn end_if_over(e: &mut Episode, route: &Route, report: &StepReport, budget: usize) {
     let gained = report.route_progress_m - e.start_m;
-    let goal = (route.goal_m - route.start_m).max(1.0);
+    let goal = (route.goal_for_completion_m() - route.start_m).max(1.0);
     let rc = (gained / goal).clamp(0.0, 1.0);
+    let offset = report.route_offset_m.abs();
+    e.deviation_steps = if offset > DEVIATION_M { e.deviation_steps + 1 } else { 0 };
+    if offset <= IN_LANE_M {
+        e.best_rc = e.best_rc.max(rc);
+    }
+    if report.wrong_lane {
+        e.wrong_lane_steps += 1;
+        e.wrong_lane_count += usize::from(!e.in_wrong_lane);
+    }
+    e.in_wrong_lane = report.wrong_lane;
     let (vehicle, stat) = match report.collision.map(|c| c.1) {
         Some(AgentKind::Static) => (false, true),
         Some(_) => (true, false),
         None => (false, false),
     };
-    e.best_rc = e.best_rc.max(rc);
+    let deviation = e.deviation_steps >= DEVIATION_STEPS;
     let out_of_time = e.ticks >= budget;
-    if vehicle || stat || report.off_road || report.route_completed || out_of_time {
-        let rc = if report.route_completed { 1.0 } else { e.best_rc };
-        e.done = Some(finish(e, rc, vehicle, stat, report.off_road, rc < 1.0 && out_of_time, route));
+    if vehicle || stat || report.off_road || deviation || report.route_completed || out_of_time {
+        let rc = if report.route_completed && !deviation { 1.0 } else { e.best_rc };
+        let at_fault = stat || (vehicle && at_fault(&e.world, report.collision.map(|c| c.0)));
+        let ending = Ending {
+            vehicle,
+            stat,
+            off_road: report.off_road,
+            timeout: rc < 1.0 && out_of_time && !deviation,
+            deviation,
+            at_fault,
+        };
+        e.done = Some(finish(e, rc, ending, route));
     }
 }
 
-fn finish(
-    e: &mut Episode,
-    rc: f64,
-    vehicle: bool,
-    stat: bool,
-    off_road: bool,
-    timeout: bool,
-    route: &Route,
-) -> RouteResult {
+/// Whether the ego is at fault for a collision with vehicle `id` (NAVSIM's rule): not when it
+/// was standing, nor when the other vehicle's centre is behind the ego's rear bumper (hit from
+/// behind).
+fn at_fault(world: &World, id: Option<u32>) -> bool {
+    if world.ego.speed_mps < STANDING_MPS {
+        return false;
+    }
+    let Some(other) = id.and_then(|id| world.vehicles.iter().find(|v| v.id == id)) else { return true };
+    let fp = world.ego_footprint();
+    let local = Pose2::new(fp.centre.x, fp.centre.y, fp.heading).inverse_transform_point(other.pose().position());
+    local.x > -fp.length_m / 2.0
+}
+
+fn finish(e: &mut Episode, rc: f64, end: Ending, route: &Route) -> RouteResult {
     let mut penalty = 1.0;
-    for (hit, m) in
-        [(vehicle, PENALTY_VEHICLE), (stat, PENALTY_STATIC), (off_road, PENALTY_OFF_ROAD), (timeout, PENALTY_TIMEOUT)]
-    {
+    for (hit, m) in [
+        (end.vehicle, PENALTY_VEHICLE),
+        (end.stat, PENALTY_STATIC),
+        (end.off_road, PENALTY_OFF_ROAD),
+        (end.timeout, PENALTY_TIMEOUT),
+    ] {
         if hit {
             penalty *= m;
         }
     }
+    let wrong_lane_fraction = e.wrong_lane_steps as f64 / e.ticks.max(1) as f64;
+    let strict = if end.at_fault || end.off_road {
+        0.0
+    } else {
+        rc * if end.timeout { PENALTY_TIMEOUT } else { 1.0 } * (1.0 - wrong_lane_fraction)
+    };
     // The executed trajectory after take-over, in the take-over frame.
     let origin = e.poses[WARMUP_STEPS];
     let driven: Vec<Pose2> = e.poses[WARMUP_STEPS + 1..].iter().map(|p| origin.relative(*p)).collect();
@@ -488,13 +672,18 @@ fn finish(
         kind: route.kind.as_str().into(),
         night: route.night,
         route_completion: rc,
-        collision_vehicle: vehicle,
-        collision_static: stat,
-        off_road,
-        timeout,
+        collision_vehicle: end.vehicle,
+        collision_static: end.stat,
+        off_road: end.off_road,
+        timeout: end.timeout,
         completed: rc >= 1.0,
         penalty,
-        driving_score: rc * penalty,
+        driving_score: strict,
+        driving_score_b2d: rc * penalty,
+        route_deviation: end.deviation,
+        at_fault_collision: end.at_fault,
+        wrong_lane_count: e.wrong_lane_count,
+        wrong_lane_fraction,
         driven_s,
         comfort: comf,
         jerk_rms_mps3: jerk,
@@ -536,15 +725,23 @@ pub fn summarise(results: &[RouteResult], infer_ms: f64, rate_hz: f64) -> Closed
         let v: Vec<f64> = results.iter().map(f).filter(|x| x.is_finite()).collect();
         if v.is_empty() { f64::NAN } else { v.iter().sum::<f64>() / v.len() as f64 }
     };
+    let scores: Vec<f64> = results.iter().map(|r| r.driving_score).collect();
     ClosedLoopSummary {
         routes: results.len(),
         driving_score: mean(&|r| r.driving_score),
+        driving_score_ci95: crate::stats::bootstrap_mean_ci(&scores, crate::stats::RESAMPLES, 0),
+        driving_score_b2d: mean(&|r| r.driving_score_b2d),
         route_completion: mean(&|r| r.route_completion),
         collision_vehicle: mean(&|r| r.collision_vehicle as u8 as f64),
         collision_static: mean(&|r| r.collision_static as u8 as f64),
         off_road: mean(&|r| r.off_road as u8 as f64),
         timeout: mean(&|r| r.timeout as u8 as f64),
         completed: mean(&|r| r.completed as u8 as f64),
+        route_deviation: mean(&|r| r.route_deviation as u8 as f64),
+        at_fault_collision: mean(&|r| r.at_fault_collision as u8 as f64),
+        wrong_lane: mean(&|r| (r.wrong_lane_count > 0) as u8 as f64),
+        wrong_lane_count: mean(&|r| r.wrong_lane_count as f64),
+        wrong_lane_time: mean(&|r| r.wrong_lane_fraction),
         comfort: finite_mean(&|r| r.comfort),
         jerk_rms_mps3: finite_mean(&|r| r.jerk_rms_mps3),
         infer_ms,
@@ -553,21 +750,29 @@ pub fn summarise(results: &[RouteResult], infer_ms: f64, rate_hz: f64) -> Closed
     }
 }
 
-/// The closed-loop table (Markdown), rows in `order`.
+/// The closed-loop table (Markdown), rows in `order`: the strict score with its 95% interval,
+/// the Bench2Drive score, completion and every infraction's rate.
 pub fn markdown(rows: &[(String, ClosedLoopSummary)]) -> String {
     let mut md = String::from(
-        "| driver | driving score | route completion | vehicle collisions | static collisions | off-road | timeouts | completed | comfort | jerk RMS (m/s³) | ms / replan | Hz |\n\
-         |---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+        "| driver | driving score (strict) | 95% CI | DS (Bench2Drive) | route completion | at-fault collisions | vehicle collisions | static collisions | off-road | route deviations | wrong lane (routes / time) | timeouts | completed | comfort | jerk RMS (m/s³) | ms / replan | Hz |\n\
+         |---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
     );
     let pct = |x: f64| format!("{:.0}%", 100.0 * x);
     for (name, s) in rows {
         md.push_str(&format!(
-            "| {name} | {:.3} | {} | {} | {} | {} | {} | {} | {:.2} | {:.2} | {:.2} | {:.0} |\n",
+            "| {name} | {:.3} | [{:.3}, {:.3}] | {:.3} | {} | {} | {} | {} | {} | {} | {} / {} | {} | {} | {:.2} | {:.2} | {:.2} | {:.0} |\n",
             s.driving_score,
+            s.driving_score_ci95[0],
+            s.driving_score_ci95[1],
+            s.driving_score_b2d,
             pct(s.route_completion),
+            pct(s.at_fault_collision),
             pct(s.collision_vehicle),
             pct(s.collision_static),
             pct(s.off_road),
+            pct(s.route_deviation),
+            pct(s.wrong_lane),
+            pct(s.wrong_lane_time),
             pct(s.timeout),
             pct(s.completed),
             s.comfort,
@@ -577,4 +782,56 @@ pub fn markdown(rows: &[(String, ClosedLoopSummary)]) -> String {
         ));
     }
     md
+}
+
+/// Per scenario kind (rows) and driver (columns): the strict score, then completion and the
+/// infractions that ended routes (C at-fault collision, O off-road, D route deviation, T
+/// timeout, W a wrong-lane entry), counted over the kind's routes.
+pub fn markdown_by_kind(per_route: &[(String, Vec<RouteResult>)]) -> String {
+    let mut md = String::from("| kind | routes |");
+    for (name, _) in per_route {
+        md.push_str(&format!(" {name} |"));
+    }
+    md.push_str("\n|---|---:|");
+    md.push_str(&"---|".repeat(per_route.len()));
+    md.push('\n');
+    for kind in ROUTE_KINDS {
+        let of_kind = |results: &[RouteResult]| -> Vec<RouteResult> {
+            results.iter().filter(|r| r.kind == kind.as_str()).cloned().collect()
+        };
+        let n = per_route.first().map_or(0, |(_, r)| of_kind(r).len());
+        if n == 0 {
+            continue;
+        }
+        md.push_str(&format!("| {} | {n} |", kind.as_str()));
+        for (_, results) in per_route {
+            md.push_str(&format!(" {} |", kind_cell(&of_kind(results))));
+        }
+        md.push('\n');
+    }
+    md
+}
+
+/// "0.85 · RC 97% · C1 D2": the mean strict score, completion and infraction counts.
+fn kind_cell(rs: &[RouteResult]) -> String {
+    if rs.is_empty() {
+        return "–".into();
+    }
+    let n = rs.len() as f64;
+    let ds = rs.iter().map(|r| r.driving_score).sum::<f64>() / n;
+    let rc = rs.iter().map(|r| r.route_completion).sum::<f64>() / n;
+    let count = |f: &dyn Fn(&RouteResult) -> bool| rs.iter().filter(|r| f(r)).count();
+    let tags: Vec<String> = [
+        ("C", count(&|r| r.at_fault_collision)),
+        ("O", count(&|r| r.off_road)),
+        ("D", count(&|r| r.route_deviation)),
+        ("T", count(&|r| r.timeout)),
+        ("W", count(&|r| r.wrong_lane_count > 0)),
+    ]
+    .iter()
+    .filter(|(_, c)| *c > 0)
+    .map(|(t, c)| format!("{t}{c}"))
+    .collect();
+    let tags = if tags.is_empty() { String::new() } else { format!(" · {}", tags.join(" ")) };
+    format!("{ds:.2} · RC {:.0}%{tags}", 100.0 * rc)
 }

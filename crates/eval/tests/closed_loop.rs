@@ -1,10 +1,16 @@
-//! Closed-loop driving: determinism, and the infraction scoring of a car that drives into a
-//! stopped vehicle.
+//! Closed-loop driving: determinism, and the scoring on hand-picked routes — a collision with a
+//! stopped vehicle, straight on where the route turns, the wrong turn, the expert's safe stop,
+//! a drift into the oncoming lane — and route seeds that keep the splits apart.
 
 use burn::prelude::*;
-use pidrive_eval::closed_loop::{DriveConfig, Driver, PENALTY_VEHICLE, benchmark_routes, drive};
+use pidrive_eval::closed_loop::{
+    DriveConfig, Driver, PENALTY_VEHICLE, Route, RouteResult, RouteSplit, benchmark_routes, drive, route_from,
+    route_seed,
+};
 use pidrive_model::policy::{ModelNorm, Policy};
 use pidrive_model::{Pi05, Pi05Config, Weights};
+use pidrive_sim::scenario::{ScenarioConfig, generate};
+use pidrive_sim::world::World;
 use pidrive_sim::{ScenarioKind, SynthConfig, synthesize};
 
 fn debug_policy(device: &Device) -> Policy {
@@ -51,19 +57,132 @@ fn the_same_seed_gives_the_same_metrics() {
 }
 
 #[test]
-fn driving_straight_into_a_stopped_car_is_a_vehicle_collision_with_the_0_6_penalty() {
+fn driving_straight_into_a_stopped_car_scores_0_6_in_bench2drive_and_0_strictly() {
     let device = Device::flex();
     let cfg = DriveConfig { routes: 6, duration_s: 10.0, ..Default::default() };
     let routes = benchmark_routes(&cfg);
     let stopped = routes.iter().position(|r| r.kind == ScenarioKind::StoppedVehicle).unwrap();
     let (results, summary) = drive(&Driver::ConstantVelocity, &routes, &cfg, &device).unwrap();
     let r = &results[stopped];
-    assert!(r.collision_vehicle && !r.collision_static && !r.off_road && !r.timeout, "{r:?}");
+    assert!(r.collision_vehicle && r.at_fault_collision && !r.off_road && !r.timeout, "{r:?}");
     assert_eq!(r.penalty, PENALTY_VEHICLE);
-    assert!((r.driving_score - r.route_completion * 0.6).abs() < 1e-12);
-    // The expert drives every benchmark route cleanly: the upper bound.
+    assert!((r.driving_score_b2d - r.route_completion * 0.6).abs() < 1e-12);
+    assert_eq!(r.driving_score, 0.0, "an at-fault collision zeroes the strict score");
+    // The expert drives every benchmark route cleanly: the upper bound of both scores.
     let (expert, es) = drive(&Driver::Expert, &routes, &cfg, &device).unwrap();
-    assert!(expert.iter().all(|r| r.penalty == 1.0 && r.completed), "{expert:?}");
-    assert_eq!(es.driving_score, 1.0);
+    assert!(expert.iter().all(|r| r.penalty == 1.0 && r.completed && r.driving_score == 1.0), "{expert:?}");
+    assert_eq!((es.driving_score, es.driving_score_b2d), (1.0, 1.0));
     assert!(summary.driving_score < 1.0);
+}
+
+/// The first route of `kind` (from seeds 0, 1, …) that the expert drives cleanly and `keep`
+/// accepts.
+fn hand_picked(kind: ScenarioKind, cfg: &DriveConfig, keep: impl Fn(&Route) -> bool) -> Route {
+    for seed in 0..400u64 {
+        let scenario = generate(seed, Some(kind), &ScenarioConfig { night_fraction: 0.0, ..Default::default() });
+        let (route, clean) = route_from(0, seed, scenario, cfg);
+        if clean && keep(&route) {
+            return route;
+        }
+    }
+    panic!("no {kind:?} route found");
+}
+
+fn drive_one(driver: &Driver, route: Route, cfg: &DriveConfig) -> RouteResult {
+    drive(driver, &[route], cfg, &Device::flex()).unwrap().0.remove(0)
+}
+
+/// Where a junction route's turn begins, metres after take-over.
+fn turn_ahead_m(r: &Route) -> f64 {
+    r.scenario.manoeuvres.first().map_or(f64::INFINITY, |m| m.start_m - r.start_m)
+}
+
+#[test]
+fn straight_on_where_the_route_turns_is_a_route_deviation_with_little_completion() {
+    // A 16 s route at a four-way junction (straight on stays on a road) whose left turn is the
+    // nearest to its take-over among the first 400 seeds.
+    let cfg = DriveConfig { duration_s: 16.0, ..Default::default() };
+    let route = (0..400u64)
+        .filter_map(|seed| {
+            let scenario = generate(seed, Some(ScenarioKind::JunctionLeft), &ScenarioConfig::default());
+            let (route, clean) = route_from(0, seed, scenario, &cfg);
+            (clean && route.scenario.network.roads.len() == 4).then_some(route)
+        })
+        .min_by(|a, b| turn_ahead_m(a).total_cmp(&turn_ahead_m(b)))
+        .unwrap();
+    eprintln!("turn {:.1} m ahead, goal {:.1} m", turn_ahead_m(&route), route.goal_m - route.start_m);
+    let r = drive_one(&Driver::ConstantVelocity, route, &cfg);
+    assert!(r.route_deviation && !r.off_road && !r.collision_vehicle, "{r:?}");
+    assert!(r.route_completion <= 0.3, "completion {} counted past the deviation", r.route_completion);
+    assert!(!r.timeout, "a deviation is not a timeout");
+}
+
+#[test]
+fn turning_the_wrong_way_is_a_route_deviation() {
+    let cfg = DriveConfig { duration_s: 12.0, ..Default::default() };
+    let route = hand_picked(ScenarioKind::JunctionLeft, &cfg, |r| turn_ahead_m(r) < 40.0);
+    let turn_at = route.scenario.manoeuvres[0].start_m;
+    // Keeps its speed, and turns right (κ −1/12 m) once it reaches the junction.
+    let right = move |_: usize, w: &World| -> [f64; 2] {
+        let s = w.ego_on_route().s_m;
+        [0.0, if s >= turn_at { -1.0 / 12.0 } else { 0.0 }]
+    };
+    let r = drive_one(&Driver::Scripted(&right), route, &cfg);
+    assert!(r.route_deviation, "{r:?}");
+    assert!(r.route_completion < 1.0);
+}
+
+#[test]
+fn the_expert_stopping_behind_a_stopped_vehicle_completes_the_route() {
+    let cfg = DriveConfig { duration_s: 12.0, ..Default::default() };
+    let route = hand_picked(ScenarioKind::StoppedVehicle, &cfg, |r| r.expert_stopped);
+    let r = drive_one(&Driver::Expert, route.clone(), &cfg);
+    assert!(r.completed && !r.timeout && !r.collision_vehicle, "{r:?}");
+    assert_eq!((r.driving_score, r.driving_score_b2d), (1.0, 1.0));
+    // Constant velocity passes the expert's stop point, then hits the stopped car: completion 1,
+    // Bench2Drive 0.6, strict 0.
+    let cv = drive_one(&Driver::ConstantVelocity, route, &cfg);
+    assert!(cv.collision_vehicle && cv.at_fault_collision, "{cv:?}");
+    assert_eq!(cv.route_completion, 1.0, "the goal was passed before the collision");
+    assert!((cv.driving_score_b2d - 0.6).abs() < 1e-12);
+    assert_eq!(cv.driving_score, 0.0);
+}
+
+#[test]
+fn drifting_into_the_oncoming_lane_on_a_straight_road_is_a_wrong_lane_infraction() {
+    let cfg = DriveConfig { duration_s: 8.0, ..Default::default() };
+    let route = hand_picked(ScenarioKind::Cruise, &cfg, |r| {
+        let road = &r.scenario.network.roads[0];
+        road.lanes_forward == 1 && r.scenario.vehicles.iter().all(|v| v.speed_mps > 0.5)
+    });
+    let lane_width = route.scenario.network.roads[0].lane_width_m;
+    // Steers to hold its centre 0.6 m past the centre line (the route is its lane's centre,
+    // half a lane right of the centre line), under the route-deviation distance.
+    let target = lane_width / 2.0 + 0.6;
+    let drift = move |_: usize, w: &World| -> [f64; 2] {
+        let p = w.ego_on_route();
+        let heading_err = w.ego.pose.heading - p.heading;
+        [0.0, (0.08 * (target - p.d_m) - 0.6 * heading_err.sin()).clamp(-0.05, 0.05)]
+    };
+    let r = drive_one(&Driver::Scripted(&drift), route, &cfg);
+    assert!(r.wrong_lane_count >= 1 && r.wrong_lane_fraction > 0.2, "{r:?}");
+    assert!(!r.route_deviation && !r.off_road, "{r:?}");
+    assert!(r.driving_score < r.route_completion, "the time on the oncoming lane costs score");
+}
+
+#[test]
+fn validation_test_and_training_routes_never_share_a_seed() {
+    let mut seen = std::collections::HashMap::new();
+    for split in [RouteSplit::Val, RouteSplit::Test, RouteSplit::Train] {
+        let cfg = DriveConfig { split, ..Default::default() };
+        for index in 0..500 {
+            for redraws in 0..4 {
+                let previous = seen.insert(route_seed(&cfg, index, redraws), split);
+                assert!(previous.is_none_or(|p| p == split), "{split:?} route {index} reuses a {previous:?} seed");
+            }
+        }
+    }
+    let val = benchmark_routes(&DriveConfig { routes: 4, ..Default::default() });
+    let test = benchmark_routes(&DriveConfig { routes: 4, split: RouteSplit::Test, ..Default::default() });
+    assert!(val.iter().zip(&test).all(|(a, b)| a.seed != b.seed));
 }

@@ -209,6 +209,16 @@ multiversion!(gelu_tanh_in_place, gelu_tanh_avx2, gelu_tanh_body, (buf: &mut [f3
 multiversion!(rms_modulate_rows, rms_modulate_avx2, rms_modulate_body, (buf: &mut [f32], d: usize, eps: f32, scale: &[f32], shift: Option<&[f32]>, batch: usize));
 multiversion!(rope_rows, rope_avx2, rope_body, (buf: &mut [f32], cos: &[f32], sin: &[f32], n: usize, s: usize, dh: usize));
 
+/// The vector instruction set the host kernels run with on this CPU ("avx2", else the x86-64
+/// baseline); the matmuls' gemm crate picks its own (AVX-512 where the CPU has it).
+pub fn vector_isa() -> &'static str {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        return "avx2";
+    }
+    "baseline"
+}
+
 /// Whether `t` can take the host path: f32 on the Flex device, no autodiff.
 fn takes_host_path<const D: usize>(t: &Tensor<D>) -> bool {
     !t.is_autodiff() && t.dtype() == DType::F32 && t.device() == Device::flex()

@@ -87,6 +87,18 @@ impl Road {
         if forward { -d } else { d }
     }
 
+    /// Whether `p`, driven with `heading`, is on this carriageway's half whose lanes run the other
+    /// way (right-hand traffic: the forward lanes lie right of the centreline).
+    pub fn oncoming_at(&self, p: Vec2, heading: f64) -> bool {
+        let proj = self.centreline.project(p);
+        let (left, right) = self.edge_offsets_m();
+        if proj.s_m < 0.0 || proj.s_m > self.centreline.length_m() || proj.d_m > left || proj.d_m < right {
+            return false;
+        }
+        let forward = (heading - proj.heading).cos() >= 0.0;
+        if forward { proj.d_m > 0.0 } else { proj.d_m < 0.0 }
+    }
+
     /// Left edge offset (backward side) and right edge offset (forward side) of the carriageway.
     pub fn edge_offsets_m(&self) -> (f64, f64) {
         (
@@ -154,6 +166,12 @@ pub struct RoadNetwork {
 }
 
 impl RoadNetwork {
+    /// The wrong-lane test: `p`, driven with `heading`, on a carriageway's oncoming half, outside
+    /// every junction (where turning across the oncoming lanes is the manoeuvre).
+    pub fn in_oncoming_lane(&self, p: Vec2, heading: f64) -> bool {
+        !self.junctions.iter().any(|j| j.contains(p)) && self.roads.iter().any(|r| r.oncoming_at(p, heading))
+    }
+
     /// Exact drivable-area test: on a carriageway or inside a junction.
     pub fn contains(&self, p: Vec2) -> bool {
         self.junctions.iter().any(|j| j.contains(p)) || self.roads.iter().any(|r| r.contains(p))
