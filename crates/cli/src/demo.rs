@@ -466,7 +466,9 @@ fn report_header(plan: &DemoPlan, quick: bool, seed: u64, runs: &Runs, total_s: 
          average {}), then Flow-GRPO \
          for {} steps from it; the DPO ablation for {} steps from the same BC checkpoint with the \
          built-in safety judge, naive (`dpo`, λ = 0) and with the imitation anchor (`dpo_anchored`, \
-         λ = {DPO_ANCHOR}). Post-trained rows are each run's best-by-validation-reward checkpoint.\n\n",
+         λ = {DPO_ANCHOR}). Post-trained rows are each run's best-by-validation-reward checkpoint. \
+         Every table below is on the **test** split and the **test** routes (recipes are chosen on \
+         validation). Machine: {}.\n\n",
         if quick { " --quick" } else { "" },
         utc_now(),
         total_s / 60.0,
@@ -486,7 +488,8 @@ fn report_header(plan: &DemoPlan, quick: bool, seed: u64, runs: &Runs, total_s: 
         plan.bc_curvature_loss_weight,
         if plan.bc_ema_decay > 0.0 { format!("{}", plan.bc_ema_decay) } else { "off".into() },
         plan.grpo_steps,
-        plan.dpo_steps
+        plan.dpo_steps,
+        pidrive_eval::machine()
     )
 }
 

@@ -101,8 +101,8 @@ fn two_steps_then_resume_to_four_equals_four_straight_and_every_term_is_logged()
         "grpo/clip_frac",
         "train/grad_norm",
         "train/lr",
-        "rollout_scenes_per_s",
-        "update_scenes_per_s",
+        "train/rollout_scenes_per_s",
+        "train/update_scenes_per_s",
     ];
     for row in rows.iter().filter(|r| r.get("reward/total").is_some()) {
         for k in keys {
