@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Post-training throughput on this machine: GRPO rollouts and updates (scenes/s) and DPO judging
 # and updates, from short runs of the `tiny` preset started from a BC checkpoint. Reads the
-# per-step `rollout_scenes_per_s`, `update_scenes_per_s` and `judge_s` of metrics.jsonl (steps
-# after the first two, which include warm-up). Writes benches/results/<date>-post.md.
+# per-step `train/rollout_scenes_per_s`, `train/update_scenes_per_s` and `judge_s` of metrics.jsonl
+# (older runs' bare names too; steps after the first two, which include warm-up). Writes benches/results/<date>-post.md.
 #
 #   scripts/bench-post.sh BC_RUN DATA [STEPS]
 set -euo pipefail
@@ -23,6 +23,10 @@ def rows(run, key):
     out = []
     for l in open(f"{tmp}/{run}/metrics.jsonl"):
         d = json.loads(l)
+        # Namespaced keys (train/...) as trainers write them; the bare names of older runs.
+        for k in list(d):
+            if k.startswith("train/"):
+                d.setdefault(k[len("train/"):], d[k])
         if key in d and d["step"] > 2:
             out.append(d)
     return out

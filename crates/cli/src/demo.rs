@@ -82,7 +82,7 @@ impl DemoPlan {
                 bc_curvature_loss_weight: 4.0,
                 grpo_steps: GRPO_STEPS,
                 dpo_steps: DPO_STEPS,
-                // Enough routes for a 95% interval of ±0.05 on the strict score.
+                // Twelve routes of each kind: narrow enough intervals to tell drivers apart.
                 drive_routes: 108,
                 drive_duration_s: 10.0,
             }

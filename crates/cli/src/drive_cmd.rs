@@ -166,8 +166,8 @@ fn report_markdown(
         }
     }
     md.push_str(
-        "\n**By scenario kind**: strict score · route completion · routes ended by an at-fault collision (C), \
-         off-road (O), route deviation (D), timeout (T); W: routes with a wrong-lane entry\n\n",
+        "\n**By scenario kind**: strict score · route completion · routes with an at-fault collision (C), \
+         off-road (O), a route deviation (D), a timeout (T), a wrong-lane entry (W)\n\n",
     );
     md.push_str(&markdown_by_kind(per_route));
     md

@@ -57,11 +57,11 @@ pub const PENALTY_TIMEOUT: f64 = 0.7;
 
 /// Leaving the route corridor: farther than this from the route (m; a lane width is 3.2–3.8 m)…
 pub const DEVIATION_M: f64 = 3.0;
-/// Progress counts only at steps within this of the route (m: the ego's centre in the route's
-/// lane), so a deviated or off-road route's completion stops where it left the lane.
-pub const IN_LANE_M: f64 = 1.5;
 /// … for this many consecutive 10 Hz steps is a route deviation.
 pub const DEVIATION_STEPS: usize = 10;
+/// Progress counts only at steps with the ego's position (its rear axle) within this of the
+/// route, so a deviated or off-road route's completion stops where it left the route's lane.
+pub const IN_LANE_M: f64 = 1.5;
 /// Where the expert ended standing, progress within this of its stop point completes the route.
 pub const STOP_TOLERANCE_M: f64 = 3.0;
 /// Below this speed the ego is standing: a collision then is not its fault.
@@ -162,7 +162,7 @@ pub enum Driver<'a> {
     Blind(&'a Policy),
     /// A scripted controller: (the route's position in the driven list, its world) → (a, κ), held for
     /// the replanning interval (tests, hand-written baselines).
-    Scripted(&'a (dyn Fn(usize, &World) -> [f64; 2] + Sync)),
+    Scripted(&'a dyn Fn(usize, &World) -> [f64; 2]),
 }
 
 /// One benchmark route, validated with the expert.
@@ -785,8 +785,8 @@ pub fn markdown(rows: &[(String, ClosedLoopSummary)]) -> String {
 }
 
 /// Per scenario kind (rows) and driver (columns): the strict score, then completion and the
-/// infractions that ended routes (C at-fault collision, O off-road, D route deviation, T
-/// timeout, W a wrong-lane entry), counted over the kind's routes.
+/// routes with an at-fault collision (C), off-road (O), a route deviation (D), a timeout (T) or a
+/// wrong-lane entry (W), counted over the kind's routes.
 pub fn markdown_by_kind(per_route: &[(String, Vec<RouteResult>)]) -> String {
     let mut md = String::from("| kind | routes |");
     for (name, _) in per_route {

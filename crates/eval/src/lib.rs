@@ -10,30 +10,6 @@
 pub mod closed_loop;
 pub mod stats;
 
-/// The machine a result was measured on: the CPU model (`/proc/cpuinfo`), its core count, the
-/// host kernels' vector ISA and whether the CPU has AVX-512 (the gemm crate's choice). Results
-/// name it because float rounding differs between ISAs and training trajectories diverge.
-pub fn machine() -> String {
-    let cpu = std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|t| {
-            t.lines()
-                .find(|l| l.starts_with("model name"))
-                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
-        })
-        .unwrap_or_else(|| std::env::consts::ARCH.to_string());
-    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    #[cfg(target_arch = "x86_64")]
-    let avx512 = std::arch::is_x86_feature_detected!("avx512f");
-    #[cfg(not(target_arch = "x86_64"))]
-    let avx512 = false;
-    format!(
-        "{cpu}, {cores} cores; kernels {}, AVX-512 {}",
-        pidrive_model::kernels::vector_isa(),
-        if avx512 { "yes" } else { "no" }
-    )
-}
-
 use anyhow::Result;
 use burn::prelude::*;
 use pidrive_core::geometry::Pose2;
@@ -424,4 +400,28 @@ pub fn csv(rows: &[(String, Vec<ClipResult>)]) -> String {
         }
     }
     s
+}
+
+/// The machine a result was measured on: the CPU model (`/proc/cpuinfo`), its core count, the
+/// host kernels' vector ISA and whether the CPU has AVX-512 (the gemm crate's choice). Results
+/// name it because float rounding differs between ISAs and training trajectories diverge.
+pub fn machine() -> String {
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|t| {
+            t.lines()
+                .find(|l| l.starts_with("model name"))
+                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
+        })
+        .unwrap_or_else(|| std::env::consts::ARCH.to_string());
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    #[cfg(target_arch = "x86_64")]
+    let avx512 = std::arch::is_x86_feature_detected!("avx512f");
+    #[cfg(not(target_arch = "x86_64"))]
+    let avx512 = false;
+    format!(
+        "{cpu}, {cores} cores; kernels {}, AVX-512 {}",
+        pidrive_model::kernels::vector_isa(),
+        if avx512 { "yes" } else { "no" }
+    )
 }

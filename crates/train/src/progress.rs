@@ -19,13 +19,14 @@ pub fn bar(len: u64, name: &str, unit: &str, label: &str) -> ProgressBar {
         bar.set_style(style(&format!("{name} {{bar:40}} {{pos}}/{{len}} {unit}  {{per_sec}}  eta {{eta}}{label}")));
         return bar;
     }
-    // The percentage leads the line: `LogLines` reads it to decide which draws to keep.
+    // The precise percentage leads the line: `LogLines` reads it to decide which draws to keep
+    // (and writes it whole-numbered, rounded down, so 99.6% is not shown as 100%).
     let bar = ProgressBar::with_draw_target(
         Some(len),
         ProgressDrawTarget::term_like_with_hz(Box::new(LogLines::default()), 10),
     );
     bar.set_style(style(&format!(
-        "{{percent:>3}}% {name} {{pos}}/{{len}} {unit}  {{per_sec}}  elapsed {{elapsed}}  eta {{eta}}{label}"
+        "{{percent_precise}}% {name} {{pos}}/{{len}} {unit}  {{per_sec}}  elapsed {{elapsed}}  eta {{eta}}{label}"
     )));
     bar
 }
@@ -50,16 +51,17 @@ struct LogState {
 }
 
 impl LogState {
-    /// Ends a draw: the line, if its percentage starts a new bucket.
+    /// Ends a draw: the line, if its percentage starts a new bucket (100 only when done).
     fn finish_draw(&mut self) -> Option<String> {
         let line = std::mem::take(&mut self.pending).trim().to_string();
-        let percent: u32 = line.split('%').next()?.trim().parse().ok()?;
-        let bucket = if percent >= 100 { 100 } else { percent / LOG_EVERY_PERCENT * LOG_EVERY_PERCENT };
+        let (head, rest) = line.split_once('%')?;
+        let percent = head.trim().parse::<f64>().ok()?.floor() as u32;
+        let bucket = percent / LOG_EVERY_PERCENT * LOG_EVERY_PERCENT;
         if self.last_bucket.is_some_and(|b| b >= bucket) {
             return None;
         }
         self.last_bucket = Some(bucket);
-        Some(line)
+        Some(format!("{percent:>3}%{rest}"))
     }
 }
 
@@ -113,21 +115,22 @@ mod tests {
     #[test]
     fn a_line_per_bucket_and_the_last_one() {
         let mut s = LogState::default();
-        assert_eq!(draw(&mut s, "  0% bc 0/100 steps").as_deref(), Some("0% bc 0/100 steps"));
-        assert_eq!(draw(&mut s, "  3% bc 3/100 steps"), None);
-        assert_eq!(draw(&mut s, "  5% bc 5/100 steps").as_deref(), Some("5% bc 5/100 steps"));
-        assert_eq!(draw(&mut s, "  9% bc 9/100 steps"), None);
-        assert_eq!(draw(&mut s, " 27% bc 27/100 steps").as_deref(), Some("27% bc 27/100 steps"));
-        assert_eq!(draw(&mut s, "100% bc 100/100 steps").as_deref(), Some("100% bc 100/100 steps"));
-        assert_eq!(draw(&mut s, "100% bc 100/100 steps"), None, "a finished bar is written once");
+        assert_eq!(draw(&mut s, "0.000% bc 0/100 steps").as_deref(), Some("  0% bc 0/100 steps"));
+        assert_eq!(draw(&mut s, "3.000% bc 3/100 steps"), None);
+        assert_eq!(draw(&mut s, "5.000% bc 5/100 steps").as_deref(), Some("  5% bc 5/100 steps"));
+        assert_eq!(draw(&mut s, "9.000% bc 9/100 steps"), None);
+        assert_eq!(draw(&mut s, "27.000% bc 27/100 steps").as_deref(), Some(" 27% bc 27/100 steps"));
+        assert_eq!(draw(&mut s, "99.600% bc 996/1000 steps").as_deref(), Some(" 99% bc 996/1000 steps"));
+        assert_eq!(draw(&mut s, "100.000% bc 1000/1000 steps").as_deref(), Some("100% bc 1000/1000 steps"));
+        assert_eq!(draw(&mut s, "100.000% bc 1000/1000 steps"), None, "a finished bar is written once");
         assert_eq!(draw(&mut s, "no percentage"), None);
     }
 
     #[test]
     fn a_resumed_stage_starts_at_its_own_bucket() {
         let mut s = LogState::default();
-        assert_eq!(draw(&mut s, " 42% bc 42/100").as_deref(), Some("42% bc 42/100"));
-        assert_eq!(draw(&mut s, " 44% bc 44/100"), None);
-        assert_eq!(draw(&mut s, " 45% bc 45/100").as_deref(), Some("45% bc 45/100"));
+        assert_eq!(draw(&mut s, "42.000% bc 42/100").as_deref(), Some(" 42% bc 42/100"));
+        assert_eq!(draw(&mut s, "44.000% bc 44/100"), None);
+        assert_eq!(draw(&mut s, "45.000% bc 45/100").as_deref(), Some(" 45% bc 45/100"));
     }
 }
