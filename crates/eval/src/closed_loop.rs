@@ -200,14 +200,20 @@ fn start(sc: &Scenario, seed: u64) -> (World, Expert) {
 }
 
 /// The expert drives 0.1 s (two 20 Hz decisions); the end-of-step report.
-fn expert_step(world: &mut World, expert: &mut Expert) -> pidrive_sim::world::StepReport {
+fn expert_step(world: &mut World, expert: &mut Expert) -> StepReport {
     let motion = expert.control(world, DT_S / 2.0);
     let first = world.step(motion, DT_S / 2.0);
     let motion = expert.control(world, DT_S / 2.0);
-    let mut report = world.step(motion, DT_S / 2.0);
-    report.collision = report.collision.or(first.collision);
-    report.off_road |= first.off_road;
-    report
+    let second = world.step(motion, DT_S / 2.0);
+    over_both_substeps(first, second)
+}
+
+/// A 10 Hz step's report from its two 20 Hz substeps: the second's state, with a collision or
+/// leaving the road in either.
+fn over_both_substeps(first: StepReport, mut second: StepReport) -> StepReport {
+    second.collision = second.collision.or(first.collision);
+    second.off_road |= first.off_road;
+    second
 }
 
 /// The seeded benchmark: route `i` is kind `ROUTE_KINDS[i % 9]`, night on odd `i`, its seed a
@@ -249,7 +255,8 @@ pub fn route_from(index: usize, seed: u64, scenario: Scenario, cfg: &DriveConfig
     let mut last = world.report();
     for k in 0..WARMUP_STEPS + steps {
         last = expert_step(&mut world, &mut expert);
-        if last.collision.is_some() || last.off_road || last.wrong_lane || last.route_offset_m.abs() > DEVIATION_M {
+        let wrong_lane = world.ego_in_oncoming_lane();
+        if last.collision.is_some() || last.off_road || wrong_lane || last.route_offset_m.abs() > DEVIATION_M {
             clean = false;
             break;
         }
@@ -531,8 +538,9 @@ fn render_view(camera: &Camera, e: &Episode, route: &Route) -> RgbImage {
 }
 
 /// One 10 Hz step of a route: the expert's control, or the plan's next (a, κ) as two 20 Hz world
-/// substeps (the 10 Hz pose stream stays uniform for the comfort metrics; an infraction in
-/// either counts); then the frame (recorded routes) and the route's end, if this is it.
+/// substeps (the 10 Hz pose stream stays uniform for the comfort metrics; a collision or leaving
+/// the road in either counts, `over_both_substeps`); then the frame (recorded routes) and the
+/// route's end, if this is it.
 fn execute_step(
     driver: &Driver,
     e: &mut Episode,
@@ -553,10 +561,8 @@ fn execute_step(
             e.cursor += 1;
             let motion = EgoMotion::Control { accel_mps2: a, curvature_per_m: k };
             let first = e.world.step(motion, DT_S / 2.0);
-            let mut r = e.world.step(motion, DT_S / 2.0);
-            r.collision = r.collision.or(first.collision);
-            r.off_road |= first.off_road;
-            r
+            let second = e.world.step(motion, DT_S / 2.0);
+            over_both_substeps(first, second)
         }
     };
     e.poses.push(e.world.ego.pose);
@@ -599,11 +605,12 @@ fn end_if_over(e: &mut Episode, route: &Route, report: &StepReport, budget: usiz
     if offset <= IN_LANE_M {
         e.best_rc = e.best_rc.max(rc);
     }
-    if report.wrong_lane {
+    let wrong_lane = e.world.ego_in_oncoming_lane();
+    if wrong_lane {
         e.wrong_lane_steps += 1;
         e.wrong_lane_count += usize::from(!e.in_wrong_lane);
     }
-    e.in_wrong_lane = report.wrong_lane;
+    e.in_wrong_lane = wrong_lane;
     let (vehicle, stat) = match report.collision.map(|c| c.1) {
         Some(AgentKind::Static) => (false, true),
         Some(_) => (true, false),

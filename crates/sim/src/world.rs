@@ -121,9 +121,6 @@ pub struct StepReport {
     /// Lateral offset from the route.
     pub route_offset_m: f64,
     pub route_completed: bool,
-    /// The ego footprint's centre is on an oncoming lane (outside junctions).
-    #[serde(default)]
-    pub wrong_lane: bool,
 }
 
 pub struct World {
@@ -147,6 +144,14 @@ impl World {
 
     pub fn ego_footprint(&self) -> OrientedBox {
         self.ego_geometry.footprint(self.ego.pose)
+    }
+
+    /// Whether the ego footprint's centre is on an oncoming lane (outside junctions): the
+    /// closed-loop benchmark's wrong-lane test, asked for by it alone (it projects onto every
+    /// road, too costly for every step of data synthesis).
+    pub fn ego_in_oncoming_lane(&self) -> bool {
+        let fp = self.ego_footprint();
+        self.network.in_oncoming_lane(fp.centre, fp.heading)
     }
 
     /// The ego's projection on its route (windowed search around the last one).
@@ -268,7 +273,6 @@ impl World {
         let fp = self.ego_footprint();
         let collision = self.vehicles.iter().find(|v| v.footprint().intersects(&fp)).map(|v| (v.id, v.kind));
         let off_road = fp.corners().iter().any(|c| !self.network.contains(*c));
-        let wrong_lane = self.network.in_oncoming_lane(fp.centre, fp.heading);
         let proj = self.ego_on_route();
         self.route_s_hint = proj.s_m;
         StepReport {
@@ -277,7 +281,6 @@ impl World {
             route_progress_m: proj.s_m,
             route_offset_m: proj.d_m,
             route_completed: proj.s_m >= self.route.length_m() - 5.0,
-            wrong_lane,
         }
     }
 }
