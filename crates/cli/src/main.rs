@@ -125,6 +125,14 @@ struct SynthArgs {
     /// Print the data set's statistics (also written to OUT/stats.json).
     #[arg(long)]
     stats: bool,
+    /// Clips cut from one scenario episode, at t0s spread over its whole timeline (1: one clip
+    /// per scenario at 3.5 s, the data of world version 2).
+    #[arg(long, default_value_t = 8)]
+    clips_per_episode: usize,
+    /// Fraction of clips whose state at t0 the expert was made to drift into (offset, heading,
+    /// speed), labelled with its recovery.
+    #[arg(long, default_value_t = 0.25)]
+    recovery_fraction: f64,
 }
 
 #[derive(Subcommand)]
@@ -235,8 +243,19 @@ fn synth_cmd(a: &SynthArgs) -> Result<()> {
     if a.width == 0 || a.height == 0 {
         bail!("--width and --height must be positive");
     }
-    let cfg =
-        pidrive_sim::SynthConfig { camera: pidrive_sim::Camera::new(a.width, a.height, a.fov), ..Default::default() };
+    if a.clips_per_episode == 0 || !(0.0..=1.0).contains(&a.recovery_fraction) {
+        bail!("--clips-per-episode must be positive and --recovery-fraction within [0, 1]");
+    }
+    let episode = pidrive_sim::EpisodeConfig {
+        clips_per_episode: a.clips_per_episode,
+        recovery_fraction: a.recovery_fraction,
+        ..Default::default()
+    };
+    let cfg = pidrive_sim::SynthConfig {
+        camera: pidrive_sim::Camera::new(a.width, a.height, a.fov),
+        episode,
+        ..Default::default()
+    };
     let threads = a.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
     let t = std::time::Instant::now();
     let counts = [("train", a.train), ("val", a.val), ("test", a.test)];

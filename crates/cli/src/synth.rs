@@ -23,7 +23,10 @@ pub fn clip_id(split: &str, index: usize) -> String {
     format!("synth-{split}-{index:06}")
 }
 
-/// Generates `count` clips of one split with `threads` workers, in index order.
+/// Generates `count` clips of one split with `threads` workers, in index order. With one clip
+/// per episode clip `i` is the scenario of `clip_seed(i)` at `scenario.t0_s` (`synthesize`);
+/// with K, clips `eK … eK + K − 1` are cut from the episode of `clip_seed(e)` in t0 order
+/// (`synthesize_episode`).
 pub fn generate_split(
     split: &str,
     count: usize,
@@ -32,24 +35,42 @@ pub fn generate_split(
     threads: usize,
     bar: &ProgressBar,
 ) -> Result<Vec<(Sample, ClipStats)>> {
-    let threads = threads.max(1);
-    let mut slots: Vec<Option<Result<(Sample, ClipStats), pidrive_sim::SynthError>>> =
-        (0..count).map(|_| None).collect();
+    let (threads, per) = (threads.max(1), cfg.episode.clips_per_episode.max(1));
+    let episodes = count.div_ceil(per);
+    let mut slots: Vec<Option<Result<Vec<(Sample, ClipStats)>, pidrive_sim::SynthError>>> =
+        (0..episodes).map(|_| None).collect();
+    let chunk_len = episodes.div_ceil(threads).max(1);
     std::thread::scope(|scope| {
-        let chunks: Vec<_> = slots.chunks_mut(count.div_ceil(threads).max(1)).enumerate().collect();
-        let chunk_len = count.div_ceil(threads).max(1);
-        for (c, chunk) in chunks {
+        for (c, chunk) in slots.chunks_mut(chunk_len).enumerate() {
             let bar = bar.clone();
             scope.spawn(move || {
                 for (k, slot) in chunk.iter_mut().enumerate() {
-                    let index = c * chunk_len + k;
-                    *slot = Some(synthesize(clip_seed(seed, split, index), &clip_id(split, index), split, cfg));
-                    bar.inc(1);
+                    let e = c * chunk_len + k;
+                    let ids: Vec<String> = (e * per..((e + 1) * per).min(count)).map(|i| clip_id(split, i)).collect();
+                    *slot = Some(episode_clips(clip_seed(seed, split, e), &ids, split, cfg));
+                    bar.inc(ids.len() as u64);
                 }
             });
         }
     });
-    slots.into_iter().map(|s| s.expect("every slot filled").map_err(anyhow::Error::from)).collect()
+    let mut out = Vec::with_capacity(count);
+    for slot in slots {
+        out.extend(slot.expect("every slot filled")?);
+    }
+    Ok(out)
+}
+
+/// The clips of one episode (one clip: the classic single-t0 clip).
+fn episode_clips(
+    seed: u64,
+    ids: &[String],
+    split: &str,
+    cfg: &SynthConfig,
+) -> Result<Vec<(Sample, ClipStats)>, pidrive_sim::SynthError> {
+    if cfg.episode.clips_per_episode <= 1 {
+        return ids.iter().map(|id| synthesize(seed, id, split, cfg)).collect();
+    }
+    pidrive_sim::synthesize_episode(seed, ids, split, cfg)
 }
 
 /// Distribution summary of one quantity.
@@ -100,6 +121,14 @@ pub struct SynthStats {
     pub scenario_redraws: usize,
     pub rejected_collision: usize,
     pub rejected_off_road: usize,
+    /// Clips per episode, and the recovery clips (perturbed state at t0), those that fell back
+    /// to the nominal state, and the recovery clips' |offset from the route| at t0.
+    pub clips_per_episode: usize,
+    pub recovery_clips: usize,
+    pub recovery_fallbacks: usize,
+    pub recovery_offset_m: Option<Summary>,
+    /// Where in the episode the clips' t0s lie (s).
+    pub t0_s: Option<Summary>,
     /// Re-checked on the stored clips with `core`'s reward geometry: expert futures that overlap
     /// an agent, and that leave the drivable area. Both must be zero.
     pub stored_collisions: usize,
@@ -117,6 +146,7 @@ pub fn stats(clips: &[(Sample, ClipStats)]) -> SynthStats {
     let mut s = SynthStats { clips: clips.len(), ..Default::default() };
     let (mut speed, mut accel, mut kappa, mut jerk) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let (mut fit, mut turn_r, mut bend_r) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut t0s, mut offsets) = (Vec::new(), Vec::new());
     let mut executed: BTreeMap<String, (usize, usize)> = BTreeMap::new();
     let mut nights = 0;
     for (sample, cs) in clips {
@@ -126,6 +156,12 @@ pub fn stats(clips: &[(Sample, ClipStats)]) -> SynthStats {
         s.scenario_redraws += (cs.attempts - 1) as usize;
         s.rejected_collision += cs.rejected_collision as usize;
         s.rejected_off_road += cs.rejected_off_road as usize;
+        t0s.push(cs.t0_s);
+        if cs.recovery {
+            s.recovery_clips += 1;
+            offsets.push(cs.route_offset_m.abs());
+        }
+        s.recovery_fallbacks += cs.recovery_fallback as usize;
         if cs.min_route_radius_m.is_finite() {
             if cs.scenario.starts_with("junction") {
                 turn_r.push(cs.min_route_radius_m);
@@ -156,6 +192,8 @@ pub fn stats(clips: &[(Sample, ClipStats)]) -> SynthStats {
     s.curvature_per_m = Summary::of(&kappa);
     s.lon_jerk_rms_mps3 = Summary::of(&jerk);
     s.fit_round_trip_ade_m = Summary::of(&fit);
+    s.t0_s = Summary::of(&t0s);
+    s.recovery_offset_m = Summary::of(&offsets);
     s
 }
 
@@ -170,6 +208,10 @@ pub fn print_stats(s: &SynthStats) {
         s.rejected_off_road,
         s.stored_collisions,
         s.stored_off_road
+    );
+    println!(
+        "{} clips per episode; {} recovery clips ({} fell back to the nominal state)",
+        s.clips_per_episode, s.recovery_clips, s.recovery_fallbacks
     );
     println!("\n| command | clips | share | GT executes it |\n|---|---:|---:|---:|");
     for (c, n) in &s.commands {
@@ -192,6 +234,8 @@ pub fn print_stats(s: &SynthStats) {
         ("junction turn radius (m)", &s.turn_radius_m),
         ("bend radius (m)", &s.bend_radius_m),
         ("fit round-trip ADE (m)", &s.fit_round_trip_ade_m),
+        ("t0 into the episode (s)", &s.t0_s),
+        ("recovery clips' |offset| at t0 (m)", &s.recovery_offset_m),
     ];
     for (name, v) in rows {
         if let Some(v) = v {
@@ -228,7 +272,8 @@ pub fn run(
     let generator = serde_json::json!({ "kind": "pidrive-sim", "world_version": pidrive_sim::WORLD_VERSION, "seed": seed, "config": cfg, "counts": counts.iter().map(|(s, n)| (s.to_string(), *n)).collect::<BTreeMap<_, _>>() });
     Manifest { schema_version: pidrive_data::SCHEMA_VERSION, source: "synthetic".into(), generator, splits }
         .save(out)?;
-    let st = stats(&all);
+    let mut st = stats(&all);
+    st.clips_per_episode = cfg.episode.clips_per_episode.max(1);
     std::fs::write(out.join("stats.json"), serde_json::to_string_pretty(&st)?)?;
     if show_stats {
         print_stats(&st);

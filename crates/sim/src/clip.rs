@@ -23,6 +23,10 @@ pub struct SynthConfig {
     /// Radius around the ego at t0 of the scene context stored with a sample: 6.4 s at 25 m/s
     /// plus a margin, so every future waypoint lies inside the stored drivable area.
     pub context_radius_m: f64,
+    /// Clips per episode and recovery data (`episode`); the default is one clip at
+    /// `scenario.t0_s`, unperturbed.
+    #[serde(default)]
+    pub episode: crate::episode::EpisodeConfig,
 }
 
 impl Default for SynthConfig {
@@ -32,6 +36,7 @@ impl Default for SynthConfig {
             scenario: ScenarioConfig::default(),
             max_attempts: 30,
             context_radius_m: 170.0,
+            episode: Default::default(),
         }
     }
 }
@@ -60,6 +65,15 @@ pub struct ClipStats {
     pub min_route_radius_m: f64,
     /// Round-trip ADE of the fitted chunk against the recorded future.
     pub fit_ade_m: f64,
+    /// Time of t0 into the episode (s).
+    pub t0_s: f64,
+    /// The state at t0 is a perturbed one (recovery data, `episode`).
+    pub recovery: bool,
+    /// A recovery clip whose perturbation collided or left the road at both sizes: cut from the
+    /// nominal drive instead.
+    pub recovery_fallback: bool,
+    /// The ego's lateral offset from the route at t0 (m; left positive).
+    pub route_offset_m: f64,
 }
 
 /// SplitMix64: decorrelates consecutive seeds.
@@ -83,10 +97,35 @@ fn round_vec(v: Vec2) -> Vec2 {
 }
 
 /// What the simulation recorded at 10 Hz.
-struct Recording {
-    ego: Vec<Pose2>,
-    /// Per vehicle id: poses at every record.
-    vehicles: Vec<(u32, f64, f64, Vec<Pose2>)>,
+#[derive(Clone, Default)]
+pub(crate) struct Recording {
+    pub(crate) ego: Vec<Pose2>,
+    /// Per vehicle id: length, width and poses at every record.
+    pub(crate) vehicles: Vec<(u32, f64, f64, Vec<Pose2>)>,
+}
+
+impl Recording {
+    pub(crate) fn start(world: &World) -> Self {
+        Self {
+            ego: vec![world.ego.pose],
+            vehicles: world.vehicles.iter().map(|v| (v.id, v.length_m, v.width_m, vec![v.pose()])).collect(),
+        }
+    }
+
+    pub(crate) fn push(&mut self, world: &World) {
+        self.ego.push(world.ego.pose);
+        for (v, r) in world.vehicles.iter().zip(self.vehicles.iter_mut()) {
+            r.3.push(v.pose());
+        }
+    }
+
+    /// The first `n` records.
+    pub(crate) fn truncated(&self, n: usize) -> Self {
+        Self {
+            ego: self.ego[..n].to_vec(),
+            vehicles: self.vehicles.iter().map(|(id, l, w, p)| (*id, *l, *w, p[..n].to_vec())).collect(),
+        }
+    }
 }
 
 /// Simulates one clip. `clip_id` and `split` are copied into the sample.
@@ -96,7 +135,7 @@ pub fn synthesize(seed: u64, clip_id: &str, split: &str, cfg: &SynthConfig) -> R
     for attempt in 0..cfg.max_attempts {
         let sub_seed = mix_seed(seed ^ (attempt as u64).wrapping_mul(0xA24B_AED4_963E_E407));
         let sc = generate(sub_seed, None, &cfg.scenario);
-        let (rec, image, command) = match simulate(&sc, sub_seed, cfg, t0_index) {
+        let (rec, image, command, route_offset_m) = match simulate(&sc, sub_seed, cfg, t0_index) {
             Ok(done) => done,
             Err(Rejected::Collision) => {
                 rejected_collision += 1;
@@ -117,6 +156,10 @@ pub fn synthesize(seed: u64, clip_id: &str, split: &str, cfg: &SynthConfig) -> R
             rejected_off_road,
             min_route_radius_m: sc.min_route_radius_m,
             fit_ade_m: fit_ade,
+            t0_s: t0_index as f64 * DT_S,
+            recovery: false,
+            recovery_fallback: false,
+            route_offset_m,
         };
         return Ok((sample, stats));
     }
@@ -125,7 +168,7 @@ pub fn synthesize(seed: u64, clip_id: &str, split: &str, cfg: &SynthConfig) -> R
 
 /// Why a simulated scenario is not a clip: the expert collided or left the road within the
 /// clip's window (history and future).
-enum Rejected {
+pub(crate) enum Rejected {
     Collision,
     OffRoad,
 }
@@ -137,15 +180,12 @@ fn simulate(
     sub_seed: u64,
     cfg: &SynthConfig,
     t0_index: usize,
-) -> Result<(Recording, RgbImage, Command), Rejected> {
+) -> Result<(Recording, RgbImage, Command, f64), Rejected> {
     let last_index = t0_index + HORIZON;
     let first_checked = t0_index + 1 - HISTORY;
     let mut world = World::new(sc.network.clone(), sc.vehicles.clone(), sc.ego, sc.route.clone());
     let mut expert = Expert::new(sc.style.clone(), sc.speed_limit_mps, mix_seed(sub_seed), 0.0, sc.ego.curvature_per_m);
-    let mut rec = Recording {
-        ego: vec![world.ego.pose],
-        vehicles: world.vehicles.iter().map(|v| (v.id, v.length_m, v.width_m, vec![v.pose()])).collect(),
-    };
+    let mut rec = Recording::start(&world);
     let mut at_t0 = None;
     for k in 1..=last_index {
         let mut report = Default::default();
@@ -164,24 +204,21 @@ fn simulate(
                 return Err(Rejected::OffRoad);
             }
         }
-        rec.ego.push(world.ego.pose);
-        for (v, r) in world.vehicles.iter().zip(rec.vehicles.iter_mut()) {
-            r.3.push(v.pose());
-        }
+        rec.push(&world);
         if k == t0_index {
             let palette = Palette::for_lighting(sc.lighting, sc.palette_tint);
             let image = render(&cfg.camera, &world.network, &world.vehicles, &world.ego, sc.lighting, &palette);
-            at_t0 = Some((image, sc.command_at(report.route_progress_m)));
+            at_t0 = Some((image, sc.command_at(report.route_progress_m), report.route_offset_m));
         }
     }
-    let (image, command) = at_t0.expect("t0 reached");
-    Ok((rec, image, command))
+    let (image, command, offset) = at_t0.expect("t0 reached");
+    Ok((rec, image, command, offset))
 }
 
 /// The sample of a recording at t0 (history, future, the fitted actions, the ego state, the
 /// scene context, all in the t0 frame), and the fit's ADE against the recorded future.
 #[allow(clippy::too_many_arguments)]
-fn build_sample(
+pub(crate) fn build_sample(
     seed: u64,
     clip_id: &str,
     split: &str,
@@ -257,7 +294,7 @@ fn scene_context(sc: &Scenario, rec: &Recording, origin: Pose2, t0_index: usize,
         drivable_area: DrivableArea::Polygons { polygons },
         agents,
         route: crop(&sc.route),
-        lane_reference: Some(crop(&sc.lane_reference)),
+        lane_reference: Some(crop(sc.lane_reference_at(sc.route.project(centre).s_m))),
         ego: EgoGeometry::default(),
     }
 }

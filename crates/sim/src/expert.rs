@@ -60,6 +60,25 @@ pub struct Expert {
     accel_mps2: f64,
     curvature_per_m: f64,
     rng: rand_chacha::ChaCha8Rng,
+    /// A deliberate deviation from the nominal drive (recovery data, DESIGN.md §2): zero/one
+    /// when driving normally.
+    pub intent: Intent,
+}
+
+/// What the expert is asked to do besides driving well: hold an extra lateral offset from the
+/// route, steer with a curvature bias, drive at a scaled desired speed. Used to drive the ego
+/// into a perturbed state before t0, from which the unperturbed expert's recovery is the label.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Intent {
+    pub offset_m: f64,
+    pub curvature_bias_per_m: f64,
+    pub speed_scale: f64,
+}
+
+impl Default for Intent {
+    fn default() -> Self {
+        Self { offset_m: 0.0, curvature_bias_per_m: 0.0, speed_scale: 1.0 }
+    }
 }
 
 impl Expert {
@@ -78,7 +97,15 @@ impl Expert {
             accel_mps2: initial_accel_mps2,
             curvature_per_m: initial_curvature_per_m,
             rng: rand_chacha::ChaCha8Rng::seed_from_u64(seed),
+            intent: Intent::default(),
         }
+    }
+
+    /// Takes over from another driver: the actuators start from the ego's current acceleration
+    /// and curvature (DAgger's labels, mixed driving), so the first controls are continuous.
+    pub fn take_over(&mut self, accel_mps2: f64, curvature_per_m: f64) {
+        self.accel_mps2 = accel_mps2;
+        self.curvature_per_m = curvature_per_m;
     }
 
     /// The speed the route allows at preview distances, from its curvature.
@@ -112,16 +139,17 @@ impl Expert {
         let proj = world.ego_on_route();
         let lookahead = st.lookahead_base_m + st.lookahead_gain_s * v;
         let target_pose = world.route.pose_at(proj.s_m + lookahead);
-        let target = target_pose.position()
-            + pidrive_core::geometry::Vec2::from_angle(target_pose.heading).perp().scale(self.lateral_bias_m);
+        let offset = self.lateral_bias_m + self.intent.offset_m;
+        let target =
+            target_pose.position() + pidrive_core::geometry::Vec2::from_angle(target_pose.heading).perp().scale(offset);
         let local = ego.pose.inverse_transform_point(target);
         let alpha = local.y.atan2(local.x);
-        let kappa_cmd = (2.0 * alpha.sin() / local.norm().max(1.0)).clamp(-0.3, 0.3);
+        let kappa_cmd = (2.0 * alpha.sin() / local.norm().max(1.0) + self.intent.curvature_bias_per_m).clamp(-0.3, 0.3);
         self.curvature_per_m += (kappa_cmd - self.curvature_per_m) * (dt / st.steer_lag_s).min(1.0);
 
         // Longitudinal: IDM to the leader, curve preview, jerk-limited lagged response.
         let idm = Idm {
-            desired_speed_mps: self.speed_limit_mps * st.speed_factor,
+            desired_speed_mps: self.speed_limit_mps * st.speed_factor * self.intent.speed_scale,
             time_headway_s: st.time_headway_s,
             min_gap_m: 2.5,
             max_accel_mps2: st.max_accel_mps2,

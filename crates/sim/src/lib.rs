@@ -3,6 +3,7 @@
 //! the route planner's commands (`scenario`), the front camera (`render`) and samples (`clip`).
 //! Depends on `pidrive-core` only: no tensors, no IO.
 pub mod clip;
+pub mod episode;
 pub mod expert;
 pub mod path;
 pub mod render;
@@ -16,5 +17,6 @@ pub mod world;
 pub const WORLD_VERSION: u32 = 2;
 
 pub use clip::{ClipStats, SynthConfig, SynthError, mix_seed, synthesize};
+pub use episode::{EpisodeConfig, RecoveryConfig, synthesize_episode};
 pub use render::{Camera, Lighting};
 pub use scenario::{Scenario, ScenarioKind};

@@ -113,6 +113,17 @@ impl Scenario {
             .find(|m| m.end_m > s_m && m.start_m - s_m < COMMAND_RANGE_M)
             .map_or(Command::FollowLane, |m| m.command)
     }
+
+    /// The lane a driver at route arc length `s` follows when not manoeuvring: the starting
+    /// lane continued (`lane_reference`) until the route's manoeuvres are done, the route after
+    /// them (the turn's exit lane, the lane changed into).
+    pub fn lane_reference_at(&self, s_m: f64) -> &Arc<Path> {
+        if !self.manoeuvres.is_empty() && self.manoeuvres.iter().all(|m| m.end_m <= s_m) {
+            &self.route
+        } else {
+            &self.lane_reference
+        }
+    }
 }
 
 /// Parameters of the layout that the user may want to vary.

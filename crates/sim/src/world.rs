@@ -123,6 +123,7 @@ pub struct StepReport {
     pub route_completed: bool,
 }
 
+#[derive(Clone)]
 pub struct World {
     pub network: RoadNetwork,
     pub vehicles: Vec<Vehicle>,

@@ -139,3 +139,68 @@ fn a_braking_lead_lights_its_brake_lamps_and_the_camera_shows_them() {
     assert!(changed >= 3, "{changed} pixels differ with the lead {gap:.1} m ahead");
     assert!(redness(&lit) > redness(&dark) + 150.0, "{} vs {}", redness(&lit), redness(&dark));
 }
+
+fn episode_cfg(kind: Option<ScenarioKind>, clips: usize, recovery_fraction: f64) -> SynthConfig {
+    let mut c = cfg(kind, None);
+    c.episode = pidrive_sim::EpisodeConfig { clips_per_episode: clips, recovery_fraction, ..Default::default() };
+    c
+}
+
+fn ids(n: usize) -> Vec<String> {
+    (0..n).map(|i| format!("e-{i}")).collect()
+}
+
+#[test]
+fn an_episode_is_cut_at_t0s_over_its_whole_timeline_deterministically() {
+    let c = episode_cfg(Some(ScenarioKind::JunctionLeft), 8, 0.25);
+    let a = pidrive_sim::synthesize_episode(21, &ids(8), "train", &c).unwrap();
+    let b = pidrive_sim::synthesize_episode(21, &ids(8), "train", &c).unwrap();
+    assert_eq!(a.len(), 8);
+    for ((sa, ca), (sb, cb)) in a.iter().zip(&b) {
+        assert_eq!(sa, sb);
+        assert_eq!(ca, cb);
+    }
+    let other = pidrive_sim::synthesize_episode(22, &ids(8), "train", &c).unwrap();
+    assert_ne!(a[0].0.future, other[0].0.future);
+    // Stratified over [1.5, 16.5] s, in order: the first before the junction, the last after it.
+    let t0s: Vec<f64> = a.iter().map(|(_, s)| s.t0_s).collect();
+    assert!(t0s.windows(2).all(|w| w[0] <= w[1]), "{t0s:?}");
+    assert!(t0s[0] < 3.5 && *t0s.last().unwrap() > 10.0, "{t0s:?}");
+    let commands: Vec<Command> = a.iter().map(|(s, _)| s.command).collect();
+    assert_eq!(commands[0], Command::TurnLeft, "{commands:?}");
+    assert_eq!(*commands.last().unwrap(), Command::FollowLane, "{commands:?}");
+    for (s, _) in &a {
+        assert_eq!((s.history.len(), s.future.len(), s.actions.len()), (16, 64, 64));
+        let (_, _, collision) = ttc(&s.future, &s.scene, 1.0);
+        assert!(!collision, "{} collides", s.clip_id);
+        assert_eq!(dac(&s.future, &s.scene, DacMode::Waypoints), 1.0, "{} leaves the road", s.clip_id);
+    }
+}
+
+#[test]
+fn the_expert_label_of_a_perturbed_state_steers_back_to_the_lane() {
+    let c = episode_cfg(None, 6, 1.0);
+    let mut checked = 0;
+    for seed in 0..12u64 {
+        for (s, st) in pidrive_sim::synthesize_episode(300 + seed, &ids(6), "train", &c).unwrap() {
+            if !st.recovery || st.route_offset_m.abs() < 0.4 || s.command != Command::FollowLane {
+                continue;
+            }
+            // The route in the t0 frame: the ego starts off it and ends the horizon back on it.
+            let start = s.scene.route.project(pidrive_core::geometry::Vec2::new(0.0, 0.0)).d_m;
+            assert!((start.abs() - st.route_offset_m.abs()).abs() < 0.3, "{start} vs {}", st.route_offset_m);
+            // Over the horizon's last 3 s the mean offset is a fraction of the start's (pure
+            // pursuit may overshoot a little; the driver's own bias stays).
+            let tail = &s.future[34..];
+            let back =
+                tail.iter().map(|p| s.scene.route.project(p.position()).d_m.abs()).sum::<f64>() / tail.len() as f64;
+            assert!(
+                back < 0.5 * start.abs(),
+                "{}: off by {start:.2} m at t0, {back:.2} m on average after 3.5 s",
+                s.clip_id
+            );
+            checked += 1;
+        }
+    }
+    assert!(checked >= 10, "only {checked} perturbed follow-lane clips");
+}

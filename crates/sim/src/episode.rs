@@ -1,0 +1,357 @@
+//! Whole-episode data (DESIGN.md §2): several clips cut from one scenario episode at t0s spread
+//! over its whole timeline — before, inside and after the manoeuvre, braking, standing and
+//! pulling away behind a lead — and recovery clips, whose state at t0 the expert was made to
+//! drift into (DART / ChauffeurNet), labelled with the unperturbed expert's recovery.
+//!
+//! An episode is simulated twice. The first pass drives the nominal expert to find how much of
+//! the episode is usable (it ends before the expert's first collision or leaving the road, or
+//! the end of the mapped route); the t0s are then drawn, stratified over that range, one per
+//! equal part. The second pass drives the same (deterministic) episode again, rendering the
+//! camera at each nominal t0 and branching a copy of the world at each recovery clip's start:
+//! there the expert's intent (`expert::Intent`: a lateral offset ramped in, a curvature bias, a
+//! scaled desired speed) drives the ego off its line until t0, then the intent is dropped and
+//! the expert's own recovery is the future. A branch that collides or leaves the road is
+//! retried at half the perturbation, then the clip falls back to the nominal state (counted).
+
+use crate::clip::{ClipStats, Recording, Rejected, SynthConfig, SynthError, build_sample, mix_seed};
+use crate::expert::{Expert, Intent};
+use crate::render::{Palette, RgbImage, render};
+use crate::scenario::{Scenario, generate};
+use crate::world::World;
+use pidrive_core::kinematics::{DT_S, HISTORY, HORIZON};
+use pidrive_core::sample::Sample;
+use pidrive_core::scene::Command;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+/// How an episode is cut into clips.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeConfig {
+    /// Clips per scenario episode. 1 keeps the single clip at `ScenarioConfig::t0_s`
+    /// (`clip::synthesize`, the data of `WORLD_VERSION` 2).
+    pub clips_per_episode: usize,
+    /// The range the t0s are drawn from (s after the scenario's start; the first needs the
+    /// 1.5 s history behind it). The default covers the closed-loop benchmark's drive.
+    pub t0_min_s: f64,
+    pub t0_max_s: f64,
+    /// Fraction of clips whose state at t0 is a perturbed one (recovery data).
+    pub recovery_fraction: f64,
+    pub recovery: RecoveryConfig,
+}
+
+impl Default for EpisodeConfig {
+    fn default() -> Self {
+        Self {
+            clips_per_episode: 1,
+            t0_min_s: 1.5,
+            t0_max_s: 16.5,
+            recovery_fraction: 0.0,
+            recovery: Default::default(),
+        }
+    }
+}
+
+/// The bounds of a recovery perturbation (each drawn uniformly within them).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RecoveryConfig {
+    /// How long before t0 the expert starts drifting (s).
+    pub lead_min_s: f64,
+    pub lead_max_s: f64,
+    /// The lateral offset from the route the drift aims at by t0 (m; either side; at least a
+    /// third of it).
+    pub max_offset_m: f64,
+    /// A steering bias over the drift (1/m; either sign): heading errors.
+    pub max_curvature_bias_per_m: f64,
+    /// The desired speed's relative error over the drift (either sign).
+    pub max_speed_error: f64,
+}
+
+impl Default for RecoveryConfig {
+    fn default() -> Self {
+        Self {
+            lead_min_s: 0.8,
+            lead_max_s: 2.0,
+            max_offset_m: 1.2,
+            max_curvature_bias_per_m: 0.008,
+            max_speed_error: 0.3,
+        }
+    }
+}
+
+/// One clip's place in its episode.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Slot {
+    t0_index: usize,
+    perturbation: Option<Perturbation>,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Perturbation {
+    lead_steps: usize,
+    intent: Intent,
+}
+
+impl Perturbation {
+    fn halved(self) -> Self {
+        let i = self.intent;
+        Self {
+            lead_steps: self.lead_steps,
+            intent: Intent {
+                offset_m: i.offset_m / 2.0,
+                curvature_bias_per_m: i.curvature_bias_per_m / 2.0,
+                speed_scale: 1.0 + (i.speed_scale - 1.0) / 2.0,
+            },
+        }
+    }
+}
+
+/// Simulates one episode and cuts `clip_ids.len()` clips from it (ids in t0 order).
+pub fn synthesize_episode(
+    seed: u64,
+    clip_ids: &[String],
+    split: &str,
+    cfg: &SynthConfig,
+) -> Result<Vec<(Sample, ClipStats)>, SynthError> {
+    let (mut rejected_collision, mut rejected_off_road) = (0, 0);
+    for attempt in 0..cfg.max_attempts {
+        let sub_seed = mix_seed(seed ^ (attempt as u64).wrapping_mul(0xA24B_AED4_963E_E407));
+        let sc = generate(sub_seed, None, &cfg.scenario);
+        let usable = match usable_steps(&sc, sub_seed, &cfg.episode) {
+            Ok(n) => n,
+            Err(Rejected::Collision) => {
+                rejected_collision += 1;
+                continue;
+            }
+            Err(Rejected::OffRoad) => {
+                rejected_off_road += 1;
+                continue;
+            }
+        };
+        let Some(slots) = draw_slots(sub_seed, usable, clip_ids.len(), &cfg.episode) else {
+            // Too short an episode for one clip: counted with the expert's failures.
+            rejected_off_road += 1;
+            continue;
+        };
+        let cut = cut_clips(&sc, sub_seed, &slots, cfg);
+        let mut out = Vec::with_capacity(slots.len());
+        for (clip_id, c) in clip_ids.iter().zip(cut) {
+            let (sample, fit_ade) =
+                build_sample(seed, clip_id, split, cfg, &sc, &c.rec, c.t0_index, c.image, c.command)?;
+            let stats = ClipStats {
+                scenario: sc.kind.as_str().into(),
+                command: c.command.as_str().into(),
+                is_night: sample.is_night,
+                attempts: attempt + 1,
+                rejected_collision,
+                rejected_off_road,
+                min_route_radius_m: sc.min_route_radius_m,
+                fit_ade_m: fit_ade,
+                t0_s: c.t0_index as f64 * DT_S,
+                recovery: c.recovery,
+                recovery_fallback: c.fallback,
+                route_offset_m: c.route_offset_m,
+            };
+            out.push((sample, stats));
+        }
+        return Ok(out);
+    }
+    Err(SynthError::NoValidScenario { seed, attempts: cfg.max_attempts })
+}
+
+/// The world and the expert at the episode's start.
+fn start(sc: &Scenario, sub_seed: u64) -> (World, Expert) {
+    let world = World::new(sc.network.clone(), sc.vehicles.clone(), sc.ego, sc.route.clone());
+    let expert = Expert::new(sc.style.clone(), sc.speed_limit_mps, mix_seed(sub_seed), 0.0, sc.ego.curvature_per_m);
+    (world, expert)
+}
+
+/// One 10 Hz step of the expert (two 20 Hz decisions); whether it stayed clean, or why not.
+fn expert_step(world: &mut World, expert: &mut Expert) -> Result<crate::world::StepReport, Rejected> {
+    let mut report = Default::default();
+    for _ in 0..2 {
+        let motion = expert.control(world, DT_S / 2.0);
+        report = world.step(motion, DT_S / 2.0);
+        if report.collision.is_some() {
+            return Err(Rejected::Collision);
+        }
+        if report.off_road {
+            return Err(Rejected::OffRoad);
+        }
+    }
+    Ok(report)
+}
+
+/// How many 10 Hz records of the nominal episode are usable: up to the last t0 the range allows
+/// plus the horizon, ended early by the expert's first collision or leaving the road (the
+/// records before it stay usable) or by nearing the end of the mapped route. A failure before
+/// the first t0's history is complete rejects the scenario.
+fn usable_steps(sc: &Scenario, sub_seed: u64, cfg: &EpisodeConfig) -> Result<usize, Rejected> {
+    let last = ((cfg.t0_max_s.max(0.0) / DT_S).round() as usize).max(HISTORY) + HORIZON;
+    let (mut world, mut expert) = start(sc, sub_seed);
+    let route_len = sc.route.length_m();
+    for k in 1..=last {
+        match expert_step(&mut world, &mut expert) {
+            Ok(report) if report.route_progress_m < route_len - 15.0 => {}
+            Ok(_) => return Ok(k - 1),
+            Err(why) if k <= HISTORY + HORIZON => return Err(why),
+            Err(_) => return Ok(k - 1),
+        }
+    }
+    Ok(last)
+}
+
+/// The clips' t0s, stratified over the usable range (one uniform draw per equal part), and
+/// which of them are perturbed; `None` when not even one clip fits.
+fn draw_slots(sub_seed: u64, usable: usize, n: usize, cfg: &EpisodeConfig) -> Option<Vec<Slot>> {
+    let lo = ((cfg.t0_min_s / DT_S).round() as usize).max(HISTORY - 1);
+    let hi = ((cfg.t0_max_s / DT_S).round() as usize).min(usable.checked_sub(HORIZON)?);
+    if hi < lo || n == 0 {
+        return None;
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(mix_seed(sub_seed ^ 0x0e15_0de5));
+    let span = hi - lo + 1;
+    let mut slots: Vec<Slot> = (0..n)
+        .map(|j| {
+            let (a, b) = (lo + span * j / n, (lo + span * (j + 1) / n).max(lo + span * j / n + 1));
+            let t0_index = rng.random_range(a..b.min(hi + 1).max(a + 1));
+            let perturbation = rng
+                .random_bool(cfg.recovery_fraction.clamp(0.0, 1.0))
+                .then(|| draw_perturbation(&mut rng, &cfg.recovery));
+            Slot { t0_index, perturbation }
+        })
+        .collect();
+    for s in &mut slots {
+        // A drift needs its lead inside the episode, after the scenario's start.
+        if let Some(p) = &mut s.perturbation {
+            p.lead_steps = p.lead_steps.min(s.t0_index.saturating_sub(1));
+            if p.lead_steps == 0 {
+                s.perturbation = None;
+            }
+        }
+    }
+    Some(slots)
+}
+
+fn draw_perturbation(rng: &mut ChaCha8Rng, r: &RecoveryConfig) -> Perturbation {
+    let sign = |rng: &mut ChaCha8Rng| if rng.random_bool(0.5) { 1.0 } else { -1.0 };
+    let lead_s = rng.random_range(r.lead_min_s..=r.lead_max_s.max(r.lead_min_s));
+    let offset = sign(rng) * rng.random_range(r.max_offset_m / 3.0..=r.max_offset_m.max(1e-9));
+    let bias = rng.random_range(-r.max_curvature_bias_per_m..=r.max_curvature_bias_per_m);
+    let speed = 1.0 + rng.random_range(-r.max_speed_error..=r.max_speed_error);
+    Perturbation {
+        lead_steps: (lead_s / DT_S).round().max(1.0) as usize,
+        intent: Intent { offset_m: offset, curvature_bias_per_m: bias, speed_scale: speed },
+    }
+}
+
+/// A clip as cut from the episode: its recording (nominal, or the branch's), t0, the camera
+/// there, the planner's command and the ego's offset from the route at t0.
+struct Cut {
+    rec: Recording,
+    t0_index: usize,
+    image: RgbImage,
+    command: Command,
+    recovery: bool,
+    fallback: bool,
+    route_offset_m: f64,
+}
+
+/// The second pass: the nominal drive again, a camera frame at every nominal t0, a branch at
+/// every recovery clip's start.
+fn cut_clips(sc: &Scenario, sub_seed: u64, slots: &[Slot], cfg: &SynthConfig) -> Vec<Cut> {
+    let last = slots.iter().map(|s| s.t0_index).max().unwrap_or(0) + HORIZON;
+    let (mut world, mut expert) = start(sc, sub_seed);
+    let mut rec = Recording::start(&world);
+    let mut cuts: Vec<Option<Cut>> = (0..slots.len()).map(|_| None).collect();
+    let mut fallback = vec![false; slots.len()];
+    let mut report = world.report();
+    for k in 0..=last {
+        if k > 0 {
+            report = expert_step(&mut world, &mut expert).unwrap_or_else(|_| world.report());
+            rec.push(&world);
+        }
+        for (j, slot) in slots.iter().enumerate() {
+            match slot.perturbation {
+                Some(p) if k + p.lead_steps == slot.t0_index && !fallback[j] => {
+                    cuts[j] = branch(sc, &world, &expert, &rec, slot.t0_index, p, cfg);
+                    fallback[j] = cuts[j].is_none();
+                }
+                _ => {}
+            }
+            if k == slot.t0_index && cuts[j].is_none() {
+                let image = camera(sc, &world, cfg);
+                let command = sc.command_at(report.route_progress_m);
+                let (recovery, route_offset_m) = (false, report.route_offset_m);
+                cuts[j] = Some(Cut {
+                    rec: Recording::default(),
+                    t0_index: k,
+                    image,
+                    command,
+                    recovery,
+                    fallback: fallback[j],
+                    route_offset_m,
+                });
+            }
+        }
+    }
+    cuts.into_iter()
+        .map(|c| {
+            let mut c = c.expect("every slot cut");
+            if !c.recovery {
+                c.rec = rec.truncated(c.t0_index + HORIZON + 1);
+            }
+            c
+        })
+        .collect()
+}
+
+fn camera(sc: &Scenario, world: &World, cfg: &SynthConfig) -> RgbImage {
+    let palette = Palette::for_lighting(sc.lighting, sc.palette_tint);
+    render(&cfg.camera, &world.network, &world.vehicles, &world.ego, sc.lighting, &palette)
+}
+
+/// A recovery clip branched off the nominal episode at its record `t0 − lead`: the drift, then
+/// the expert's own driving over the horizon. Retried at half the perturbation when the drift
+/// or the recovery collides or leaves the road; `None` when that fails too.
+fn branch(
+    sc: &Scenario,
+    world: &World,
+    expert: &Expert,
+    rec: &Recording,
+    t0_index: usize,
+    p: Perturbation,
+    cfg: &SynthConfig,
+) -> Option<Cut> {
+    [p, p.halved()].into_iter().find_map(|p| try_branch(sc, world, expert, rec, t0_index, p, cfg).ok())
+}
+
+fn try_branch(
+    sc: &Scenario,
+    world: &World,
+    expert: &Expert,
+    rec: &Recording,
+    t0_index: usize,
+    p: Perturbation,
+    cfg: &SynthConfig,
+) -> Result<Cut, Rejected> {
+    let (mut world, mut expert, mut rec) = (world.clone(), expert.clone(), rec.clone());
+    let start = t0_index - p.lead_steps;
+    let mut at_t0 = None;
+    for k in start + 1..=t0_index + HORIZON {
+        if k <= t0_index {
+            // Ramped in over the first half of the drift, then held.
+            let ramp = (2.0 * (k - start) as f64 / p.lead_steps as f64).min(1.0);
+            expert.intent = Intent { offset_m: p.intent.offset_m * ramp, ..p.intent };
+        } else {
+            expert.intent = Intent::default();
+        }
+        let report = expert_step(&mut world, &mut expert)?;
+        rec.push(&world);
+        if k == t0_index {
+            at_t0 = Some((camera(sc, &world, cfg), sc.command_at(report.route_progress_m), report.route_offset_m));
+        }
+    }
+    let (image, command, route_offset_m) = at_t0.expect("t0 inside the branch");
+    Ok(Cut { rec, t0_index, image, command, recovery: true, fallback: false, route_offset_m })
+}
