@@ -212,6 +212,18 @@ enum TrainCommand {
         #[command(flatten)]
         run: RunArgs,
     },
+    /// DAgger with the world's expert from a BC checkpoint: rounds of closed-loop driving on
+    /// training routes, the expert's labels of the visited states, fine-tuning on the aggregate.
+    Dagger {
+        /// The BC checkpoint (or run directory) to start from.
+        #[arg(long)]
+        init: PathBuf,
+        /// The BC data set whose train split is aggregated (default: the config's `data`).
+        #[arg(long)]
+        data: Option<PathBuf>,
+        #[command(flatten)]
+        run: RunArgs,
+    },
 }
 
 fn main() -> Result<()> {
@@ -310,6 +322,18 @@ fn train_cmd(command: TrainCommand) -> Result<()> {
             let cfg = pidrive_train::grpo::GrpoConfig::resolve(config.as_deref(), &all).map_err(anyhow::Error::msg)?;
             let summary = pidrive_train::grpo::train(&cfg, &out, resume, None, true)?;
             grpo_figures(&out)?;
+            serde_json::to_string_pretty(&summary)?
+        }
+        TrainCommand::Dagger { init, data, run: RunArgs { config, sets, out, resume } } => {
+            let mut all = vec![format!("init={}", toml_string(&init))];
+            if let Some(d) = data {
+                all.push(format!("data={}", toml_string(&d)));
+            }
+            all.extend(sets);
+            let cfg =
+                pidrive_train::dagger::DaggerConfig::resolve(config.as_deref(), &all).map_err(anyhow::Error::msg)?;
+            let summary = pidrive_train::dagger::train(&cfg, &out, resume, None, true)?;
+            dagger_figures(&out)?;
             serde_json::to_string_pretty(&summary)?
         }
         TrainCommand::Dpo {
@@ -420,6 +444,21 @@ pub fn grpo_figures(run: &std::path::Path) -> Result<Vec<PathBuf>> {
             "GRPO validation (fixed seed)",
             &["eval/ade", "eval/reward", "eval/jerk_rms_ratio", "eval/command_match"],
         ),
+    ])
+}
+
+/// A DAgger run's figures: the closed-loop validation per round (`eval.png`: strict driving
+/// score, route completion, collisions, off-road) and the fine-tuning loss (`loss.png`).
+pub fn dagger_figures(run: &std::path::Path) -> Result<Vec<PathBuf>> {
+    let metrics = run.join("metrics.jsonl");
+    figures_with_data(vec![
+        pidrive_viz::plot_series(
+            &metrics,
+            &run.join("eval.png"),
+            "DAgger: closed-loop validation after each round (x: fine-tuning step)",
+            &["eval/driving_score", "eval/route_completion", "eval/collision_vehicle", "eval/off_road", "eval/timeout"],
+        ),
+        pidrive_viz::plot_series(&metrics, &run.join("loss.png"), "DAgger fine-tuning", &["train/loss"]),
     ])
 }
 

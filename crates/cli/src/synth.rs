@@ -37,8 +37,8 @@ pub fn generate_split(
 ) -> Result<Vec<(Sample, ClipStats)>> {
     let (threads, per) = (threads.max(1), cfg.episode.clips_per_episode.max(1));
     let episodes = count.div_ceil(per);
-    let mut slots: Vec<Option<Result<Vec<(Sample, ClipStats)>, pidrive_sim::SynthError>>> =
-        (0..episodes).map(|_| None).collect();
+    type Clips = Result<Vec<(Sample, ClipStats)>, pidrive_sim::SynthError>;
+    let mut slots: Vec<Option<Clips>> = (0..episodes).map(|_| None).collect();
     let chunk_len = episodes.div_ceil(threads).max(1);
     std::thread::scope(|scope| {
         for (c, chunk) in slots.chunks_mut(chunk_len).enumerate() {

@@ -163,6 +163,35 @@ pub enum Driver<'a> {
     /// A scripted controller: (the route's position in the driven list, its world) → (a, κ), held for
     /// the replanning interval (tests, hand-written baselines).
     Scripted(&'a dyn Fn(usize, &World) -> [f64; 2]),
+    /// DAgger's mixture: at every replanning the expert drives the next interval with
+    /// probability `beta` (a seeded draw per route and tick), the policy otherwise.
+    Mixed {
+        policy: &'a Policy,
+        beta: f64,
+        seed: u64,
+    },
+}
+
+impl Driver<'_> {
+    /// The policy that plans, if any.
+    fn policy(&self) -> Option<(&Policy, bool)> {
+        match self {
+            Driver::Policy(p) | Driver::Mixed { policy: p, .. } => Some((p, false)),
+            Driver::Blind(p) => Some((p, true)),
+            _ => None,
+        }
+    }
+}
+
+/// A state a driver visited, as the policy sees it at a replanning: the route, its world and
+/// the route's expert (to label the state: `pidrive_sim::episode::label_state`), the executed
+/// 10 Hz poses so far (world frame, oldest first) and the tick.
+pub struct Visit<'a> {
+    pub route: &'a Route,
+    pub world: &'a World,
+    pub expert: &'a Expert,
+    pub poses: &'a [Pose2],
+    pub tick: usize,
 }
 
 /// One benchmark route, validated with the expert.
@@ -375,6 +404,8 @@ struct Episode {
     wrong_lane_count: usize,
     in_wrong_lane: bool,
     frames: Vec<Frame>,
+    /// The expert drives the current replanning interval (`Driver::Mixed`).
+    expert_drives: bool,
 }
 
 fn camera_for(size: usize) -> Camera {
@@ -388,6 +419,17 @@ pub fn drive(
     cfg: &DriveConfig,
     device: &Device,
 ) -> Result<(Vec<RouteResult>, ClosedLoopSummary)> {
+    drive_observed(driver, routes, cfg, device, &mut |_| Ok(()))
+}
+
+/// `drive`, showing `observe` every active route's state at every replanning, before the plan.
+pub fn drive_observed(
+    driver: &Driver,
+    routes: &[Route],
+    cfg: &DriveConfig,
+    device: &Device,
+    observe: &mut dyn FnMut(Visit) -> Result<()>,
+) -> Result<(Vec<RouteResult>, ClosedLoopSummary)> {
     anyhow::ensure!(cfg.rate_hz > 0.0 && cfg.rate_hz <= 10.0, "rate_hz must be in (0, 10]");
     let exec = ((1.0 / cfg.rate_hz) / DT_S).round().max(1.0) as usize;
     let budget = (cfg.time_factor * cfg.duration_s / DT_S).round() as usize;
@@ -399,6 +441,10 @@ pub fn drive(
             break;
         }
         if tick % exec == 0 {
+            for &i in &active {
+                let (e, route) = (&eps[i], &routes[i]);
+                observe(Visit { route, world: &e.world, expert: &e.expert, poses: &e.poses, tick })?;
+            }
             replan(driver, &mut eps, routes, &active, tick, exec, cfg, device, &mut clock)?;
         }
         for &i in &active {
@@ -449,6 +495,7 @@ fn start_episode(r: &Route) -> Episode {
         wrong_lane_count: 0,
         in_wrong_lane: false,
         frames: Vec::new(),
+        expert_drives: false,
     }
 }
 
@@ -471,8 +518,9 @@ fn replan(
         Driver::Expert => vec![Vec::new(); active.len()],
         Driver::ConstantVelocity => vec![vec![[0.0, 0.0]; exec]; active.len()],
         Driver::Scripted(control) => active.iter().map(|&i| vec![control(i, &eps[i].world); exec]).collect(),
-        Driver::Policy(policy) | Driver::Blind(policy) => {
-            let inputs = policy_inputs(policy, matches!(driver, Driver::Blind(_)), eps, routes, active)?;
+        Driver::Policy(_) | Driver::Blind(_) | Driver::Mixed { .. } => {
+            let (policy, blind) = driver.policy().expect("a policy driver");
+            let inputs = policy_inputs(policy, blind, eps, routes, active)?;
             let t_model = Instant::now();
             let chunks =
                 plan_batch(policy, &inputs.rgb, &inputs.states, &inputs.commands, cfg.seed, active, tick, device)?;
@@ -480,8 +528,16 @@ fn replan(
             chunks
         }
     };
-    if !matches!(driver, Driver::Policy(_) | Driver::Blind(_)) {
+    if driver.policy().is_none() {
         clock.model_s += t.elapsed().as_secs_f64();
+    }
+    if let Driver::Mixed { beta, seed, .. } = driver {
+        for &i in active {
+            let u = (mix_seed(*seed ^ mix_seed(routes[i].index as u64) ^ (tick as u64).wrapping_mul(0x9E37)) >> 11)
+                as f64
+                / (1u64 << 53) as f64;
+            eps[i].expert_drives = u < *beta;
+        }
     }
     clock.replans += active.len();
     for (&i, plan) in active.iter().zip(plans) {
@@ -555,6 +611,11 @@ fn execute_step(
             let r = expert_step(&mut e.world, &mut e.expert);
             clock.model_s += t.elapsed().as_secs_f64() / 2.0;
             r
+        }
+        Driver::Mixed { .. } if e.expert_drives => {
+            // The expert's actuators start where the executed controls left them.
+            e.expert.take_over(e.world.ego.accel_mps2, e.world.ego.curvature_per_m);
+            expert_step(&mut e.world, &mut e.expert)
         }
         _ => {
             let [a, k] = e.plan.get(e.cursor).copied().unwrap_or([0.0, 0.0]);

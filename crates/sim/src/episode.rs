@@ -18,6 +18,7 @@ use crate::expert::{Expert, Intent};
 use crate::render::{Palette, RgbImage, render};
 use crate::scenario::{Scenario, generate};
 use crate::world::World;
+use pidrive_core::geometry::Pose2;
 use pidrive_core::kinematics::{DT_S, HISTORY, HORIZON};
 use pidrive_core::sample::Sample;
 use pidrive_core::scene::Command;
@@ -354,4 +355,46 @@ fn try_branch(
     }
     let (image, command, route_offset_m) = at_t0.expect("t0 inside the branch");
     Ok(Cut { rec, t0_index, image, command, recovery: true, fallback: false, route_offset_m })
+}
+
+/// The expert's label of a state another driver brought the world into (DAgger, DESIGN.md §6):
+/// the camera there, the driver's own last 16 executed poses as the history (`poses`, world
+/// frame, oldest first, the last the ego's current pose) and, as the future, the expert's own
+/// 6.4 s drive from that exact state, simulated on a copy of the world (its actuators taking
+/// over from the ego's current acceleration and curvature). `None` when the expert cannot drive
+/// on cleanly from there (a collision or leaving the road within the horizon: no label to
+/// learn from).
+pub fn label_state(
+    sc: &Scenario,
+    world: &World,
+    expert: &Expert,
+    poses: &[Pose2],
+    clip_id: &str,
+    split: &str,
+    cfg: &SynthConfig,
+) -> Result<Option<Sample>, SynthError> {
+    assert!(poses.len() >= HISTORY, "a state needs {HISTORY} executed poses");
+    let (mut world, mut expert) = (world.clone(), expert.clone());
+    expert.intent = Intent::default();
+    expert.take_over(world.ego.accel_mps2, world.ego.curvature_per_m);
+    let report = world.report();
+    if report.collision.is_some() || report.off_road {
+        return Ok(None);
+    }
+    let image = camera(sc, &world, cfg);
+    let command = sc.command_at(report.route_progress_m);
+    let t0_index = HISTORY - 1;
+    let mut rec = Recording {
+        ego: poses[poses.len() - HISTORY..].to_vec(),
+        // The history's agents are not stored: their poses before t0 are padding.
+        vehicles: world.vehicles.iter().map(|v| (v.id, v.length_m, v.width_m, vec![v.pose(); HISTORY])).collect(),
+    };
+    for _ in 0..HORIZON {
+        if expert_step(&mut world, &mut expert).is_err() {
+            return Ok(None);
+        }
+        rec.push(&world);
+    }
+    let (sample, _) = build_sample(0, clip_id, split, cfg, sc, &rec, t0_index, image, command)?;
+    Ok(Some(sample))
 }

@@ -169,7 +169,7 @@ pub fn latest(run: &Path) -> Result<Option<PathBuf>> {
 
 /// The resume state of the post-training runs (GRPO, DPO): `best_score` is lower-is-better
 /// (−reward or ADE, by the run's `select_by`).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct PostState {
     pub step: usize,
     pub best_score: Option<f64>,

@@ -7,6 +7,7 @@
 pub mod bc;
 pub mod checkpoint;
 pub mod config;
+pub mod dagger;
 pub mod data;
 pub mod dpo;
 pub mod ema;
