@@ -23,10 +23,10 @@ pub struct SynthConfig {
     /// Radius around the ego at t0 of the scene context stored with a sample: 6.4 s at 25 m/s
     /// plus a margin, so every future waypoint lies inside the stored drivable area.
     pub context_radius_m: f64,
-    /// Clips per episode and recovery data (`episode`); the default is one clip at
+    /// Clips per episode and recovery data (`crate::episode`); the default is one clip at
     /// `scenario.t0_s`, unperturbed.
     #[serde(default)]
-    pub episode: crate::episode::EpisodeConfig,
+    pub episode: EpisodeConfig,
 }
 
 impl Default for SynthConfig {
@@ -37,6 +37,60 @@ impl Default for SynthConfig {
             max_attempts: 30,
             context_radius_m: 170.0,
             episode: Default::default(),
+        }
+    }
+}
+
+/// How an episode is cut into clips.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeConfig {
+    /// Clips per scenario episode. 1 keeps the single clip at `ScenarioConfig::t0_s`
+    /// (`synthesize`, the data of `WORLD_VERSION` 2).
+    pub clips_per_episode: usize,
+    /// The range the t0s are drawn from (s after the scenario's start; the first needs the
+    /// 1.5 s history behind it). The default covers the closed-loop benchmark's drive.
+    pub t0_min_s: f64,
+    pub t0_max_s: f64,
+    /// Fraction of clips whose state at t0 is a perturbed one (recovery data).
+    pub recovery_fraction: f64,
+    pub recovery: RecoveryConfig,
+}
+
+impl Default for EpisodeConfig {
+    fn default() -> Self {
+        Self {
+            clips_per_episode: 1,
+            t0_min_s: 1.5,
+            t0_max_s: 16.5,
+            recovery_fraction: 0.0,
+            recovery: Default::default(),
+        }
+    }
+}
+
+/// The bounds of a recovery perturbation (each drawn uniformly within them).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RecoveryConfig {
+    /// How long before t0 the expert starts drifting (s).
+    pub lead_min_s: f64,
+    pub lead_max_s: f64,
+    /// The lateral offset from the route the drift aims at by t0 (m; either side; at least a
+    /// third of it).
+    pub max_offset_m: f64,
+    /// A steering bias over the drift (1/m; either sign): heading errors.
+    pub max_curvature_bias_per_m: f64,
+    /// The desired speed's relative error over the drift (either sign).
+    pub max_speed_error: f64,
+}
+
+impl Default for RecoveryConfig {
+    fn default() -> Self {
+        Self {
+            lead_min_s: 0.8,
+            lead_max_s: 2.0,
+            max_offset_m: 1.2,
+            max_curvature_bias_per_m: 0.008,
+            max_speed_error: 0.3,
         }
     }
 }

@@ -13,7 +13,9 @@
 //! the expert's own recovery is the future. A branch that collides or leaves the road is
 //! retried at half the perturbation, then the clip falls back to the nominal state (counted).
 
-use crate::clip::{ClipStats, Recording, Rejected, SynthConfig, SynthError, build_sample, mix_seed};
+use crate::clip::{
+    ClipStats, EpisodeConfig, Recording, RecoveryConfig, Rejected, SynthConfig, SynthError, build_sample, mix_seed,
+};
 use crate::expert::{Expert, Intent};
 use crate::render::{Palette, RgbImage, render};
 use crate::scenario::{Scenario, generate};
@@ -24,61 +26,6 @@ use pidrive_core::sample::Sample;
 use pidrive_core::scene::Command;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use serde::{Deserialize, Serialize};
-
-/// How an episode is cut into clips.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct EpisodeConfig {
-    /// Clips per scenario episode. 1 keeps the single clip at `ScenarioConfig::t0_s`
-    /// (`clip::synthesize`, the data of `WORLD_VERSION` 2).
-    pub clips_per_episode: usize,
-    /// The range the t0s are drawn from (s after the scenario's start; the first needs the
-    /// 1.5 s history behind it). The default covers the closed-loop benchmark's drive.
-    pub t0_min_s: f64,
-    pub t0_max_s: f64,
-    /// Fraction of clips whose state at t0 is a perturbed one (recovery data).
-    pub recovery_fraction: f64,
-    pub recovery: RecoveryConfig,
-}
-
-impl Default for EpisodeConfig {
-    fn default() -> Self {
-        Self {
-            clips_per_episode: 1,
-            t0_min_s: 1.5,
-            t0_max_s: 16.5,
-            recovery_fraction: 0.0,
-            recovery: Default::default(),
-        }
-    }
-}
-
-/// The bounds of a recovery perturbation (each drawn uniformly within them).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct RecoveryConfig {
-    /// How long before t0 the expert starts drifting (s).
-    pub lead_min_s: f64,
-    pub lead_max_s: f64,
-    /// The lateral offset from the route the drift aims at by t0 (m; either side; at least a
-    /// third of it).
-    pub max_offset_m: f64,
-    /// A steering bias over the drift (1/m; either sign): heading errors.
-    pub max_curvature_bias_per_m: f64,
-    /// The desired speed's relative error over the drift (either sign).
-    pub max_speed_error: f64,
-}
-
-impl Default for RecoveryConfig {
-    fn default() -> Self {
-        Self {
-            lead_min_s: 0.8,
-            lead_max_s: 2.0,
-            max_offset_m: 1.2,
-            max_curvature_bias_per_m: 0.008,
-            max_speed_error: 0.3,
-        }
-    }
-}
 
 /// One clip's place in its episode.
 #[derive(Clone, Copy, Debug, PartialEq)]

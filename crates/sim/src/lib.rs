@@ -16,7 +16,7 @@ pub mod world;
 /// their manifest (`generator.world_version`), and `pidrive demo` regenerates data of another.
 pub const WORLD_VERSION: u32 = 2;
 
-pub use clip::{ClipStats, SynthConfig, SynthError, mix_seed, synthesize};
-pub use episode::{EpisodeConfig, RecoveryConfig, synthesize_episode};
+pub use clip::{ClipStats, EpisodeConfig, RecoveryConfig, SynthConfig, SynthError, mix_seed, synthesize};
+pub use episode::synthesize_episode;
 pub use render::{Camera, Lighting};
 pub use scenario::{Scenario, ScenarioKind};

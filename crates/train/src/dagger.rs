@@ -162,7 +162,11 @@ impl DaggerConfig {
         if !(self.lr > 0.0 && self.lr.is_finite() && self.grad_clip_norm > 0.0 && self.grad_clip_norm.is_finite()) {
             return bad("lr and grad_clip_norm must be positive and finite");
         }
-        if !(0.0..1.0).contains(&self.beta1) || !(0.0..1.0).contains(&self.beta2) || self.weight_decay.is_nan() || self.weight_decay < 0.0 {
+        if !(0.0..1.0).contains(&self.beta1)
+            || !(0.0..1.0).contains(&self.beta2)
+            || self.weight_decay.is_nan()
+            || self.weight_decay < 0.0
+        {
             return bad("beta1 and beta2 must be in [0, 1) and weight_decay ≥ 0");
         }
         if !(self.drive_duration_s > 0.0 && self.time_factor >= 1.0 && self.noise_scale >= 0.0) {
