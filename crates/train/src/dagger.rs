@@ -15,7 +15,8 @@
 //!    aggregated with the earlier rounds' and the BC train split.
 //! 4. `steps_per_round` flow-matching steps on the aggregate: each batch row from the DAgger
 //!    states with probability `dagger_fraction`, from the BC data otherwise.
-//! 5. The policy drives the `val_routes` validation routes; the strict driving score (with its
+//! 5. The policy (the weight average of the fine-tuned weights, `ema_decay`) drives the
+//!    `val_routes` validation routes; the strict driving score (with its
 //!    95% interval) is logged and picks `best/` (round 0 is the initial policy, saved as the
 //!    run's first checkpoint, so `best/` may be it).
 //!
@@ -27,6 +28,7 @@ use crate::bc::{Replicas, step_grads};
 use crate::checkpoint::{self, PostState};
 use crate::config::{TrainConfig, layered};
 use crate::data::{BatchOptions, LoadedSample, assemble, load_split, step_rng};
+use crate::ema::Ema;
 use crate::optim::{clip_grad_norm, optimizer_with};
 use crate::runlog::{append_jsonl, truncate_metrics};
 use anyhow::{Context, Result};
@@ -86,6 +88,10 @@ pub struct DaggerConfig {
     pub time_beta_beta: f64,
     /// Keep the SigLIP tower as the init has it (BC's demo recipe freezes it).
     pub freeze_vision: bool,
+    /// The weight average that drives, is validated and exported (`ema::Ema`; 0: the trained
+    /// weights themselves). BC's policy is its average; fine-tuning its raw weights would
+    /// start from a noisier policy than the one that drove.
+    pub ema_decay: f64,
     /// The closed-loop drives: the expert's drive after take-over that sets a route's goal,
     /// the budget factor, the sampling temperature the policy drives at (0: deterministic, as
     /// the benchmark drives).
@@ -127,6 +133,7 @@ impl Default for DaggerConfig {
             time_beta_alpha: 1.5,
             time_beta_beta: 1.0,
             freeze_vision: true,
+            ema_decay: 0.99,
             drive_duration_s: 10.0,
             time_factor: 1.5,
             noise_scale: 0.0,
@@ -156,8 +163,10 @@ impl DaggerConfig {
             return bad("label_every, val_routes, flow_draws and data_parallel must be positive");
         }
         let unit = [self.beta, self.beta_decay, self.dagger_fraction, self.command_dropout, self.final_lr_fraction];
-        if !unit.iter().all(|v| (0.0..=1.0).contains(v)) {
-            return bad("beta, beta_decay, dagger_fraction, command_dropout and final_lr_fraction must be in [0, 1]");
+        if !unit.iter().all(|v| (0.0..=1.0).contains(v)) || !(0.0..1.0).contains(&self.ema_decay) {
+            return bad(
+                "beta, beta_decay, dagger_fraction, command_dropout and final_lr_fraction must be in [0, 1], ema_decay in [0, 1)",
+            );
         }
         if !(self.lr > 0.0 && self.lr.is_finite() && self.grad_clip_norm > 0.0 && self.grad_clip_norm.is_finite()) {
             return bad("lr and grad_clip_norm must be positive and finite");
@@ -237,6 +246,7 @@ impl DaggerConfig {
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct DaggerState {
     pub round: usize,
+    #[serde(flatten)]
     pub post: PostState,
     pub best_round: Option<usize>,
 }
@@ -266,6 +276,7 @@ struct Dagger {
     norm: ModelNorm,
     inner: Device,
     replicas: Replicas,
+    ema: Option<Ema>,
     bc_data: Vec<LoadedSample>,
     dagger_data: Vec<LoadedSample>,
     val_routes: Vec<pidrive_eval::closed_loop::Route>,
@@ -288,8 +299,10 @@ impl Dagger {
         let bc_data = load_split(&cfg.data, "train", model.cfg.vision.image_size, None)?;
         let val_routes = benchmark_routes(&cfg.drive_config(cfg.val_routes, RouteSplit::Val, cfg.val_route_seed));
         let replicas = Replicas::new(&cfg.loss_config())?;
+        let ema = (cfg.ema_decay > 0.0).then(|| Ema::new(&model, cfg.ema_decay));
         Ok(Self {
             cfg: cfg.clone(),
+            ema,
             model,
             norm: init.norm,
             inner,
@@ -300,10 +313,15 @@ impl Dagger {
         })
     }
 
-    /// The current model as the drives run it (inference device, the configured temperature).
+    /// The weights that drive: the average, or the trained weights without one.
+    fn policy_model(&self) -> Pi05 {
+        self.ema.as_ref().map_or_else(|| self.model.valid(), |e| e.model.clone())
+    }
+
+    /// The current policy as the drives run it (inference device, the configured temperature).
     fn policy(&self) -> Policy {
         Policy {
-            model: self.model.valid(),
+            model: self.policy_model(),
             norm: self.norm.clone(),
             dir: PathBuf::new(),
             noise_scale: self.cfg.noise_scale,
@@ -377,6 +395,9 @@ impl Dagger {
         let grad_norm = clip_grad_norm(&self.model, &mut grads, cfg.grad_clip_norm);
         let lr = cfg.lr_at(step);
         self.model = optim.step(lr, self.model.clone(), grads);
+        if let Some(e) = self.ema.as_mut() {
+            e.update(&self.model, step);
+        }
         let sps = cfg.batch_size as f64 / t.elapsed().as_secs_f64();
         let dagger_rows = picks.iter().filter(|p| p.0).count() as f64 / cfg.batch_size as f64;
         append_jsonl(
@@ -461,6 +482,13 @@ pub fn train(
     match if resume { checkpoint::latest(run)? } else { None } {
         Some(dir) => {
             (d.model, optim, state) = checkpoint::restore(&dir, cfg, d.model.clone(), optim)?;
+            if let Some(e) = d.ema.as_mut() {
+                e.model = e
+                    .model
+                    .clone()
+                    .try_load_file(dir.join("ema.bpk"))
+                    .map_err(|err| anyhow::anyhow!("loading the weight average {}/ema.bpk: {err:?}", dir.display()))?;
+            }
             truncate_metrics(&metrics, state.post.step)?;
             for r in 1..=state.round {
                 let data = load_split(&round_dir(run, r), "train", d.model.cfg.vision.image_size, None)
@@ -495,7 +523,7 @@ pub fn train(
             state.post.best_step = Some(state.post.step);
             state.best_round = Some(round);
         }
-        let dir = checkpoint::save(run, &d.model, &optim, state.post.step, &state, &toml_text, &d.norm)?;
+        let dir = save(&d, &optim, &state, run, &toml_text)?;
         if improved {
             checkpoint::mark_best(run, &dir)?;
         }
@@ -530,8 +558,24 @@ fn start_fresh(
         post: PostState { step: 0, best_score: Some(-val.driving_score), best_step: Some(0) },
         best_round: Some(0),
     };
-    let dir = checkpoint::save(run, &d.model, optim, 0, state, toml_text, &d.norm)?;
+    let dir = save(d, optim, state, run, toml_text)?;
     checkpoint::mark_best(run, &dir)
+}
+
+/// A checkpoint of the run: the trained weights (`model.bpk`, what a resume continues), the
+/// policy (`model.safetensors`: the average when there is one, also kept as `ema.bpk`).
+fn save(d: &Dagger, optim: &ModuleOptimizer, state: &DaggerState, run: &Path, toml_text: &str) -> Result<PathBuf> {
+    let ema = &d.ema;
+    let extra = |dir: &Path| match ema {
+        Some(e) => e
+            .model
+            .clone()
+            .save_file(dir.join("ema.bpk"))
+            .map_err(|err| anyhow::anyhow!("saving the weight average: {err:?}")),
+        None => Ok(()),
+    };
+    let policy = d.policy_model();
+    checkpoint::save_policy(run, &d.model, &policy, optim, state.post.step, state, toml_text, &d.norm, extra)
 }
 
 /// One round: the mixture's drive and the expert's labels, the round's data set, the
