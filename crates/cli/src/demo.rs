@@ -37,6 +37,17 @@ pub struct DemoPlan {
     pub dpo_steps: usize,
     pub drive_routes: usize,
     pub drive_duration_s: f64,
+    /// Clips per scenario episode and the recovery fraction of the data (`pidrive synth`).
+    pub clips_per_episode: usize,
+    pub recovery_fraction: f64,
+    /// DAgger after BC: rounds, training routes per round, fine-tuning steps per round,
+    /// validation routes per evaluation.
+    pub dagger_rounds: usize,
+    pub dagger_routes: usize,
+    pub dagger_steps: usize,
+    pub dagger_val_routes: usize,
+    /// The DPO rows drive the first this many test routes (a subset, to keep the demo's time).
+    pub dpo_drive_routes: usize,
 }
 
 impl DemoPlan {
@@ -61,10 +72,18 @@ impl DemoPlan {
                 dpo_steps: 4,
                 drive_routes: 3,
                 drive_duration_s: 4.0,
+                clips_per_episode: 8,
+                recovery_fraction: 0.25,
+                dagger_rounds: 1,
+                dagger_routes: 2,
+                dagger_steps: 4,
+                dagger_val_routes: 2,
+                dpo_drive_routes: 3,
             }
         } else {
             Self {
-                train: 6000,
+                // 1000 episodes of 8 clips.
+                train: 8000,
                 val: 200,
                 test: 200,
                 image: 64,
@@ -85,7 +104,23 @@ impl DemoPlan {
                 // Twelve routes of each kind: narrow enough intervals to tell drivers apart.
                 drive_routes: 108,
                 drive_duration_s: 10.0,
+                clips_per_episode: 8,
+                recovery_fraction: 0.25,
+                dagger_rounds: 2,
+                dagger_routes: 27,
+                dagger_steps: 400,
+                dagger_val_routes: 18,
+                dpo_drive_routes: 36,
             }
+        }
+    }
+
+    /// How the data set's episodes are cut.
+    pub fn episode(&self) -> pidrive_sim::EpisodeConfig {
+        pidrive_sim::EpisodeConfig {
+            clips_per_episode: self.clips_per_episode,
+            recovery_fraction: self.recovery_fraction,
+            ..Default::default()
         }
     }
 }
@@ -99,6 +134,7 @@ fn data_matches(dir: &Path, plan: &DemoPlan, seed: u64) -> bool {
         && counts["val"] == plan.val
         && counts["test"] == plan.test
         && m.generator["config"]["camera"]["width"] == plan.image
+        && serde_json::to_value(plan.episode()).is_ok_and(|e| m.generator["config"]["episode"] == e)
 }
 
 /// The full demo's GRPO length.
@@ -185,6 +221,11 @@ struct Runs {
     vision: StageRun,
     bc: StageRun,
     bc_figures: Vec<PathBuf>,
+    dagger: StageRun,
+    dagger_figures: Vec<PathBuf>,
+    /// What GRPO and DPO start from: `bc` or `dagger`, whichever drove the validation routes
+    /// better (DAgger's round 0 is BC itself).
+    post_init: &'static str,
     grpo: StageRun,
     grpo_figures: Vec<PathBuf>,
     dpo_wall_s: f64,
@@ -211,7 +252,7 @@ pub fn run(out: &Path, quick: bool, seed: u64) -> Result<()> {
     let det_report = crate::eval_cmd::run(&det_args)?;
     eprintln!("[demo] closed-loop driving on {} routes (noise scale {DRIVE_NOISE_SCALE})", plan.drive_routes);
     let drive_started = std::time::Instant::now();
-    let drive_report = crate::drive_cmd::run(&drive_args(out, &plan, &args.models, seed))?;
+    let drive_report = crate::drive_cmd::run(&drive_args(out, &plan, &args.models, runs.post_init, seed))?;
     let drive_wall_s = drive_started.elapsed().as_secs_f64();
     let mut json = serde_json::to_value(&report)?;
     json["deterministic"] = serde_json::to_value(&det_report)?;
@@ -241,25 +282,93 @@ fn train_stages(out: &Path, plan: &DemoPlan, seed: u64) -> Result<Runs> {
     let bc = bc_stage(&bc_dir, &vision_dir, plan, &data_arg, seed)?;
     if bc.trained {
         // Post-training started from an older BC policy is stale now.
-        for stale in ["grpo", "dpo", "dpo_anchored"] {
-            if out.join(stale).exists() {
-                std::fs::remove_dir_all(out.join(stale))?;
-            }
-        }
+        remove_runs(out, &["dagger", "grpo", "dpo", "dpo_anchored"])?;
     }
     let bc_figures = pidrive_viz::plot_losses(&bc_dir.join("metrics.jsonl"), out)?;
+    let dagger_dir = out.join("dagger");
+    let dagger = dagger_stage(&dagger_dir, &bc_dir, &data, plan, seed)?;
+    if dagger.trained {
+        // Their init may have changed.
+        remove_runs(out, &["grpo", "dpo", "dpo_anchored"])?;
+    }
+    let dagger_figures = crate::dagger_figures(&dagger_dir)?;
+    let post_init = best_on_validation(&dagger_dir)?;
+    let init_dir = out.join(post_init);
+    eprintln!("[demo] GRPO and DPO start from {post_init} (the better of BC and DAgger on the validation routes)");
     let grpo_dir = out.join("grpo");
-    let grpo = grpo_stage(&grpo_dir, &bc_dir, &data, plan, seed)?;
+    let grpo = grpo_stage(&grpo_dir, &init_dir, &data, plan, seed)?;
     let grpo_figures = crate::grpo_figures(&grpo_dir)?;
     let dpo_started = std::time::Instant::now();
     let mut dpo_figures = Vec::new();
     for (name, lambda) in [("dpo", 0.0), ("dpo_anchored", DPO_ANCHOR)] {
         let run = out.join(name);
-        dpo_stage(&run, name, lambda, &bc_dir, &data, plan, seed)?;
+        dpo_stage(&run, name, lambda, &init_dir, &data, plan, seed)?;
         dpo_figures.push((name, crate::dpo_figures(&run)?));
     }
     let dpo_wall_s = dpo_started.elapsed().as_secs_f64();
-    Ok(Runs { data, vision, bc, bc_figures, grpo, grpo_figures, dpo_wall_s, dpo_figures })
+    Ok(Runs {
+        data,
+        vision,
+        bc,
+        bc_figures,
+        dagger,
+        dagger_figures,
+        post_init,
+        grpo,
+        grpo_figures,
+        dpo_wall_s,
+        dpo_figures,
+    })
+}
+
+fn remove_runs(out: &Path, names: &[&str]) -> Result<()> {
+    for stale in names {
+        if out.join(stale).exists() {
+            std::fs::remove_dir_all(out.join(stale))?;
+        }
+    }
+    Ok(())
+}
+
+/// `dagger` when a DAgger round drove the validation routes better than BC (its round 0), else
+/// `bc` (the run's last state names its best round).
+fn best_on_validation(dagger: &Path) -> Result<&'static str> {
+    let dir = pidrive_train::checkpoint::latest(dagger)?.context("the DAgger run has no checkpoint")?;
+    let state: pidrive_train::dagger::DaggerState =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("state.json"))?)?;
+    Ok(if state.best_round.unwrap_or(0) > 0 { "dagger" } else { "bc" })
+}
+
+/// DAgger from the BC checkpoint: rounds of closed-loop driving on training routes, the
+/// expert's labels, fine-tuning on the aggregate with BC's data.
+fn dagger_stage(run: &Path, bc: &Path, data: &Path, plan: &DemoPlan, seed: u64) -> Result<StageRun> {
+    let sets = vec![
+        format!("init={:?}", bc.display().to_string()),
+        format!("data={:?}", data.display().to_string()),
+        format!("seed={seed}"),
+        format!("rounds={}", plan.dagger_rounds),
+        format!("routes_per_round={}", plan.dagger_routes),
+        format!("steps_per_round={}", plan.dagger_steps),
+        format!("val_routes={}", plan.dagger_val_routes),
+        format!("drive_duration_s={:?}", plan.drive_duration_s),
+        format!("warmup_steps={}", (plan.dagger_steps / 10).max(1)),
+        format!("batch_size={}", plan.bc_batch),
+        format!("data_parallel={}", plan.bc_data_parallel),
+        format!("curvature_loss_weight={:?}", plan.bc_curvature_loss_weight),
+        format!("noise_scale={DRIVE_NOISE_SCALE:?}"),
+    ];
+    let cfg = pidrive_train::dagger::DaggerConfig::resolve(None, &sets).map_err(anyhow::Error::msg)?;
+    let stage = Stage {
+        run,
+        steps: cfg.total_steps(),
+        config_toml: cfg.to_toml(),
+        reused: "the finished DAgger run".into(),
+        training: format!(
+            "DAgger from the BC checkpoint, {} rounds of {} training routes and {} steps",
+            cfg.rounds, cfg.routes_per_round, cfg.steps_per_round
+        ),
+    };
+    stage.run_or_reuse(|resume| pidrive_train::dagger::train(&cfg, run, resume, None, true).map(drop))
 }
 
 /// The synthetic data set, reused when it has the plan's counts, seed, image size and world.
@@ -269,9 +378,18 @@ fn synthesise_or_reuse(out: &Path, plan: &DemoPlan, seed: u64) -> Result<PathBuf
         eprintln!("[demo] reusing the data set in {}", data.display());
         return Ok(data);
     }
-    eprintln!("[demo] synthesising {} + {} + {} clips at {} px", plan.train, plan.val, plan.test, plan.image);
+    eprintln!(
+        "[demo] synthesising {} + {} + {} clips at {} px ({} per episode, {:.0}% recovery)",
+        plan.train,
+        plan.val,
+        plan.test,
+        plan.image,
+        plan.clips_per_episode,
+        100.0 * plan.recovery_fraction
+    );
     let cfg = pidrive_sim::SynthConfig {
         camera: pidrive_sim::Camera::new(plan.image, plan.image, 70.0),
+        episode: plan.episode(),
         ..Default::default()
     };
     let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
@@ -383,7 +501,7 @@ fn eval_args(out: &Path, data: &Path, seed: u64) -> crate::eval_cmd::EvalArgs {
         device: pidrive_model::DeviceSpec::Cpu,
         data: data.to_path_buf(),
         split: "test".into(),
-        models: ["bc", "grpo", "dpo", "dpo_anchored"]
+        models: ["bc", "dagger", "grpo", "dpo", "dpo_anchored"]
             .iter()
             .map(|name| format!("{name}={}", out.join(name).display()))
             .collect(),
@@ -399,10 +517,13 @@ fn eval_args(out: &Path, data: &Path, seed: u64) -> crate::eval_cmd::EvalArgs {
     }
 }
 
-/// Closed-loop driving of `models` on the plan's routes, deterministically.
-fn drive_args(out: &Path, plan: &DemoPlan, models: &[String], seed: u64) -> crate::drive_cmd::DriveArgs {
+/// Closed-loop driving of `models` on the plan's routes, deterministically; `best` (the better
+/// of BC and DAgger on validation) also blind, the DPO rows on a subset.
+fn drive_args(out: &Path, plan: &DemoPlan, models: &[String], best: &str, seed: u64) -> crate::drive_cmd::DriveArgs {
     crate::drive_cmd::DriveArgs {
         blank_camera: false,
+        blank_camera_models: vec![best.to_string()],
+        model_routes: ["dpo", "dpo_anchored"].iter().map(|n| format!("{n}={}", plan.dpo_drive_routes)).collect(),
         device: pidrive_model::DeviceSpec::Cpu,
         models: models.to_vec(),
         routes: plan.drive_routes,
@@ -442,6 +563,8 @@ fn report_markdown(
     ));
     md.push_str("\n**Figure 1: BC flow-matching loss**\n\n");
     push_figures(&mut md, &runs.bc_figures, "", "")?;
+    md.push_str("\n**DAgger: closed-loop validation after each round (round 0: BC), fine-tuning loss**\n\n");
+    push_figures(&mut md, &runs.dagger_figures, "dagger ", "dagger/")?;
     md.push_str("\n**GRPO: rollout reward terms, KL to BC and clip fraction, validation curves**\n\n");
     push_figures(&mut md, &runs.grpo_figures, "grpo ", "grpo/")?;
     for (run, figs) in &runs.dpo_figures {
@@ -457,14 +580,19 @@ fn report_markdown(
 fn report_header(plan: &DemoPlan, quick: bool, seed: u64, runs: &Runs, total_s: f64) -> String {
     format!(
         "# π-Drive demo report\n\nCommand: `pidrive demo{}` · {} · total wall time {:.1} min (vision pre-training \
-         {:.1} min, BC stage {:.1} min, GRPO {:.1} min, DPO {:.1} min) on {} cores.\n\n\
-         Data: the embedded synthetic world, {} train / {} val / {} test clips at {} px (seed {seed}). \
+         {:.1} min, BC stage {:.1} min, DAgger {:.1} min, GRPO {:.1} min, DPO {:.1} min) on {} cores.\n\n\
+         Data: the embedded synthetic world, {} train / {} val / {} test clips at {} px (seed {seed}), cut {} per \
+         scenario episode at t0s spread over 1.5–16.5 s, {:.0}% of them recovery clips (the expert drifted off its \
+         line before t0; its recovery is the label). \
          Model: the `tiny` π0.5 preset; SigLIP and the projector pre-trained for {} steps × {} to \
          regress scene labels from the image (lane ahead, lead vehicle), then behavior cloning \
          for {} steps × {} from it (number-coded state tokens, the pre-trained SigLIP frozen, \
          scene loss on the backbone's last prompt token, curvature loss weight {}, weight \
-         average {}), then Flow-GRPO \
-         for {} steps from it; the DPO ablation for {} steps from the same BC checkpoint with the \
+         average {}); then DAgger from BC: {} rounds of {} closed-loop training routes driven by the \
+         β-mixture of expert and policy (β = 0.5, halved each round), every second visited state labelled \
+         by the expert from a copy of the world, {} fine-tuning steps per round on the aggregate with BC's \
+         data, the best round on {} validation routes kept (round 0 is BC). Flow-GRPO for {} steps and the \
+         DPO ablation for {} steps start from **{}** (the better of BC and DAgger on the validation routes) with the \
          built-in safety judge, naive (`dpo`, λ = 0) and with the imitation anchor (`dpo_anchored`, \
          λ = {DPO_ANCHOR}). Post-trained rows are each run's best-by-validation-reward checkpoint. \
          Every table below is on the **test** split and the **test** routes (recipes are chosen on \
@@ -474,6 +602,7 @@ fn report_header(plan: &DemoPlan, quick: bool, seed: u64, runs: &Runs, total_s: 
         total_s / 60.0,
         runs.vision.wall_s / 60.0,
         runs.bc.wall_s / 60.0,
+        runs.dagger.wall_s / 60.0,
         runs.grpo.wall_s / 60.0,
         runs.dpo_wall_s / 60.0,
         std::thread::available_parallelism().map_or(1, |n| n.get()),
@@ -481,14 +610,21 @@ fn report_header(plan: &DemoPlan, quick: bool, seed: u64, runs: &Runs, total_s: 
         plan.val,
         plan.test,
         plan.image,
+        plan.clips_per_episode,
+        100.0 * plan.recovery_fraction,
         plan.vision_steps,
         plan.vision_batch,
         plan.bc_steps,
         plan.bc_batch,
         plan.bc_curvature_loss_weight,
         if plan.bc_ema_decay > 0.0 { format!("{}", plan.bc_ema_decay) } else { "off".into() },
+        plan.dagger_rounds,
+        plan.dagger_routes,
+        plan.dagger_steps,
+        plan.dagger_val_routes,
         plan.grpo_steps,
         plan.dpo_steps,
+        runs.post_init,
         pidrive_eval::machine()
     )
 }

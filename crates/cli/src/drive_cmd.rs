@@ -41,6 +41,14 @@ pub struct DriveArgs {
     /// --blank-camera`).
     #[arg(long)]
     pub blank_camera: bool,
+    /// Also drive this model with its camera blanked (repeatable; `--blank-camera` does it for
+    /// every model).
+    #[arg(long = "blank-camera-model")]
+    pub blank_camera_models: Vec<String>,
+    /// `NAME=N`: model NAME (or `NAME (blank camera)`) drives only the first N routes (a subset,
+    /// to save time; its paired difference to BC is over those routes). Repeatable.
+    #[arg(long = "model-routes")]
+    pub model_routes: Vec<String>,
     /// Sampling temperature of every policy (as `pidrive eval --noise-scale`).
     #[arg(long, default_value_t = 1.0)]
     pub noise_scale: f32,
@@ -91,13 +99,16 @@ pub fn run(args: &DriveArgs) -> Result<DriveReport> {
         vec![("expert".into(), Driver::Expert), ("constant_velocity".into(), Driver::ConstantVelocity)];
     for (n, p) in &policies {
         drivers.push((n.clone(), Driver::Policy(p)));
-        if args.blank_camera {
+        if args.blank_camera || args.blank_camera_models.contains(n) {
             drivers.push((format!("{n} (blank camera)"), Driver::Blind(p)));
         }
     }
+    let subsets = route_subsets(&args.model_routes)?;
     for (name, driver) in &drivers {
-        eprintln!("driving {name} on {} routes", routes.len());
-        let (results, summary) = drive(driver, &routes, &cfg, &device)?;
+        let base = name.trim_end_matches(" (blank camera)");
+        let n = subsets.get(name).or_else(|| subsets.get(base)).map_or(routes.len(), |&n| n.min(routes.len()));
+        eprintln!("driving {name} on {n} routes");
+        let (results, summary) = drive(driver, &routes[..n], &cfg, &device)?;
         for r in results.iter().filter(|r| !r.frames.is_empty()) {
             write_animation(name, r, &routes[r.route], &args.out)?;
         }
@@ -173,7 +184,22 @@ fn report_markdown(
     md
 }
 
-/// Every driver's strict score minus `bc`'s, route by route, with its bootstrap interval.
+/// `--model-routes NAME=N` as a map.
+fn route_subsets(specs: &[String]) -> Result<BTreeMap<String, usize>> {
+    specs
+        .iter()
+        .map(|spec| {
+            let (name, n) =
+                spec.rsplit_once('=').with_context(|| format!("--model-routes {spec:?}: expected NAME=N"))?;
+            let n: usize = n.parse().with_context(|| format!("--model-routes {spec:?}: N must be a count"))?;
+            anyhow::ensure!(n > 0, "--model-routes {spec:?}: N must be positive");
+            Ok((name.to_string(), n))
+        })
+        .collect()
+}
+
+/// Every driver's strict score minus `bc`'s, route by route (over the driver's routes when it
+/// drove a subset), with its bootstrap interval.
 fn paired_vs_bc(per_route: &[(String, Vec<RouteResult>)]) -> BTreeMap<String, PairedDifference> {
     let Some((_, bc)) = per_route.iter().find(|(n, _)| n == "bc") else { return BTreeMap::new() };
     let bc_scores: Vec<f64> = bc.iter().map(|r| r.driving_score).collect();
@@ -182,7 +208,8 @@ fn paired_vs_bc(per_route: &[(String, Vec<RouteResult>)]) -> BTreeMap<String, Pa
         .filter(|(n, _)| n != "bc")
         .map(|(n, results)| {
             let scores: Vec<f64> = results.iter().map(|r| r.driving_score).collect();
-            (n.clone(), paired_difference(&scores, &bc_scores, RESAMPLES, 0))
+            let common = scores.len().min(bc_scores.len());
+            (n.clone(), paired_difference(&scores[..common], &bc_scores[..common], RESAMPLES, 0))
         })
         .collect()
 }

@@ -822,13 +822,14 @@ pub fn summarise(results: &[RouteResult], infer_ms: f64, rate_hz: f64) -> Closed
 /// the Bench2Drive score, completion and every infraction's rate.
 pub fn markdown(rows: &[(String, ClosedLoopSummary)]) -> String {
     let mut md = String::from(
-        "| driver | driving score (strict) | 95% CI | DS (Bench2Drive) | route completion | at-fault collisions | vehicle collisions | static collisions | off-road | route deviations | wrong lane (routes / time) | timeouts | completed | comfort | jerk RMS (m/s³) | ms / replan | Hz |\n\
-         |---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+        "| driver | routes | driving score (strict) | 95% CI | DS (Bench2Drive) | route completion | at-fault collisions | vehicle collisions | static collisions | off-road | route deviations | wrong lane (routes / time) | timeouts | completed | comfort | jerk RMS (m/s³) | ms / replan | Hz |\n\
+         |---|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
     );
     let pct = |x: f64| format!("{:.0}%", 100.0 * x);
     for (name, s) in rows {
         md.push_str(&format!(
-            "| {name} | {:.3} | [{:.3}, {:.3}] | {:.3} | {} | {} | {} | {} | {} | {} | {} / {} | {} | {} | {:.2} | {:.2} | {:.2} | {:.0} |\n",
+            "| {name} | {} | {:.3} | [{:.3}, {:.3}] | {:.3} | {} | {} | {} | {} | {} | {} | {} / {} | {} | {} | {:.2} | {:.2} | {:.2} | {:.0} |\n",
+            s.routes,
             s.driving_score,
             s.driving_score_ci95[0],
             s.driving_score_ci95[1],
@@ -873,7 +874,14 @@ pub fn markdown_by_kind(per_route: &[(String, Vec<RouteResult>)]) -> String {
         }
         md.push_str(&format!("| {} | {n} |", kind.as_str()));
         for (_, results) in per_route {
-            md.push_str(&format!(" {} |", kind_cell(&of_kind(results))));
+            // A driver of a subset of the routes: its own count.
+            let rs = of_kind(results);
+            let cell = match rs.len() {
+                0 => "—".to_string(),
+                m if m == n => kind_cell(&rs),
+                m => format!("{} ({m} routes)", kind_cell(&rs)),
+            };
+            md.push_str(&format!(" {cell} |"));
         }
         md.push('\n');
     }

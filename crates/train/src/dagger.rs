@@ -483,11 +483,10 @@ pub fn train(
         Some(dir) => {
             (d.model, optim, state) = checkpoint::restore(&dir, cfg, d.model.clone(), optim)?;
             if let Some(e) = d.ema.as_mut() {
-                e.model = e
-                    .model
-                    .clone()
-                    .try_load_file(dir.join("ema.bpk"))
-                    .map_err(|err| anyhow::anyhow!("loading the weight average {}/ema.bpk: {err:?}", dir.display()))?;
+                e.model =
+                    e.model.clone().try_load_file(dir.join("ema.bpk")).map_err(|err| {
+                        anyhow::anyhow!("loading the weight average {}/ema.bpk: {err:?}", dir.display())
+                    })?;
             }
             truncate_metrics(&metrics, state.post.step)?;
             for r in 1..=state.round {
