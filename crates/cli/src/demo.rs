@@ -46,8 +46,12 @@ pub struct DemoPlan {
     pub dagger_routes: usize,
     pub dagger_steps: usize,
     pub dagger_val_routes: usize,
-    /// The DPO rows drive the first this many test routes (a subset, to keep the demo's time).
+    /// The DPO rows drive the first this many test routes, and the best policy's blind variant
+    /// the first `blind_drive_routes` (subsets, to keep the demo within its time).
     pub dpo_drive_routes: usize,
+    pub blind_drive_routes: usize,
+    /// The GRPO row (open-loop post-training) drives the first this many test routes.
+    pub grpo_drive_routes: usize,
 }
 
 impl DemoPlan {
@@ -79,6 +83,8 @@ impl DemoPlan {
                 dagger_steps: 4,
                 dagger_val_routes: 2,
                 dpo_drive_routes: 3,
+                blind_drive_routes: 3,
+                grpo_drive_routes: 3,
             }
         } else {
             Self {
@@ -89,9 +95,9 @@ impl DemoPlan {
                 image: 64,
                 vision_steps: 1000,
                 vision_batch: 32,
-                // Sized to BC's 15-minute share of the demo on two replicas
-                // (docs/results/bc-robustness-2026-12-13.md §4).
-                bc_steps: 5500,
+                // About 10 minutes on two replicas (8.1 steps/s measured), leaving DAgger and the
+                // closed loop their share of the 45 minutes.
+                bc_steps: 5000,
                 bc_batch: 8,
                 bc_warmup: 200,
                 bc_eval_every: 250,
@@ -108,9 +114,12 @@ impl DemoPlan {
                 recovery_fraction: 0.25,
                 dagger_rounds: 2,
                 dagger_routes: 27,
-                dagger_steps: 400,
+                dagger_steps: 300,
                 dagger_val_routes: 18,
-                dpo_drive_routes: 36,
+                // Two and four routes of each kind: the full set takes 4.2 min per policy.
+                dpo_drive_routes: 18,
+                blind_drive_routes: 36,
+                grpo_drive_routes: 36,
             }
         }
     }
@@ -164,12 +173,12 @@ fn finished(run: &Path, steps: usize, config_toml: &str) -> Result<bool> {
         .is_some_and(|v| v["step"].as_u64() == Some(steps as u64)))
 }
 
-/// The `--set`s both post-training stages share: from the BC run, `steps` long, evaluated and
+/// The `--set`s both post-training stages share: from `init`, `steps` long, evaluated and
 /// checkpointed `evals` times on `eval_scenes` validation scenes.
-fn post_sets(bc: &Path, data: &Path, steps: usize, evals: usize, eval_scenes: usize, seed: u64) -> Vec<String> {
+fn post_sets(init: &Path, data: &Path, steps: usize, evals: usize, eval_scenes: usize, seed: u64) -> Vec<String> {
     let every = (steps / evals).max(1);
     vec![
-        format!("init={:?}", bc.display().to_string()),
+        format!("init={:?}", init.display().to_string()),
         format!("data={:?}", data.display().to_string()),
         format!("steps={steps}"),
         format!("seed={seed}"),
@@ -455,9 +464,9 @@ fn bc_stage(run: &Path, vision: &Path, plan: &DemoPlan, data_arg: &str, seed: u6
     stage.run_or_reuse(|resume| pidrive_train::bc::train(&cfg, run, resume, None, true).map(drop))
 }
 
-/// Flow-GRPO from the BC checkpoint.
-fn grpo_stage(run: &Path, bc: &Path, data: &Path, plan: &DemoPlan, seed: u64) -> Result<StageRun> {
-    let sets = post_sets(bc, data, plan.grpo_steps, 4, plan.val, seed);
+/// Flow-GRPO from `init` (the better of BC and DAgger on validation).
+fn grpo_stage(run: &Path, init: &Path, data: &Path, plan: &DemoPlan, seed: u64) -> Result<StageRun> {
+    let sets = post_sets(init, data, plan.grpo_steps, 4, plan.val, seed);
     let cfg = pidrive_train::grpo::GrpoConfig::resolve(None, &sets).map_err(anyhow::Error::msg)?;
     let stage = Stage {
         run,
@@ -465,24 +474,27 @@ fn grpo_stage(run: &Path, bc: &Path, data: &Path, plan: &DemoPlan, seed: u64) ->
         config_toml: cfg.to_toml(),
         reused: "the finished GRPO run".into(),
         training: format!(
-            "Flow-GRPO from the BC checkpoint, {} steps of {} scenes × {} candidates",
-            plan.grpo_steps, cfg.scenes_per_step, cfg.group_size
+            "Flow-GRPO from {}, {} steps of {} scenes × {} candidates",
+            init.display(),
+            plan.grpo_steps,
+            cfg.scenes_per_step,
+            cfg.group_size
         ),
     };
     stage.run_or_reuse(|resume| pidrive_train::grpo::train(&cfg, run, resume, None, true).map(drop))
 }
 
-/// One Flow-DPO variant (`lambda`: the imitation anchor's weight) from the BC checkpoint.
+/// One Flow-DPO variant (`lambda`: the imitation anchor's weight) from `init`.
 fn dpo_stage(
     run: &Path,
     name: &str,
     lambda: f64,
-    bc: &Path,
+    init: &Path,
     data: &Path,
     plan: &DemoPlan,
     seed: u64,
 ) -> Result<StageRun> {
-    let mut sets = post_sets(bc, data, plan.dpo_steps, 2, plan.val, seed);
+    let mut sets = post_sets(init, data, plan.dpo_steps, 2, plan.val, seed);
     sets.push(format!("anchor_lambda={lambda:?}"));
     let cfg = pidrive_train::dpo::DpoConfig::resolve(None, &sets).map_err(anyhow::Error::msg)?;
     let stage = Stage {
@@ -523,7 +535,14 @@ fn drive_args(out: &Path, plan: &DemoPlan, models: &[String], best: &str, seed: 
     crate::drive_cmd::DriveArgs {
         blank_camera: false,
         blank_camera_models: vec![best.to_string()],
-        model_routes: ["dpo", "dpo_anchored"].iter().map(|n| format!("{n}={}", plan.dpo_drive_routes)).collect(),
+        model_routes: ["dpo", "dpo_anchored"]
+            .iter()
+            .map(|n| format!("{n}={}", plan.dpo_drive_routes))
+            .chain([
+                format!("{best} (blank camera)={}", plan.blind_drive_routes),
+                format!("grpo={}", plan.grpo_drive_routes),
+            ])
+            .collect(),
         device: pidrive_model::DeviceSpec::Cpu,
         models: models.to_vec(),
         routes: plan.drive_routes,
@@ -557,8 +576,13 @@ fn report_markdown(
     md.push_str(&det_md);
     let drive_md = std::fs::read_to_string(out.join("drive/REPORT.md"))?;
     md.push_str(&format!(
-        "\n**Closed loop** ({:.1} min): {drive_md}\nAnimations (camera beside top-down): {}\n",
+        "\n**Closed loop** ({:.1} min; the DPO rows drive the first {} routes, GRPO and `{} (blank camera)` the \
+         first {} and {}: subsets, for time): {drive_md}\nAnimations (camera beside top-down): {}\n",
         drive_wall_s / 60.0,
+        plan.dpo_drive_routes,
+        runs.post_init,
+        plan.grpo_drive_routes,
+        plan.blind_drive_routes,
         animation_links(&out.join("drive"))?
     ));
     md.push_str("\n**Figure 1: BC flow-matching loss**\n\n");
@@ -594,7 +618,8 @@ fn report_header(plan: &DemoPlan, quick: bool, seed: u64, runs: &Runs, total_s: 
          data, the best round on {} validation routes kept (round 0 is BC). Flow-GRPO for {} steps and the \
          DPO ablation for {} steps start from **{}** (the better of BC and DAgger on the validation routes) with the \
          built-in safety judge, naive (`dpo`, λ = 0) and with the imitation anchor (`dpo_anchored`, \
-         λ = {DPO_ANCHOR}). Post-trained rows are each run's best-by-validation-reward checkpoint. \
+         λ = {DPO_ANCHOR}). The GRPO and DPO rows are each run's best-by-validation-reward checkpoint, \
+         the DAgger row its best round on the validation routes. \
          Every table below is on the **test** split and the **test** routes (recipes are chosen on \
          validation). Machine: {}.\n\n",
         if quick { " --quick" } else { "" },

@@ -73,6 +73,11 @@ pub struct DriveReport {
 }
 
 pub fn run(args: &DriveArgs) -> Result<DriveReport> {
+    use pidrive_core::range::{Range, check_count};
+    check_count("--routes", args.routes, 1, 100_000)
+        .and_then(|_| Range { lo: 0.0, lo_open: true, hi: 10.0, hi_open: false }.check("--rate", args.rate))
+        .and_then(|_| Range { lo: 0.0, lo_open: true, hi: 600.0, hi_open: false }.check("--duration", args.duration))
+        .map_err(anyhow::Error::msg)?;
     std::fs::create_dir_all(&args.out)?;
     let cfg = DriveConfig {
         routes: args.routes,

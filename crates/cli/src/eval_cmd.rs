@@ -81,6 +81,9 @@ fn figure_clips(samples: &[Sample]) -> Vec<(&'static str, &'static str, usize)> 
 }
 
 pub fn run(args: &EvalArgs) -> Result<Report> {
+    pidrive_core::range::check_count("--batch", args.batch, 1, 4096)
+        .and_then(|_| pidrive_core::range::check_count("--samples", args.samples, 1, 1024))
+        .map_err(anyhow::Error::msg)?;
     std::fs::create_dir_all(&args.out)?;
     let reader = pidrive_data::SplitReader::open(&args.data, &args.split)?;
     let mut samples: Vec<Sample> = reader.iter().collect::<Result<_, _>>()?;

@@ -252,12 +252,13 @@ fn main() -> Result<()> {
 
 /// `pidrive synth`.
 fn synth_cmd(a: &SynthArgs) -> Result<()> {
-    if a.width == 0 || a.height == 0 {
-        bail!("--width and --height must be positive");
-    }
-    if a.clips_per_episode == 0 || !(0.0..=1.0).contains(&a.recovery_fraction) {
-        bail!("--clips-per-episode must be positive and --recovery-fraction within [0, 1]");
-    }
+    use pidrive_core::range::{Range, check_count};
+    let checked = check_count("--width", a.width as usize, 8, 2048)
+        .and_then(|_| check_count("--height", a.height as usize, 8, 2048))
+        .and_then(|_| Range::closed(10.0, 150.0).check("--fov", a.fov))
+        .and_then(|_| check_count("--clips-per-episode", a.clips_per_episode, 1, 64))
+        .and_then(|_| Range::UNIT.check("--recovery-fraction", a.recovery_fraction));
+    checked.map_err(anyhow::Error::msg)?;
     let episode = pidrive_sim::EpisodeConfig {
         clips_per_episode: a.clips_per_episode,
         recovery_fraction: a.recovery_fraction,

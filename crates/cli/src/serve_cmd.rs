@@ -81,8 +81,16 @@ pub struct LimitArgs {
 
 impl LimitArgs {
     pub fn config(&self, api_key: Option<String>, log: bool) -> Result<ServeConfig> {
-        anyhow::ensure!(self.max_batch > 0 && self.queue > 0 && self.max_clients > 0, "limits must be positive");
-        anyhow::ensure!(self.max_message_mb > 0.0 && self.batch_wait_ms >= 0.0, "limits must be positive");
+        use pidrive_core::range::{Range, check_count};
+        check_count("--max-batch", self.max_batch, 1, 4096)
+            .and_then(|_| check_count("--queue", self.queue, 1, 1 << 20))
+            .and_then(|_| check_count("--max-clients", self.max_clients, 1, 1 << 16))
+            .and_then(|_| Range::closed(0.0, 10_000.0).check("--batch-wait-ms", self.batch_wait_ms))
+            .and_then(|_| {
+                Range { lo: 0.0, lo_open: true, hi: 4096.0, hi_open: false }
+                    .check("--max-message-mb", self.max_message_mb)
+            })
+            .map_err(anyhow::Error::msg)?;
         Ok(ServeConfig {
             api_key,
             max_message_bytes: (self.max_message_mb * (1 << 20) as f64) as usize,

@@ -95,6 +95,12 @@ fn a_truncated_shard_is_a_clear_error_naming_the_file() {
     let bytes = std::fs::read(&shard).unwrap();
     std::fs::write(&shard, &bytes[..bytes.len() / 2]).unwrap();
     let err = SplitReader::open(&dir, "val").err().expect("truncated shard must not open").to_string();
+    assert!(err.contains("val/shard-00000.parquet") && err.contains("checksum mismatch"), "{err}");
+    // Without a checksum (a data set written before them), the Parquet reader's own error.
+    let mut m = Manifest::load(&dir).unwrap();
+    m.splits.get_mut("val").unwrap().shards[0].sha256 = None;
+    m.save(&dir).unwrap();
+    let err = SplitReader::open(&dir, "val").err().expect("truncated shard must not open").to_string();
     assert!(err.contains("val/shard-00000.parquet") && err.contains("truncated or corrupt"), "{err}");
 }
 
@@ -108,6 +114,7 @@ fn a_corrupt_row_is_a_clear_error_naming_file_and_row() {
     samples[7].image_png = b"not a png".to_vec();
     let shard = dir.join("test/shard-00000.parquet");
     pidrive_data::shard::write_shard(&shard, &samples).unwrap();
+    rechecksum(&dir);
     let mut reader = SplitReader::open(&dir, "test").unwrap();
     assert!(reader.get(2).is_err(), "row 2 shares row group 0 with the bad row, so the group fails");
     let err = reader.iter().find_map(|s| s.err()).expect("the stream reports the bad row").to_string();
@@ -115,8 +122,94 @@ fn a_corrupt_row_is_a_clear_error_naming_file_and_row() {
 
     // A shard replaced by one with fewer rows than the manifest records.
     pidrive_data::shard::write_shard(&shard, &samples[..5]).unwrap();
+    rechecksum(&dir);
     let err = SplitReader::open(&dir, "test").err().unwrap().to_string();
     assert!(err.contains("has 5 rows but the manifest says 12"), "{err}");
+}
+
+/// Recomputes every shard's checksum in the manifest (a data set rewritten consistently), so
+/// that the checks behind the checksum are reached.
+fn rechecksum(dir: &Path) {
+    let mut m = Manifest::load(dir).unwrap();
+    for entry in m.splits.values_mut() {
+        for s in &mut entry.shards {
+            s.sha256 = Some(pidrive_data::shard::file_sha256(&dir.join(&s.file)).unwrap());
+        }
+    }
+    m.save(dir).unwrap();
+}
+
+#[test]
+fn one_flipped_byte_is_a_checksum_error_naming_the_file() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("d");
+    synth(&dir, 3);
+    let shard = dir.join("train/shard-00000.parquet");
+    let mut bytes = std::fs::read(&shard).unwrap();
+    let k = bytes.len() / 3;
+    bytes[k] ^= 0x01;
+    std::fs::write(&shard, &bytes).unwrap();
+    let err = SplitReader::open(&dir, "train").err().expect("a flipped byte must not open").to_string();
+    assert!(err.contains("train/shard-00000.parquet") && err.contains("checksum mismatch"), "{err}");
+}
+
+#[test]
+fn the_manifest_and_the_split_column_are_cross_checked() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("d");
+    synth(&dir, 4);
+    let original = Manifest::load(&dir).unwrap();
+    // A shard listed twice.
+    let mut m = original.clone();
+    let first = m.splits["test"].shards[0].clone();
+    let test = m.splits.get_mut("test").unwrap();
+    test.shards.push(first);
+    test.rows *= 2;
+    m.save(&dir).unwrap();
+    let err = SplitReader::open(&dir, "test").err().unwrap().to_string();
+    assert!(err.contains("test/shard-00000.parquet is listed twice"), "{err}");
+    original.save(&dir).unwrap();
+    // A shard the manifest does not list.
+    std::fs::copy(dir.join("test/shard-00000.parquet"), dir.join("test/shard-00009.parquet")).unwrap();
+    let err = SplitReader::open(&dir, "val").err().unwrap().to_string();
+    assert!(err.contains("test/shard-00009.parquet is in the data set but not in the manifest"), "{err}");
+    std::fs::remove_file(dir.join("test/shard-00009.parquet")).unwrap();
+    // A train shard copied over the test shard, checksums rewritten to match: the split column.
+    let train: Vec<_> = SplitReader::open(&dir, "train").unwrap().iter().map(|s| s.unwrap()).collect();
+    pidrive_data::shard::write_shard(&dir.join("test/shard-00000.parquet"), &train[..12]).unwrap();
+    rechecksum(&dir);
+    let err = SplitReader::open(&dir, "test").unwrap().iter().find_map(|s| s.err()).unwrap().to_string();
+    assert!(err.contains("the split column says \"train\" but the file is read as split \"test\""), "{err}");
+}
+
+#[test]
+fn implausible_values_are_errors_naming_file_and_row() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("d");
+    synth(&dir, 5);
+    let good: Vec<_> = SplitReader::open(&dir, "val").unwrap().iter().map(|s| s.unwrap()).collect();
+    let shard = dir.join("val/shard-00000.parquet");
+    type Edit = fn(&mut pidrive_core::sample::Sample);
+    let edits: [(Edit, &str); 4] = [
+        (|s| s.v0_mps = f64::NAN, "v0_mps = NaN"),
+        (|s| s.ego_state.speed_mps = 1e300, "ego state"),
+        (|s| s.future[3].x = 20815.9, "future_x holds 20815.9"),
+        (
+            |s| {
+                s.future.truncate(10);
+                s.actions.truncate(10);
+            },
+            "16 history and 10 future poses",
+        ),
+    ];
+    for (edit, expect) in edits {
+        let mut samples = good.clone();
+        edit(&mut samples[3]);
+        pidrive_data::shard::write_shard(&shard, &samples).unwrap();
+        rechecksum(&dir);
+        let err = SplitReader::open(&dir, "val").unwrap().iter().find_map(|s| s.err()).unwrap().to_string();
+        assert!(err.contains("val/shard-00000.parquet") && err.contains("row 3") && err.contains(expect), "{err}");
+    }
 }
 
 /// Reads a shard with pandas and checks its columns.

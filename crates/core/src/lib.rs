@@ -7,6 +7,7 @@ pub mod kinematics;
 pub mod linalg;
 pub mod metrics;
 pub mod norm;
+pub mod range;
 pub mod reward;
 pub mod sample;
 pub mod scene;

@@ -11,6 +11,18 @@ pub struct ShardEntry {
     /// Relative to the data set directory.
     pub file: String,
     pub rows: usize,
+    /// SHA-256 of the file as written (hex), verified on open: any changed byte is an error
+    /// naming the file. Data sets written before checksums have none (then unverified).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sha256: Option<String>,
+}
+
+impl ShardEntry {
+    /// The entry of a written shard `dir/file`, its checksum computed from the file.
+    pub fn of_file(dir: &Path, file: String, rows: usize) -> Result<Self, DatasetError> {
+        let sha256 = Some(crate::shard::file_sha256(&dir.join(&file))?);
+        Ok(Self { file, rows, sha256 })
+    }
 }
 
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -65,7 +77,36 @@ impl Manifest {
         let err =
             |e: std::io::Error| DatasetError::Manifest { path: path.display().to_string(), message: e.to_string() };
         std::fs::write(&tmp, serde_json::to_string_pretty(self).expect("manifest serialises")).map_err(err)?;
-        std::fs::rename(&tmp, &path).map_err(err)
+        std::fs::File::open(&tmp).and_then(|f| f.sync_all()).map_err(err)?;
+        std::fs::rename(&tmp, &path).map_err(err)?;
+        crate::shard::sync_parent(&path).map_err(err)
+    }
+
+    /// The manifest's own consistency: no shard listed twice (in one split or two), every
+    /// split's row count the sum of its shards', and no `.parquet` file in a split's folder
+    /// that the manifest does not list.
+    pub fn check(&self, dir: &Path) -> Result<(), DatasetError> {
+        let err = |message: String| DatasetError::Manifest { path: Self::path(dir).display().to_string(), message };
+        let mut seen = std::collections::BTreeMap::new();
+        for (split, entry) in &self.splits {
+            for s in &entry.shards {
+                if let Some(other) = seen.insert(s.file.clone(), split.clone()) {
+                    return Err(err(format!("{} is listed twice (splits {other:?} and {split:?})", s.file)));
+                }
+            }
+            let sum: usize = entry.shards.iter().map(|s| s.rows).sum();
+            if sum != entry.rows {
+                return Err(err(format!("split {split:?} says {} rows but its shards hold {sum}", entry.rows)));
+            }
+            let Ok(listing) = std::fs::read_dir(dir.join(split)) else { continue };
+            for f in listing.flatten() {
+                let name = format!("{split}/{}", f.file_name().to_string_lossy());
+                if name.ends_with(".parquet") && !seen.contains_key(&name) {
+                    return Err(err(format!("{name} is in the data set but not in the manifest")));
+                }
+            }
+        }
+        Ok(())
     }
 }
 
@@ -100,7 +141,7 @@ impl SplitWriter {
         let file = format!("{}/shard-{:05}.parquet", self.split, self.entry.shards.len());
         write_shard(&self.dir.join(&file), &self.pending)?;
         self.entry.rows += self.pending.len();
-        self.entry.shards.push(ShardEntry { file, rows: self.pending.len() });
+        self.entry.shards.push(ShardEntry::of_file(&self.dir, file, self.pending.len())?);
         self.pending.clear();
         Ok(())
     }
@@ -125,6 +166,7 @@ pub struct SplitReader {
 impl SplitReader {
     pub fn open(dir: &Path, split: &str) -> Result<Self, DatasetError> {
         let manifest = Manifest::load(dir)?;
+        manifest.check(dir)?;
         let entry = manifest.splits.get(split).ok_or_else(|| DatasetError::NoSplit {
             split: split.into(),
             dir: dir.display().to_string(),
@@ -134,7 +176,21 @@ impl SplitReader {
         let mut starts = Vec::new();
         let mut rows = 0;
         for s in &entry.shards {
-            let shard = ShardFile::open(&dir.join(&s.file))?;
+            let path = dir.join(&s.file);
+            if let Some(want) = &s.sha256 {
+                let got = crate::shard::file_sha256(&path)?;
+                if &got != want {
+                    return Err(ShardError::File {
+                        file: path.display().to_string(),
+                        message: format!(
+                            "checksum mismatch (sha256 {got}, the manifest says {want}): the file changed after it was written"
+                        ),
+                    }
+                    .into());
+                }
+            }
+            let mut shard = ShardFile::open(&path)?;
+            shard.expect_split = Some(split.to_string());
             if shard.rows != s.rows {
                 return Err(ShardError::File {
                     file: shard.path.display().to_string(),

@@ -16,6 +16,7 @@ use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::basic::Compression;
 use parquet::file::properties::WriterProperties;
 use pidrive_core::geometry::Pose2;
+use pidrive_core::kinematics::{HISTORY, HORIZON};
 use pidrive_core::sample::{CameraInfo, Sample};
 use pidrive_core::scene::{Command, EgoState, SceneContext};
 use std::path::{Path, PathBuf};
@@ -159,7 +160,25 @@ pub fn write_shard(path: &Path, samples: &[Sample]) -> Result<(), ShardError> {
     }
     let file = writer.into_inner().map_err(|e| file_err(&tmp, e))?;
     file.sync_all().map_err(|e| file_err(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| file_err(path, e))
+    std::fs::rename(&tmp, path).map_err(|e| file_err(path, e))?;
+    sync_parent(path).map_err(|e| file_err(path, e))
+}
+
+/// Makes a rename into `path`'s directory durable (the directory entry itself is fsynced).
+pub fn sync_parent(path: &Path) -> std::io::Result<()> {
+    match path.parent() {
+        Some(dir) if !dir.as_os_str().is_empty() => std::fs::File::open(dir)?.sync_all(),
+        _ => Ok(()),
+    }
+}
+
+/// The SHA-256 of a file, lowercase hex (the manifest's per-shard checksum).
+pub fn file_sha256(path: &Path) -> Result<String, ShardError> {
+    use sha2::Digest;
+    let mut file = std::fs::File::open(path).map_err(|e| file_err(path, e))?;
+    let mut hasher = sha2::Sha256::new();
+    std::io::copy(&mut file, &mut hasher).map_err(|e| file_err(path, e))?;
+    Ok(hasher.finalize().iter().map(|b| format!("{b:02x}")).collect())
 }
 
 fn column<'a, T: 'static>(batch: &'a RecordBatch, name: &str, file: &Path) -> Result<&'a T, ShardError> {
@@ -227,9 +246,14 @@ pub fn from_batch(batch: &RecordBatch, file: &Path, first_row: usize) -> Result<
         if vals[6].len() != future.len() || vals[7].len() != future.len() {
             return Err(bad(format!("{} actions for {} future poses", vals[6].len(), future.len())));
         }
-        if history.is_empty() || future.is_empty() {
-            return Err(bad("empty history or future".into()));
+        if history.len() != HISTORY || future.len() != HORIZON {
+            return Err(bad(format!(
+                "{} history and {} future poses (a sample has {HISTORY} and {HORIZON})",
+                history.len(),
+                future.len()
+            )));
         }
+        check_values(&vals, v0, &ego, i).map_err(bad)?;
         let command: Command = command.value(i).parse().map_err(|e| bad(format!("{e}")))?;
         let camera: CameraInfo = serde_json::from_str(camera.value(i)).map_err(|e| bad(format!("camera_json: {e}")))?;
         let scene: SceneContext = serde_json::from_str(scene.value(i)).map_err(|e| bad(format!("scene_json: {e}")))?;
@@ -258,11 +282,48 @@ pub fn from_batch(batch: &RecordBatch, file: &Path, first_row: usize) -> Result<
     Ok(out)
 }
 
+/// Largest |x|, |y| of a stored pose (m): 6.4 s at 70 m/s is 450 m.
+const MAX_OFFSET_M: f64 = 1000.0;
+/// Plausible speeds (m/s; a fit at standstill may dip just below zero).
+const MIN_SPEED_MPS: f64 = -1.0;
+const MAX_SPEED_MPS: f64 = 70.0;
+
+/// A row's numbers in range: poses and actions finite and within `MAX_OFFSET_M`, no nulls, the
+/// speed and the ego state plausible.
+fn check_values(lists: &[Vec<f64>], v0: &Float64Array, ego: &[&Float64Array], i: usize) -> Result<(), String> {
+    let names = ["history_x", "history_y", "history_heading", "future_x", "future_y", "future_heading"];
+    for (name, vals) in names.iter().zip(lists) {
+        if let Some(v) = vals.iter().find(|v| !v.is_finite() || v.abs() > MAX_OFFSET_M) {
+            return Err(format!("{name} holds {v} (finite, |value| ≤ {MAX_OFFSET_M} expected)"));
+        }
+    }
+    for (name, vals) in ["action_accel", "action_curvature"].iter().zip(&lists[6..8]) {
+        if let Some(v) = vals.iter().find(|v| !v.is_finite() || v.abs() > 100.0) {
+            return Err(format!("{name} holds {v} (finite, |value| ≤ 100 expected)"));
+        }
+    }
+    if v0.is_null(i) || ego.iter().any(|c| c.is_null(i)) {
+        return Err("v0_mps or an ego_* column is null".into());
+    }
+    let v = v0.value(i);
+    let speeds = MIN_SPEED_MPS..=MAX_SPEED_MPS;
+    if !speeds.contains(&v) {
+        return Err(format!("v0_mps = {v} (a speed in [{MIN_SPEED_MPS}, {MAX_SPEED_MPS}] m/s expected)"));
+    }
+    let state: Vec<f64> = ego.iter().map(|c| c.value(i)).collect();
+    if state.iter().any(|x| !x.is_finite()) || !speeds.contains(&state[0]) {
+        return Err(format!("ego state {state:?} (finite, speed in [{MIN_SPEED_MPS}, {MAX_SPEED_MPS}] m/s expected)"));
+    }
+    Ok(())
+}
+
 /// One shard file opened for reading: its row count and row-group boundaries.
 pub struct ShardFile {
     pub path: PathBuf,
     pub rows: usize,
     group_starts: Vec<usize>,
+    /// The split every row's `split` column must name (set when read as part of a split).
+    pub expect_split: Option<String>,
 }
 
 impl ShardFile {
@@ -277,7 +338,7 @@ impl ShardFile {
             group_starts.push(rows);
             rows += rg.num_rows() as usize;
         }
-        Ok(Self { path: path.to_path_buf(), rows, group_starts })
+        Ok(Self { path: path.to_path_buf(), rows, group_starts, expect_split: None })
     }
 
     /// Reads one row group (decoding every row in it).
@@ -298,7 +359,20 @@ impl ShardFile {
                 message: format!("cannot decode row group {group}: {e}"),
             })?;
             let n = batch.num_rows();
-            out.extend(from_batch(&batch, &self.path, row)?);
+            let samples = from_batch(&batch, &self.path, row)?;
+            if let Some(split) = &self.expect_split
+                && let Some(k) = samples.iter().position(|s| &s.split != split)
+            {
+                return Err(ShardError::Row {
+                    file: self.path.display().to_string(),
+                    row: row + k,
+                    message: format!(
+                        "the split column says {:?} but the file is read as split {split:?} (copied from another split?)",
+                        samples[k].split
+                    ),
+                });
+            }
+            out.extend(samples);
             row += n;
         }
         Ok(out)

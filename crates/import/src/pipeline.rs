@@ -325,7 +325,7 @@ pub fn import(opts: &ImportOptions, labels: &LabelPipeline, bar: &ProgressBar) -
     let (run_units, run_clips) = run_units_in_parallel(&ctx, &units, &records, bar)?;
     let records: Vec<UnitRecord> =
         records.into_iter().map(|r| r.into_inner().unwrap().expect("every unit done")).collect();
-    let (splits, failures) = add_up_records(&records, &mut summary);
+    let (splits, failures) = add_up_records(&records, &opts.out, &mut summary);
     summary.units_run = run_units;
     summary.clips_run = run_clips;
     summary.elapsed_s = started.elapsed().as_secs_f64();
@@ -495,7 +495,11 @@ fn run_units_in_parallel(
 
 /// The manifest's splits and the failure log (JSON lines) from every unit's record, with the
 /// summary's counts added up.
-fn add_up_records(records: &[UnitRecord], summary: &mut ImportSummary) -> (BTreeMap<String, SplitEntry>, String) {
+fn add_up_records(
+    records: &[UnitRecord],
+    out: &Path,
+    summary: &mut ImportSummary,
+) -> (BTreeMap<String, SplitEntry>, String) {
     let mut splits: BTreeMap<String, SplitEntry> = BTreeMap::new();
     let mut failures = String::new();
     for rec in records {
@@ -522,7 +526,10 @@ fn add_up_records(records: &[UnitRecord], summary: &mut ImportSummary) -> (BTree
         if rec.rows > 0 {
             let e = splits.entry(rec.split.clone()).or_default();
             e.rows += rec.rows;
-            e.shards.push(ShardEntry { file: rec.shard.clone(), rows: rec.rows });
+            // The checksum is read back from the written shard; an unreadable one stays without
+            // (the reader fails on the file itself).
+            let sha256 = pidrive_data::shard::file_sha256(&out.join(&rec.shard)).ok();
+            e.shards.push(ShardEntry { file: rec.shard.clone(), rows: rec.rows, sha256 });
             summary.shards += 1;
         }
     }

@@ -1,4 +1,4 @@
-//! Whole-episode data (DESIGN.md §2): several clips cut from one scenario episode at t0s spread
+//! Whole-episode data (DESIGN.md §10): several clips cut from one scenario episode at t0s spread
 //! over its whole timeline — before, inside and after the manoeuvre, braking, standing and
 //! pulling away behind a lead — and recovery clips, whose state at t0 the expert was made to
 //! drift into (DART / ChauffeurNet), labelled with the unperturbed expert's recovery.
@@ -304,7 +304,7 @@ fn try_branch(
     Ok(Cut { rec, t0_index, image, command, recovery: true, fallback: false, route_offset_m })
 }
 
-/// The expert's label of a state another driver brought the world into (DAgger, DESIGN.md §6):
+/// The expert's label of a state another driver brought the world into (DAgger, DESIGN.md §5.4):
 /// the camera there, the driver's own last 16 executed poses as the history (`poses`, world
 /// frame, oldest first, the last the ego's current pose) and, as the future, the expert's own
 /// 6.4 s drive from that exact state, simulated on a copy of the world (its actuators taking

@@ -60,7 +60,7 @@ pub struct Expert {
     accel_mps2: f64,
     curvature_per_m: f64,
     rng: rand_chacha::ChaCha8Rng,
-    /// A deliberate deviation from the nominal drive (recovery data, DESIGN.md §2): zero/one
+    /// A deliberate deviation from the nominal drive (recovery data, DESIGN.md §10): zero/one
     /// when driving normally.
     pub intent: Intent,
 }

@@ -585,13 +585,10 @@ impl Learner {
         let t = Instant::now();
         let out = step_grads(&model, self.scene_head.as_ref(), batch, labels, cfg, step, replicas)?;
         let (loss_value, meta_value, scene_value) = (out.flow, out.meta, out.scene);
-        anyhow::ensure!(
-            loss_value.is_finite(),
-            "step {step}: the training loss is {loss_value}; stopping (the last good checkpoint is kept under {})",
-            ctx.run.display()
-        );
+        crate::optim::ensure_finite(step, "training loss", loss_value, ctx.run)?;
         let (mut grads, head_grads) = (out.model, out.head);
         let grad_norm = clip_grad_norm(&model, &mut grads, cfg.grad_clip_norm);
+        crate::optim::ensure_finite(step, "gradient norm", grad_norm, ctx.run)?;
         let lr = cfg.lr_at(step);
         if let (Some(head), Some(mut g)) = (self.scene_head.take(), head_grads) {
             clip_grad_norm(&head, &mut g, cfg.grad_clip_norm);

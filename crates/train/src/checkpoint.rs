@@ -35,7 +35,8 @@ fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let tmp = path.with_extension("tmp");
     std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
     std::fs::File::open(&tmp)?.sync_all()?;
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))
+    std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))?;
+    pidrive_data::shard::sync_parent(path).with_context(|| format!("syncing the folder of {}", path.display()))
 }
 
 pub fn checkpoint_name(step: usize) -> String {
@@ -87,7 +88,7 @@ pub fn save_policy(
     extra: impl FnOnce(&Path) -> Result<()>,
 ) -> Result<PathBuf> {
     let dir = run.join("checkpoints");
-    std::fs::create_dir_all(&dir)?;
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating the checkpoint folder {}", dir.display()))?;
     let name = checkpoint_name(step);
     let tmp = dir.join(format!(".tmp-{name}"));
     if tmp.exists() {
@@ -96,11 +97,13 @@ pub fn save_policy(
     std::fs::create_dir_all(&tmp)?;
     write_files(&tmp, model, policy, Some(optim), state, config_toml, norm)?;
     extra(&tmp)?;
+    sync_folder(&tmp)?;
     let done = dir.join(&name);
     if done.exists() {
         std::fs::remove_dir_all(&done)?;
     }
     std::fs::rename(&tmp, &done)?;
+    pidrive_data::shard::sync_parent(&done)?;
     write_atomic(&run.join("latest"), format!("checkpoints/{name}\n").as_bytes())?;
     Ok(done)
 }
@@ -124,10 +127,19 @@ fn write_files(
     std::fs::write(dir.join("config.toml"), config_toml)?;
     std::fs::write(dir.join("model_config.json"), serde_json::to_string_pretty(&model.cfg)?)?;
     std::fs::write(dir.join("norm_stats.json"), serde_json::to_string_pretty(norm)?)?;
-    // Make the files durable before the directory is renamed into place.
-    for f in ["model.safetensors", "state.json", "config.toml", "model_config.json", "norm_stats.json"] {
-        std::fs::File::open(dir.join(f))?.sync_all()?;
+    Ok(())
+}
+
+/// Makes every file of a checkpoint folder, and the folder, durable before it is renamed into
+/// place (a power loss then leaves the old checkpoint or the whole new one).
+fn sync_folder(dir: &Path) -> Result<()> {
+    for f in std::fs::read_dir(dir)? {
+        let f = f?;
+        if f.file_type()?.is_file() {
+            std::fs::File::open(f.path())?.sync_all()?;
+        }
     }
+    std::fs::File::open(dir)?.sync_all()?;
     Ok(())
 }
 
@@ -142,11 +154,13 @@ pub fn mark_best(run: &Path, checkpoint: &Path) -> Result<()> {
         let entry = entry?;
         std::fs::copy(entry.path(), tmp.join(entry.file_name()))?;
     }
+    sync_folder(&tmp)?;
     let best = run.join("best");
     if best.exists() {
         std::fs::remove_dir_all(&best)?;
     }
     std::fs::rename(&tmp, &best)?;
+    pidrive_data::shard::sync_parent(&best)?;
     Ok(())
 }
 

@@ -2,6 +2,7 @@
 //! with every checkpoint (`config.toml`).
 
 use burn::prelude::Device;
+use pidrive_core::range::{Range, check_all};
 use pidrive_model::finetune::Finetune;
 use pidrive_model::{DeviceSpec, Pi05Config};
 use serde::{Deserialize, Serialize};
@@ -190,12 +191,13 @@ impl TrainConfig {
         if self.steps == 0 || self.batch_size == 0 || self.flow_draws == 0 {
             return bad("steps, batch_size and flow_draws must be positive");
         }
-        if !(self.lr > 0.0 && self.lr.is_finite()) {
-            return bad("lr must be positive");
-        }
-        if !(0.0..=1.0).contains(&self.command_dropout) || !(0.0..=1.0).contains(&self.final_lr_fraction) {
-            return bad("command_dropout and final_lr_fraction must be in [0, 1]");
-        }
+        self.optimiser_ranges()?;
+        check_all(&[
+            ("command_dropout", self.command_dropout, Range::UNIT),
+            ("time_beta_alpha", self.time_beta_alpha, Range::POSITIVE),
+            ("time_beta_beta", self.time_beta_beta, Range::POSITIVE),
+            ("lora_alpha", self.lora_alpha, Range::POSITIVE),
+        ])?;
         if self.eval_every == 0 || self.save_every == 0 {
             return bad("eval_every and save_every must be positive");
         }
@@ -244,6 +246,18 @@ impl TrainConfig {
         finetune_mode(&self.finetune, self.lora_rank, self.lora_alpha)
     }
 
+    /// The optimiser's keys, each in its range (a NaN β or weight decay would train a NaN model).
+    fn optimiser_ranges(&self) -> Result<(), String> {
+        optimiser_ranges(
+            self.lr,
+            self.beta1,
+            self.beta2,
+            self.weight_decay,
+            self.grad_clip_norm,
+            self.final_lr_fraction,
+        )
+    }
+
     /// The burn devices of `device` (without autodiff), one per replica when it lists several.
     pub fn devices(&self) -> Result<Vec<Device>, String> {
         DeviceSpec::parse_list(&self.device)?.into_iter().map(DeviceSpec::device).collect()
@@ -271,6 +285,26 @@ impl TrainConfig {
 }
 
 /// The `finetune` key of every trainer's config: `full`, `lora` (rank, α) or `expert_only`.
+/// The ranges every trainer's AdamW and schedule keys share: lr (0, ∞), beta1 and beta2 [0, 1),
+/// weight_decay [0, ∞), grad_clip_norm (0, ∞), final_lr_fraction [0, 1].
+pub fn optimiser_ranges(
+    lr: f64,
+    beta1: f64,
+    beta2: f64,
+    weight_decay: f64,
+    grad_clip_norm: f64,
+    final_lr_fraction: f64,
+) -> Result<(), String> {
+    check_all(&[
+        ("lr", lr, Range::POSITIVE),
+        ("beta1", beta1, Range::UNIT_HALF_OPEN),
+        ("beta2", beta2, Range::UNIT_HALF_OPEN),
+        ("weight_decay", weight_decay, Range::NON_NEGATIVE),
+        ("grad_clip_norm", grad_clip_norm, Range::POSITIVE),
+        ("final_lr_fraction", final_lr_fraction, Range::UNIT),
+    ])
+}
+
 pub fn finetune_mode(name: &str, lora_rank: usize, lora_alpha: f64) -> Result<Finetune, String> {
     match name {
         "full" => Ok(Finetune::Full),

@@ -1,4 +1,4 @@
-//! DAgger with the world's expert (Ross, Gordon & Bagnell 2011; DESIGN.md §6): behavior
+//! DAgger with the world's expert (Ross, Gordon & Bagnell 2011; DESIGN.md §5.4): behavior
 //! cloning's compounding error cured by labelling the states the policy itself visits.
 //!
 //! One round k = 1 … `rounds`:
@@ -154,37 +154,41 @@ impl DaggerConfig {
     }
 
     pub fn validate(&self) -> Result<(), String> {
+        use pidrive_core::range::{Range, check_all, check_count};
         crate::config::single_device(&self.device)?;
-        let bad = |m: &str| Err(m.to_string());
-        if self.rounds == 0 || self.routes_per_round == 0 || self.steps_per_round == 0 || self.batch_size == 0 {
-            return bad("rounds, routes_per_round, steps_per_round and batch_size must be positive");
+        for (key, v) in [
+            ("rounds", self.rounds),
+            ("routes_per_round", self.routes_per_round),
+            ("steps_per_round", self.steps_per_round),
+            ("batch_size", self.batch_size),
+            ("label_every", self.label_every),
+            ("val_routes", self.val_routes),
+            ("flow_draws", self.flow_draws),
+        ] {
+            check_count(key, v, 1, 1 << 24)?;
         }
-        if self.label_every == 0 || self.val_routes == 0 || self.flow_draws == 0 || self.data_parallel == 0 {
-            return bad("label_every, val_routes, flow_draws and data_parallel must be positive");
-        }
-        let unit = [self.beta, self.beta_decay, self.dagger_fraction, self.command_dropout, self.final_lr_fraction];
-        if !unit.iter().all(|v| (0.0..=1.0).contains(v)) || !(0.0..1.0).contains(&self.ema_decay) {
-            return bad(
-                "beta, beta_decay, dagger_fraction, command_dropout and final_lr_fraction must be in [0, 1], ema_decay in [0, 1)",
-            );
-        }
-        if !(self.lr > 0.0 && self.lr.is_finite() && self.grad_clip_norm > 0.0 && self.grad_clip_norm.is_finite()) {
-            return bad("lr and grad_clip_norm must be positive and finite");
-        }
-        if !(0.0..1.0).contains(&self.beta1)
-            || !(0.0..1.0).contains(&self.beta2)
-            || self.weight_decay.is_nan()
-            || self.weight_decay < 0.0
-        {
-            return bad("beta1 and beta2 must be in [0, 1) and weight_decay ≥ 0");
-        }
-        if !(self.drive_duration_s > 0.0 && self.time_factor >= 1.0 && self.noise_scale >= 0.0) {
-            return bad("drive_duration_s must be positive, time_factor ≥ 1 and noise_scale ≥ 0");
-        }
-        if !(self.curvature_loss_weight > 0.0 && self.curvature_loss_weight.is_finite()) {
-            return bad("curvature_loss_weight must be positive");
-        }
-        Ok(())
+        check_count("data_parallel", self.data_parallel, 1, self.batch_size)?;
+        crate::config::optimiser_ranges(
+            self.lr,
+            self.beta1,
+            self.beta2,
+            self.weight_decay,
+            self.grad_clip_norm,
+            self.final_lr_fraction,
+        )?;
+        check_all(&[
+            ("beta", self.beta, Range::UNIT),
+            ("beta_decay", self.beta_decay, Range::UNIT),
+            ("dagger_fraction", self.dagger_fraction, Range::UNIT),
+            ("command_dropout", self.command_dropout, Range::UNIT),
+            ("ema_decay", self.ema_decay, Range::UNIT_HALF_OPEN),
+            ("curvature_loss_weight", self.curvature_loss_weight, Range::POSITIVE),
+            ("time_beta_alpha", self.time_beta_alpha, Range::POSITIVE),
+            ("time_beta_beta", self.time_beta_beta, Range::POSITIVE),
+            ("drive_duration_s", self.drive_duration_s, Range { lo: 0.0, lo_open: true, hi: 600.0, hi_open: false }),
+            ("time_factor", self.time_factor, Range::closed(1.0, 10.0)),
+            ("noise_scale", self.noise_scale as f64, Range::closed(0.0, 10.0)),
+        ])
     }
 
     pub fn to_toml(&self) -> String {
@@ -368,7 +372,7 @@ impl Dagger {
     }
 
     /// One fine-tuning step on the aggregate; the flow loss.
-    fn step(&mut self, step: usize, optim: &mut ModuleOptimizer, metrics: &Path) -> Result<f64> {
+    fn step(&mut self, step: usize, optim: &mut ModuleOptimizer, run: &Path, metrics: &Path) -> Result<f64> {
         let cfg = self.cfg.clone();
         let t = Instant::now();
         let mut rng = step_rng(cfg.seed, BATCH_STREAM, step as u64);
@@ -390,9 +394,10 @@ impl Dagger {
         let mut arng = step_rng(cfg.seed, AUGMENT_STREAM, step as u64);
         let batch = assemble(&rows, &idx, &self.model.cfg, &self.norm, &tokenizer, &opts, &mut arng)?;
         let out = step_grads(&self.model, None, &batch, None, &cfg.loss_config(), step, &self.replicas)?;
-        anyhow::ensure!(out.flow.is_finite(), "step {step}: the training loss is {}", out.flow);
+        crate::optim::ensure_finite(step, "training loss", out.flow, run)?;
         let mut grads = out.model;
         let grad_norm = clip_grad_norm(&self.model, &mut grads, cfg.grad_clip_norm);
+        crate::optim::ensure_finite(step, "gradient norm", grad_norm, run)?;
         let lr = cfg.lr_at(step);
         self.model = optim.step(lr, self.model.clone(), grads);
         if let Some(e) = self.ema.as_mut() {
@@ -609,12 +614,9 @@ fn run_round(
         }),
     )?;
     for _ in 0..d.cfg.steps_per_round {
-        let loss = d.step(state.post.step, optim, metrics)?;
+        d.step(state.post.step, optim, run, metrics)?;
         state.post.step += 1;
         bar.set_position(state.post.step as u64);
-        if !loss.is_finite() {
-            anyhow::bail!("the loss is {loss}");
-        }
     }
     Ok(())
 }

@@ -162,9 +162,15 @@ impl DpoConfig {
         if !(self.beta > 0.0 && self.beta.is_finite() && self.anchor_lambda >= 0.0 && self.anchor_lambda.is_finite()) {
             return bad("beta must be positive and anchor_lambda ≥ 0");
         }
-        if !(self.lr > 0.0 && self.lr.is_finite() && self.judge_timeout_s > 0.0) {
-            return bad("lr and judge_timeout_s must be positive");
-        }
+        crate::config::optimiser_ranges(
+            self.lr,
+            self.beta1,
+            self.beta2,
+            self.weight_decay,
+            self.grad_clip_norm,
+            self.final_lr_fraction,
+        )?;
+        pidrive_core::range::Range::POSITIVE.check("judge_timeout_s", self.judge_timeout_s)?;
         match self.judge.as_str() {
             "safety" => {}
             "http" if self.judge_url.is_empty() => return bad("judge http needs judge_url (e.g. http://host:port/v1)"),

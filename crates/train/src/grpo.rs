@@ -174,9 +174,20 @@ impl GrpoConfig {
         if self.group_size < 2 {
             return bad("group_size must be at least 2 (advantages are relative to the group)");
         }
-        if !(self.lr > 0.0 && self.lr.is_finite() && self.clip_eps > 0.0 && self.clip_eps < 1.0) {
-            return bad("lr must be positive and clip_eps in (0, 1)");
-        }
+        crate::config::optimiser_ranges(
+            self.lr,
+            self.beta1,
+            self.beta2,
+            self.weight_decay,
+            self.grad_clip_norm,
+            self.final_lr_fraction,
+        )?;
+        pidrive_core::range::check_all(&[
+            ("clip_eps", self.clip_eps, pidrive_core::range::Range::open(0.0, 1.0)),
+            ("sde_noise_level", self.sde_noise_level, pidrive_core::range::Range::NON_NEGATIVE),
+            ("time_beta_alpha", self.time_beta_alpha, pidrive_core::range::Range::POSITIVE),
+            ("time_beta_beta", self.time_beta_beta, pidrive_core::range::Range::POSITIVE),
+        ])?;
         if ![self.w_drive, self.w_cmd, self.w_ref, self.ref_clip_m, self.kl_beta].iter().all(|v| v.is_finite()) {
             return bad("reward weights, ref_clip_m and kl_beta must be finite");
         }

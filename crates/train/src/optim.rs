@@ -107,3 +107,15 @@ pub fn sum_grads<M: Module>(module: &M, sets: Vec<GradientsParams>, device: &Dev
     module.visit(&mut sum);
     sum.out
 }
+
+/// Stops a run at a non-finite training loss or gradient norm (`what`), naming the step, the
+/// value and the folder whose last good checkpoint stays `latest`. Every trainer calls it
+/// before the optimiser step, so a NaN never reaches the weights.
+pub fn ensure_finite(step: usize, what: &str, value: f64, run: &std::path::Path) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        value.is_finite(),
+        "step {step}: the {what} is {value}; stopping (the last good checkpoint is kept under {})",
+        run.display()
+    );
+    Ok(())
+}

@@ -114,9 +114,14 @@ impl VisionPretrainConfig {
         if self.steps == 0 || self.batch_size == 0 || self.eval_every == 0 || self.save_every == 0 {
             return Err("steps, batch_size, eval_every and save_every must be positive".into());
         }
-        if !(self.lr > 0.0 && self.lr.is_finite()) {
-            return Err("lr must be positive".into());
-        }
+        crate::config::optimiser_ranges(
+            self.lr,
+            self.beta1,
+            self.beta2,
+            self.weight_decay,
+            self.grad_clip_norm,
+            self.final_lr_fraction,
+        )?;
         if !(self.center_weight >= 0.0 && self.center_weight.is_finite()) {
             return Err("center_weight must be a non-negative number".into());
         }
@@ -295,13 +300,10 @@ pub fn train(
         let share_value = share.clone().into_scalar::<f32>() as f64;
         let loss = mse.clone() + share.mul_scalar(cfg.center_weight);
         let loss_value = mse.into_scalar::<f32>() as f64;
-        anyhow::ensure!(
-            loss_value.is_finite(),
-            "step {step}: the training loss is {loss_value}; stopping (the last good checkpoint is kept under {})",
-            run.display()
-        );
+        crate::optim::ensure_finite(step, "training loss", loss_value, run)?;
         let mut grads = GradientsParams::from_grads(loss.backward(), &p);
         let grad_norm = clip_grad_norm(&p, &mut grads, cfg.grad_clip_norm);
+        crate::optim::ensure_finite(step, "gradient norm", grad_norm, run)?;
         let lr = cfg.lr_at(step);
         p = optim.step(lr, p, grads);
         state.step = step + 1;
