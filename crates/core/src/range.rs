@@ -40,7 +40,7 @@ impl Range {
 
     /// `Ok` when `v` is inside, else "`key` = v: must be in (lo, hi)".
     pub fn check(&self, key: &str, v: f64) -> Result<(), String> {
-        if self.contains(v) { Ok(()) } else { Err(format!("{key} = {v}: must be a finite number in {self}")) }
+        if self.contains(v) { Ok(()) } else { Err(format!("{key} = {}: must be a finite number in {self}", short(v))) }
     }
 }
 
@@ -58,6 +58,11 @@ impl fmt::Display for Range {
             if self.hi_open { ')' } else { ']' }
         )
     }
+}
+
+/// A value as a person reads it: 1e300, not three hundred digits.
+fn short(v: f64) -> String {
+    if v.is_finite() && v != 0.0 && !(1e-4..1e6).contains(&v.abs()) { format!("{v:e}") } else { v.to_string() }
 }
 
 /// Checks every (key, value, range) row; the first failure's message.
@@ -83,6 +88,7 @@ mod tests {
         assert_eq!(e, "beta1 = NaN: must be a finite number in [0, 1)");
         assert_eq!(Range::POSITIVE.check("lr", -1.0).unwrap_err(), "lr = -1: must be a finite number in (0, ∞)");
         assert!(check_all(&[("a", 0.5, Range::UNIT), ("b", 2.0, Range::UNIT)]).unwrap_err().starts_with("b = 2"));
+        assert!(Range::UNIT.check("w", 1e300).unwrap_err().starts_with("w = 1e300: "));
         assert_eq!(check_count("batch", 0, 1, 4096).unwrap_err(), "batch = 0: must be an integer in [1, 4096]");
     }
 }
