@@ -3,7 +3,8 @@
 
 Per seed: the mean per-route difference of the strict driving score on the same test routes, with
 a percentile bootstrap over routes; pooled: the mean over seeds of the per-seed means, with a
-two-level bootstrap (resample seeds, then routes within each resampled seed). Also each model's
+two-level bootstrap: resample the seeds, and resample the routes once per replicate, the same
+routes for every seed (every seed drives the same routes, so route effects are shared). Also each model's
 collision and off-road rates, and the open-loop ADE (test clips) with its relative change.
 
     scripts/paired_seeds.py OUT_DIR SEED [SEED ...]
@@ -54,11 +55,15 @@ def main():
             "off": (rate(bc, "off_road"), rate(dg, "off_road")),
             "ade": (ev["bc"]["ade_mean"], ev["dagger"]["ade_mean"]),
         })
+    routes = {len(d) for d in diffs.values()}
+    assert len(routes) == 1, f"the seeds drove different route sets: {routes}"
+    n = routes.pop()
     rng = random.Random(1)
     pooled = []
     for _ in range(2000):
         picked = [rng.choice(seeds) for _ in seeds]
-        pooled.append(mean([mean([rng.choice(diffs[s]) for _ in diffs[s]]) for s in picked]))
+        idx = [rng.randrange(n) for _ in range(n)]
+        pooled.append(mean([mean([diffs[s][i] for i in idx]) for s in picked]))
     pooled.sort()
     print("| seed | routes | BC strict DS | DAgger strict DS | DAgger − BC | 95% CI (routes) | vehicle collisions BC → DAgger | off-road BC → DAgger | open-loop ADE BC → DAgger (m) |")
     print("|---|---:|---:|---:|---:|---|---|---|---|")
@@ -70,7 +75,7 @@ def main():
     m = mean([r["diff"] for r in rows])
     print(f"\nPooled over {len(seeds)} seeds: DAgger − BC = {m:+.3f}, 95% CI "
           f"[{pooled[int(0.025*2000)]:+.3f}, {pooled[int(0.975*2000)-1]:+.3f}] "
-          "(two-level bootstrap: seeds, then routes).")
+          "(two-level bootstrap: seeds, and one route resample shared by the seeds).")
 
 
 if __name__ == "__main__":

@@ -109,6 +109,12 @@ pub fn run(args: &DriveArgs) -> Result<DriveReport> {
         }
     }
     let subsets = route_subsets(&args.model_routes)?;
+    if let Some(name) = subsets.keys().find(|n| !drivers.iter().any(|(d, _)| d == *n)) {
+        anyhow::bail!(
+            "--model-routes {name:?}: no such driver (drivers: {})",
+            drivers.iter().map(|(d, _)| d.as_str()).collect::<Vec<_>>().join(", ")
+        );
+    }
     for (name, driver) in &drivers {
         let base = name.trim_end_matches(" (blank camera)");
         let n = subsets.get(name).or_else(|| subsets.get(base)).map_or(routes.len(), |&n| n.min(routes.len()));

@@ -121,8 +121,17 @@ pub struct SplitWriter {
 impl SplitWriter {
     pub fn new(dir: &Path, split: &str) -> Result<Self, DatasetError> {
         let sub = dir.join(split);
-        std::fs::create_dir_all(&sub)
-            .map_err(|e| DatasetError::Manifest { path: sub.display().to_string(), message: e.to_string() })?;
+        let err =
+            |e: std::io::Error| DatasetError::Manifest { path: sub.display().to_string(), message: e.to_string() };
+        std::fs::create_dir_all(&sub).map_err(err)?;
+        // A split is written whole: shards of an earlier, longer write into this folder would be
+        // unlisted leftovers (`Manifest::check` refuses them).
+        for f in std::fs::read_dir(&sub).map_err(err)?.flatten() {
+            let name = f.file_name().to_string_lossy().to_string();
+            if name.ends_with(".parquet") || name.ends_with(".parquet.tmp") {
+                std::fs::remove_file(f.path()).map_err(err)?;
+            }
+        }
         Ok(Self { dir: dir.to_path_buf(), split: split.to_string(), pending: Vec::new(), entry: SplitEntry::default() })
     }
 

@@ -133,7 +133,8 @@ fn expert_step(world: &mut World, expert: &mut Expert) -> Result<crate::world::S
 /// How many 10 Hz records of the nominal episode are usable: up to the last t0 the range allows
 /// plus the horizon, ended early by the expert's first collision or leaving the road (the
 /// records before it stay usable) or by nearing the end of the mapped route. A failure before
-/// the first t0's history is complete rejects the scenario.
+/// the first possible clip's future is complete (record `HISTORY + HORIZON`) rejects the
+/// scenario.
 fn usable_steps(sc: &Scenario, sub_seed: u64, cfg: &EpisodeConfig) -> Result<usize, Rejected> {
     let last = ((cfg.t0_max_s.max(0.0) / DT_S).round() as usize).max(HISTORY) + HORIZON;
     let (mut world, mut expert) = start(sc, sub_seed);
@@ -154,7 +155,8 @@ fn usable_steps(sc: &Scenario, sub_seed: u64, cfg: &EpisodeConfig) -> Result<usi
 fn draw_slots(sub_seed: u64, usable: usize, n: usize, cfg: &EpisodeConfig) -> Option<Vec<Slot>> {
     let lo = ((cfg.t0_min_s / DT_S).round() as usize).max(HISTORY - 1);
     let hi = ((cfg.t0_max_s / DT_S).round() as usize).min(usable.checked_sub(HORIZON)?);
-    if hi < lo || n == 0 {
+    // Fewer usable t0s than clips: too short an episode (the clips would repeat).
+    if hi < lo || n == 0 || hi - lo + 1 < n {
         return None;
     }
     let mut rng = ChaCha8Rng::seed_from_u64(mix_seed(sub_seed ^ 0x0e15_0de5));
@@ -308,10 +310,12 @@ fn try_branch(
 /// the camera there, the driver's own last 16 executed poses as the history (`poses`, world
 /// frame, oldest first, the last the ego's current pose) and, as the future, the expert's own
 /// 6.4 s drive from that exact state, simulated on a copy of the world (its actuators taking
-/// over from the ego's current acceleration and curvature). `None` when the expert cannot drive
-/// on cleanly from there (a collision or leaving the road within the horizon: no label to
-/// learn from).
+/// over from the ego's current acceleration and curvature); `seed` (the route's) names the clip
+/// in an error. `None` when the expert cannot drive on cleanly from there (a collision or
+/// leaving the road within the horizon: no label to learn from).
+#[allow(clippy::too_many_arguments)]
 pub fn label_state(
+    seed: u64,
     sc: &Scenario,
     world: &World,
     expert: &Expert,
@@ -342,6 +346,7 @@ pub fn label_state(
         }
         rec.push(&world);
     }
-    let (sample, _) = build_sample(0, clip_id, split, cfg, sc, &rec, t0_index, image, command)?;
+    // `build_sample`'s seed only names the clip in an error: a labelled state's is its route's.
+    let (sample, _) = build_sample(seed, clip_id, split, cfg, sc, &rec, t0_index, image, command)?;
     Ok(Some(sample))
 }

@@ -284,7 +284,6 @@ impl TrainConfig {
     }
 }
 
-/// The `finetune` key of every trainer's config: `full`, `lora` (rank, α) or `expert_only`.
 /// The ranges every trainer's AdamW and schedule keys share: lr (0, ∞), beta1 and beta2 [0, 1),
 /// weight_decay [0, ∞), grad_clip_norm (0, ∞), final_lr_fraction [0, 1].
 pub fn optimiser_ranges(
@@ -305,6 +304,7 @@ pub fn optimiser_ranges(
     ])
 }
 
+/// The `finetune` key of every trainer's config: `full`, `lora` (rank, α) or `expert_only`.
 pub fn finetune_mode(name: &str, lora_rank: usize, lora_alpha: f64) -> Result<Finetune, String> {
     match name {
         "full" => Ok(Finetune::Full),

@@ -349,9 +349,17 @@ impl Dagger {
             }
             got.visited += 1;
             let id = format!("dagger-r{round:02}-route{:03}-t{:03}", v.route.index, v.tick);
-            let label =
-                pidrive_sim::episode::label_state(&v.route.scenario, v.world, v.expert, v.poses, &id, "train", &synth)
-                    .with_context(|| format!("labelling {id}"))?;
+            let label = pidrive_sim::episode::label_state(
+                v.route.seed,
+                &v.route.scenario,
+                v.world,
+                v.expert,
+                v.poses,
+                &id,
+                "train",
+                &synth,
+            )
+            .with_context(|| format!("labelling {id}"))?;
             match label {
                 Some(s) => got.samples.push(s),
                 None => got.unlabelled += 1,
@@ -461,6 +469,31 @@ fn write_round(run: &Path, round: usize, samples: &[Sample], beta: f64) -> Resul
     Ok(dir)
 }
 
+/// A round's labelled states (none when every visited state was unlabellable).
+fn load_round(dir: &Path, image_size: usize) -> Result<Vec<LoadedSample>> {
+    let rows = pidrive_data::Manifest::load(dir)?.splits.get("train").map_or(0, |e| e.rows);
+    if rows == 0 { Ok(Vec::new()) } else { load_split(dir, "train", image_size, None) }
+}
+
+/// Drops the metrics lines of rounds after `round` (written by a round that did not finish).
+fn retain_rounds(metrics: &Path, round: usize) -> Result<()> {
+    let Ok(text) = std::fs::read_to_string(metrics) else { return Ok(()) };
+    let kept: String = text
+        .lines()
+        .filter(|l| {
+            serde_json::from_str::<serde_json::Value>(l)
+                .ok()
+                .and_then(|v| v["dagger/round"].as_u64())
+                .is_none_or(|r| r as usize <= round)
+        })
+        .map(|l| format!("{l}\n"))
+        .collect();
+    let tmp = metrics.with_extension("jsonl.tmp");
+    std::fs::write(&tmp, kept)?;
+    std::fs::rename(&tmp, metrics)?;
+    Ok(())
+}
+
 /// Where round `round`'s data set lives.
 pub fn round_dir(run: &Path, round: usize) -> PathBuf {
     run.join(ROUND_DIR).join(format!("round-{round:02}"))
@@ -495,9 +528,15 @@ pub fn train(
             }
             truncate_metrics(&metrics, state.post.step)?;
             for r in 1..=state.round {
-                let data = load_split(&round_dir(run, r), "train", d.model.cfg.vision.image_size, None)
+                let data = load_round(&round_dir(run, r), d.model.cfg.vision.image_size)
                     .with_context(|| format!("round {r}'s data set (resuming)"))?;
                 d.dagger_data.extend(data);
+            }
+            // A round killed after its collection line: that line goes with the redrawn round.
+            retain_rounds(&metrics, state.round)?;
+            // `latest` may have been written without `best/` following it.
+            if let Some(step) = state.post.best_step {
+                checkpoint::mark_best(run, &run.join("checkpoints").join(checkpoint::checkpoint_name(step)))?;
             }
         }
         None => start_fresh(&mut d, &optim, &mut state, run, &metrics, &toml_text)?,
@@ -597,8 +636,7 @@ fn run_round(
     let (got, train_summary) = d.collect(round)?;
     let beta = d.cfg.beta_at(round);
     let dir = write_round(run, round, &got.samples, beta)?;
-    let data = load_split(&dir, "train", d.model.cfg.vision.image_size, None)?;
-    d.dagger_data.extend(data);
+    d.dagger_data.extend(load_round(&dir, d.model.cfg.vision.image_size)?);
     append_jsonl(
         metrics,
         &serde_json::json!({
