@@ -19,6 +19,9 @@ pub enum BenchCommand {
         /// Training batch size.
         #[arg(long, default_value_t = 8)]
         batch: usize,
+        /// Inference batch size (observations sampled in one call).
+        #[arg(long, default_value_t = 1)]
+        infer_batch: usize,
         /// Timed repetitions (after one warm-up).
         #[arg(long, default_value_t = 5)]
         iters: usize,
@@ -39,6 +42,9 @@ pub enum BenchCommand {
     },
     /// `pidrive serve` end to end over loopback: p50/p99 latency and throughput at 1, 4, 16 clients.
     Serve(crate::bench_serve::ServeBenchArgs),
+    /// Closed-loop throughput: routes in lockstep, route-steps/s by part (render, policy,
+    /// world), and DAgger's collection with the expert's labels.
+    Rollout(crate::bench_rollout::RolloutBenchArgs),
 }
 
 fn observation(cfg: &Pi05Config, b: usize, device: &Device) -> Observation {
@@ -118,20 +124,24 @@ fn median_ms(mut v: Vec<f64>) -> f64 {
 pub fn run(cmd: BenchCommand) -> Result<()> {
     match cmd {
         BenchCommand::Serve(args) => crate::bench_serve::run(&args)?,
-        BenchCommand::Model { preset, batch, iters, finetune, inference_only, replicas, device: spec } => {
+        BenchCommand::Rollout(args) => crate::bench_rollout::run(&args)?,
+        BenchCommand::Model { preset, batch, infer_batch, iters, finetune, inference_only, replicas, device: spec } => {
             anyhow::ensure!((1..=batch).contains(&replicas), "--replicas must be between 1 and --batch");
             let cfg = Pi05Config::preset(&preset)?;
             let mode = crate::model_cmd::parse_finetune(&finetune)?;
-            let mut result = serde_json::json!({ "impl": backend_name(spec), "device": spec.to_string(), "preset": preset, "finetune": finetune, "batch": batch, "replicas": replicas, "threads": std::thread::available_parallelism().map_or(1, |n| n.get()) });
-            // Inference: batch 1, the preset's steps, prefix cached.
+            let mut result = serde_json::json!({ "impl": backend_name(spec), "device": spec.to_string(), "preset": preset, "finetune": finetune, "batch": batch, "infer_batch": infer_batch, "replicas": replicas, "threads": std::thread::available_parallelism().map_or(1, |n| n.get()) });
+            // Inference: batch `infer_batch`, the preset's steps, prefix cached.
             let plain = spec.device().map_err(anyhow::Error::msg)?;
             plain.seed(0);
             let t = Instant::now();
             let model = Pi05::new(&cfg, &Weights::random_all(0, &plain))?;
             result["init_s"] = serde_json::json!(t.elapsed().as_secs_f64());
-            let obs = observation(&cfg, 1, &plain);
-            let noise =
-                Tensor::<3>::random([1, cfg.action_horizon, cfg.action_dim], Distribution::Normal(0.0, 1.0), &plain);
+            let obs = observation(&cfg, infer_batch, &plain);
+            let noise = Tensor::<3>::random(
+                [infer_batch, cfg.action_horizon, cfg.action_dim],
+                Distribution::Normal(0.0, 1.0),
+                &plain,
+            );
             let mut times = Vec::new();
             for i in 0..=iters.max(1) {
                 let t = Instant::now();

@@ -1,6 +1,7 @@
 //! `pidrive`: the command line. Argument parsing and glue only; the work lives in the crates.
 
 mod bench;
+mod bench_rollout;
 mod bench_serve;
 mod demo;
 mod drive_cmd;

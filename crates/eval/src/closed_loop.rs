@@ -382,6 +382,21 @@ pub struct ClosedLoopSummary {
     pub infer_ms: f64,
     pub control_hz: f64,
     pub rate_hz: f64,
+    /// Where the drive's wall time went (`pidrive bench rollout` reads it).
+    pub timing: DriveTiming,
+}
+
+/// A drive's time by part, seconds over all routes: rendering the policy's camera frames (and
+/// its state), the driver's controls (the policy's batched calls, the expert's planner), the
+/// world's steps (and the benchmark's bookkeeping); `route_steps` 10 Hz steps were driven.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct DriveTiming {
+    pub route_steps: usize,
+    pub replans: usize,
+    pub render_s: f64,
+    pub policy_s: f64,
+    pub world_s: f64,
+    pub wall_s: f64,
 }
 
 struct Episode {
@@ -433,6 +448,7 @@ pub fn drive_observed(
     anyhow::ensure!(cfg.rate_hz > 0.0 && cfg.rate_hz <= 10.0, "rate_hz must be in (0, 10]");
     let exec = ((1.0 / cfg.rate_hz) / DT_S).round().max(1.0) as usize;
     let budget = (cfg.time_factor * cfg.duration_s / DT_S).round() as usize;
+    let wall = Instant::now();
     let mut eps: Vec<Episode> = routes.iter().map(start_episode).collect();
     let mut clock = ModelClock::default();
     for tick in 0..budget {
@@ -447,9 +463,12 @@ pub fn drive_observed(
             }
             replan(driver, &mut eps, routes, &active, tick, exec, cfg, device, &mut clock)?;
         }
+        let t = Instant::now();
         for &i in &active {
             execute_step(driver, &mut eps[i], &routes[i], cfg, budget, &mut clock);
         }
+        clock.world_s += t.elapsed().as_secs_f64();
+        clock.route_steps += active.len();
     }
     for (e, r) in eps.iter_mut().zip(routes) {
         if e.done.is_none() {
@@ -459,15 +478,29 @@ pub fn drive_observed(
     }
     let results: Vec<RouteResult> = eps.into_iter().map(|e| e.done.expect("finished")).collect();
     let infer_ms = clock.model_s * 1e3 / clock.replans.max(1) as f64;
-    let summary = summarise(&results, infer_ms, cfg.rate_hz);
+    let mut summary = summarise(&results, infer_ms, cfg.rate_hz);
+    summary.timing = DriveTiming {
+        route_steps: clock.route_steps,
+        replans: clock.replans,
+        render_s: clock.render_s,
+        policy_s: clock.model_s,
+        // The expert's planner runs inside its step and was booked as the driver's.
+        world_s: (clock.world_s - clock.expert_s).max(0.0),
+        wall_s: wall.elapsed().as_secs_f64(),
+    };
     Ok((results, summary))
 }
 
-/// The driver's time: seconds spent choosing controls, and route-replans made.
+/// The driver's time: seconds spent choosing controls (`expert_s` of it inside the world
+/// steps), rendering its inputs and stepping the world; route-replans and route-steps made.
 #[derive(Default)]
 struct ModelClock {
     model_s: f64,
+    expert_s: f64,
+    render_s: f64,
+    world_s: f64,
     replans: usize,
+    route_steps: usize,
 }
 
 /// A route's world after the expert's warm-up (the 16-pose history the policy needs).
@@ -520,7 +553,9 @@ fn replan(
         Driver::Scripted(control) => active.iter().map(|&i| vec![control(i, &eps[i].world); exec]).collect(),
         Driver::Policy(_) | Driver::Blind(_) | Driver::Mixed { .. } => {
             let (policy, blind) = driver.policy().expect("a policy driver");
+            let t_render = Instant::now();
             let inputs = policy_inputs(policy, blind, eps, routes, active)?;
+            clock.render_s += t_render.elapsed().as_secs_f64();
             let t_model = Instant::now();
             let chunks =
                 plan_batch(policy, &inputs.rgb, &inputs.states, &inputs.commands, cfg.seed, active, tick, device)?;
@@ -609,7 +644,9 @@ fn execute_step(
         Driver::Expert => {
             let t = Instant::now();
             let r = expert_step(&mut e.world, &mut e.expert);
-            clock.model_s += t.elapsed().as_secs_f64() / 2.0;
+            let planner = t.elapsed().as_secs_f64() / 2.0;
+            clock.model_s += planner;
+            clock.expert_s += planner;
             r
         }
         Driver::Mixed { .. } if e.expert_drives => {
@@ -815,6 +852,7 @@ pub fn summarise(results: &[RouteResult], infer_ms: f64, rate_hz: f64) -> Closed
         infer_ms,
         control_hz: if infer_ms > 0.0 { 1e3 / infer_ms } else { f64::INFINITY },
         rate_hz,
+        timing: DriveTiming::default(),
     }
 }
 

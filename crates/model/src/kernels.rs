@@ -7,9 +7,8 @@
 //! the buffer out and takes it back without a copy (`into_data` / `from_data`), so these kernels
 //! cost one pass over the data. On an autodiff device over Flex (training, GRPO, DPO) softmax
 //! and GELU run as custom autodiff operations with fused backward passes (`ad`); RMSNorm and
-//! RoPE there, and everything on any other backend, are burn's differentiable ops. `matmul`
-//! threads the inference device's few-row products by columns (the gemm crate's own threading
-//! leaves half of two cores idle on them).
+//! RoPE there, and everything on any other backend, are burn's differentiable ops. Matrix
+//! products and attention of the inference device are `host_matmul`'s.
 
 use burn::prelude::*;
 use burn::tensor::{DType, activation};
@@ -20,6 +19,35 @@ use burn::tensor::{DType, activation};
 /// No integer arithmetic that could overflow and no branches, so loops over it vectorise.
 #[inline(always)]
 pub fn exp_f32(x: f32) -> f32 {
+    exp_with::<Plain>(x)
+}
+
+/// How a kernel body computes `a·b + c`: two roundings in the portable build, one fused
+/// multiply-add in the AVX2 + FMA build (Rust never contracts `a * b + c` itself).
+trait MulAdd {
+    fn mul_add(a: f32, b: f32, c: f32) -> f32;
+}
+
+struct Plain;
+struct Fused;
+
+impl MulAdd for Plain {
+    #[inline(always)]
+    fn mul_add(a: f32, b: f32, c: f32) -> f32 {
+        a * b + c
+    }
+}
+
+impl MulAdd for Fused {
+    #[inline(always)]
+    fn mul_add(a: f32, b: f32, c: f32) -> f32 {
+        a.mul_add(b, c)
+    }
+}
+
+/// [`exp_f32`] with the body's multiply-add.
+#[inline(always)]
+fn exp_with<M: MulAdd>(x: f32) -> f32 {
     const LOG2E: f32 = std::f32::consts::LOG2_E;
     const LN2_HI: f32 = 0.693_359_4;
     const LN2_LO: f32 = -2.121_944_4e-4;
@@ -27,16 +55,16 @@ pub fn exp_f32(x: f32) -> f32 {
     // bits (`bits(v) = 0x4B40_0000 + n`), so 2ⁿ's exponent field is one subtraction away.
     const ROUND: f32 = 12_582_912.0;
     let xc = x.clamp(-87.0, 88.0);
-    let v = xc * LOG2E + ROUND;
+    let v = M::mul_add(xc, LOG2E, ROUND);
     let n = v - ROUND;
-    let r = xc - n * LN2_HI - n * LN2_LO;
+    let r = M::mul_add(-n, LN2_LO, M::mul_add(-n, LN2_HI, xc));
     let p = 1.987_569_1e-4;
-    let p = p * r + 1.398_199_9e-3;
-    let p = p * r + 8.333_452e-3;
-    let p = p * r + 4.166_579_6e-2;
-    let p = p * r + 1.666_666_5e-1;
-    let p = p * r + 0.5;
-    let y = p * r * r + r + 1.0;
+    let p = M::mul_add(p, r, 1.398_199_9e-3);
+    let p = M::mul_add(p, r, 8.333_452e-3);
+    let p = M::mul_add(p, r, 4.166_579_6e-2);
+    let p = M::mul_add(p, r, 1.666_666_5e-1);
+    let p = M::mul_add(p, r, 0.5);
+    let y = M::mul_add(p, r * r, r + 1.0);
     let scale = f32::from_bits(v.to_bits().wrapping_sub(0x4B40_0000 - 127) << 23);
     if x < -87.3 { 0.0 } else { y * scale }
 }
@@ -46,7 +74,7 @@ pub fn exp_f32(x: f32) -> f32 {
 const LANES: usize = 8;
 
 #[inline(always)]
-fn row_max(row: &[f32]) -> f32 {
+fn row_max<M: MulAdd>(row: &[f32]) -> f32 {
     let mut acc = [f32::NEG_INFINITY; LANES];
     let mut chunks = row.chunks_exact(LANES);
     for c in &mut chunks {
@@ -64,9 +92,9 @@ fn row_max(row: &[f32]) -> f32 {
 /// `row ← exp(row − max)`, returning the sum: a plain map loop (which the loop vectoriser
 /// takes) and then a lane-wise sum.
 #[inline(always)]
-fn exp_shift_sum(row: &mut [f32], max: f32) -> f32 {
+fn exp_shift_sum<M: MulAdd>(row: &mut [f32], max: f32) -> f32 {
     for v in row.iter_mut() {
-        *v = exp_f32(*v - max);
+        *v = exp_with::<M>(*v - max);
     }
     let mut acc = [0.0f32; LANES];
     let mut chunks = row.chunks_exact(LANES);
@@ -80,9 +108,9 @@ fn exp_shift_sum(row: &mut [f32], max: f32) -> f32 {
 
 /// Softmax of one row in place.
 #[inline(always)]
-fn softmax_row(row: &mut [f32]) {
-    let max = row_max(row);
-    let inv = 1.0 / exp_shift_sum(row, max);
+fn softmax_row<M: MulAdd>(row: &mut [f32]) {
+    let max = row_max::<M>(row);
+    let inv = 1.0 / exp_shift_sum::<M>(row, max);
     for v in row.iter_mut() {
         *v *= inv;
     }
@@ -91,7 +119,7 @@ fn softmax_row(row: &mut [f32]) {
 /// `scores·scale + bias` then softmax over the last dimension, each row in place. `bias` is one
 /// `[Sq·Sk]` block per batch row, shared by that row's heads.
 #[inline(always)]
-fn scaled_masked_softmax_body(buf: &mut [f32], bias: &[f32], batch: usize, sk: usize, scale: f32) {
+fn scaled_masked_softmax_body<M: MulAdd>(buf: &mut [f32], bias: &[f32], batch: usize, sk: usize, scale: f32) {
     let per_batch = buf.len() / batch;
     let block = bias.len() / batch;
     for (b, chunk) in buf.chunks_exact_mut(per_batch).enumerate() {
@@ -99,34 +127,41 @@ fn scaled_masked_softmax_body(buf: &mut [f32], bias: &[f32], batch: usize, sk: u
         for head in chunk.chunks_exact_mut(block) {
             for (row, brow) in head.chunks_exact_mut(sk).zip(bias.chunks_exact(sk)) {
                 for (v, m) in row.iter_mut().zip(brow) {
-                    *v = *v * scale + m;
+                    *v = M::mul_add(*v, scale, *m);
                 }
-                softmax_row(row);
+                softmax_row::<M>(row);
             }
         }
     }
 }
 
 #[inline(always)]
-fn softmax_rows_body(buf: &mut [f32], n: usize) {
-    buf.chunks_exact_mut(n).for_each(softmax_row);
+fn softmax_rows_body<M: MulAdd>(buf: &mut [f32], n: usize) {
+    buf.chunks_exact_mut(n).for_each(softmax_row::<M>);
 }
 
 /// `x·σ(2·√(2/π)·(x + 0.044715·x³))` = PyTorch's tanh-GELU, in place.
 #[inline(always)]
-fn gelu_tanh_body(buf: &mut [f32]) {
+fn gelu_tanh_body<M: MulAdd>(buf: &mut [f32]) {
     const TWO_SQRT_2_OVER_PI: f32 = 2.0 * 0.797_884_6;
     for v in buf.iter_mut() {
         let x = *v;
-        let z = x * (x * x * 0.044715 + 1.0) * TWO_SQRT_2_OVER_PI;
-        *v = x / (exp_f32(-z) + 1.0);
+        let z = x * M::mul_add(x * x, 0.044715, 1.0) * TWO_SQRT_2_OVER_PI;
+        *v = x / (exp_with::<M>(-z) + 1.0);
     }
 }
 
 /// `x·rsqrt(mean(x²) + eps)` per row of `d`, then `·(1 + scale) + shift` with the row's batch
 /// entry of `scale`/`shift` (`[B·d]` each, or one shared `[d]`; `shift` may be absent), in place.
 #[inline(always)]
-fn rms_modulate_body(buf: &mut [f32], d: usize, eps: f32, scale: &[f32], shift: Option<&[f32]>, batch: usize) {
+fn rms_modulate_body<M: MulAdd>(
+    buf: &mut [f32],
+    d: usize,
+    eps: f32,
+    scale: &[f32],
+    shift: Option<&[f32]>,
+    batch: usize,
+) {
     let per_batch = buf.len() / batch;
     let shared = scale.len() == d;
     for (b, chunk) in buf.chunks_exact_mut(per_batch).enumerate() {
@@ -161,7 +196,7 @@ fn rms_modulate_body(buf: &mut [f32], d: usize, eps: f32, scale: &[f32], shift: 
 
 /// RoPE rows of `dh` in place against per-position tables (`[S·Dh]` per batch row).
 #[inline(always)]
-fn rope_body(buf: &mut [f32], cos: &[f32], sin: &[f32], n: usize, s: usize, dh: usize) {
+fn rope_body<M: MulAdd>(buf: &mut [f32], cos: &[f32], sin: &[f32], n: usize, s: usize, dh: usize) {
     let half = dh / 2;
     let mut tmp = vec![0f32; dh];
     for (bi, chunk) in buf.chunks_exact_mut(n * s * dh).enumerate() {
@@ -182,23 +217,24 @@ fn rope_body(buf: &mut [f32], cos: &[f32], sin: &[f32], n: usize, s: usize, dh: 
     }
 }
 
-/// Each kernel body compiled twice — for the baseline x86-64 target and with AVX2 — and the
-/// AVX2 build chosen at run time where the CPU has it; elsewhere the portable build.
+/// Each kernel body compiled twice — for the baseline x86-64 target and with AVX2 and FMA (its
+/// multiply-adds fused) — and the AVX2 build chosen at run time where the CPU has both;
+/// elsewhere the portable build.
 macro_rules! multiversion {
     ($name:ident, $avx:ident, $body:ident, ($($arg:ident: $ty:ty),*)) => {
         #[cfg(target_arch = "x86_64")]
-        #[target_feature(enable = "avx2")]
+        #[target_feature(enable = "avx2,fma")]
         fn $avx($($arg: $ty),*) {
-            $body($($arg),*)
+            $body::<Fused>($($arg),*)
         }
 
         fn $name($($arg: $ty),*) {
             #[cfg(target_arch = "x86_64")]
-            if std::arch::is_x86_feature_detected!("avx2") {
-                // SAFETY: the CPU supports AVX2, the only feature `$avx` is compiled for.
+            if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+                // SAFETY: the CPU supports AVX2 and FMA, the only features `$avx` is compiled for.
                 return unsafe { $avx($($arg),*) };
             }
-            $body($($arg),*)
+            $body::<Plain>($($arg),*)
         }
     };
 }
@@ -209,12 +245,12 @@ multiversion!(gelu_tanh_in_place, gelu_tanh_avx2, gelu_tanh_body, (buf: &mut [f3
 multiversion!(rms_modulate_rows, rms_modulate_avx2, rms_modulate_body, (buf: &mut [f32], d: usize, eps: f32, scale: &[f32], shift: Option<&[f32]>, batch: usize));
 multiversion!(rope_rows, rope_avx2, rope_body, (buf: &mut [f32], cos: &[f32], sin: &[f32], n: usize, s: usize, dh: usize));
 
-/// The vector instruction set the host kernels run with on this CPU ("avx2", else the x86-64
+/// The vector instruction set the host kernels run with on this CPU ("avx2+fma", else the x86-64
 /// baseline); the matmuls' gemm crate picks its own (AVX-512 where the CPU has it).
 pub fn vector_isa() -> &'static str {
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
-        return "avx2";
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        return "avx2+fma";
     }
     "baseline"
 }
@@ -301,101 +337,26 @@ pub fn rope(x: Tensor<4>, cos: &Tensor<4>, sin: &Tensor<4>) -> Tensor<4> {
     with_buffer(x, |buf| rope_rows(buf, c, sn, n, s, dh))
 }
 
-/// Rows below which the inference device's matmul cuts the columns across threads itself.
-/// Measured on the full-size shapes with cold weights (two cores, GFLOP/s, gemm's own threading
-/// vs cut): 64 rows (the expert) 72 vs 158, 256 (SigLIP, one image) 148 vs 252, 456 (the
-/// backbone's prefix) 213–252 vs 241–273, 968 (three images) 281 vs 260.
-const FEW_ROWS: usize = 400;
-/// Work (m·n·k) from which a matmul is worth more than one thread (burn-flex's own threshold).
-const PARALLEL_WORK: usize = 192 * 192 * 192;
-/// Weight elements (4 MiB of f32) from which a product is bound by reading the weight.
-const BIG_WEIGHT: usize = 1 << 20;
-
-/// `x · w`, `x` `[M, K]`, `w` `[K, N]`. On the inference device, for a matmul with few rows and
-/// enough work for several threads — the action expert's 64 action tokens per Euler step,
-/// SigLIP's 256 patches — the columns are cut into one block per thread and each block is a
-/// single-threaded sgemm (the gemm crate burn-flex calls). The gemm crate's own threading
-/// splits such a product badly (`FEW_ROWS` has the measurements). Everything else is burn's
-/// matmul, which calls the same gemm.
+/// `x · w`, `x` `[M, K]`, `w` `[K, N]`: on the inference device the blocked host product
+/// (`host_matmul`), elsewhere burn's matmul.
 pub fn matmul(x: Tensor<2>, w: Tensor<2>) -> Tensor<2> {
-    let [m, k] = x.dims();
-    let n = w.dims()[1];
-    let threads = rayon::current_num_threads();
-    // Enough work, or a weight big enough that reading it dominates (the adaRMS projections'
-    // single row per Euler step: 14 → 19 GB/s read on two threads).
-    let worth = m * n * k >= PARALLEL_WORK || k * n >= BIG_WEIGHT;
-    let few_rows = m < FEW_ROWS && worth && n >= 32 * threads && threads > 1;
-    if !few_rows || !takes_host_path(&x) || !takes_host_path(&w) {
-        return x.matmul(w);
-    }
-    let (Ok(xp), Ok(wp)) =
-        (x.clone().try_into_primitive::<burn_flex::Flex>(), w.clone().try_into_primitive::<burn_flex::Flex>())
-    else {
-        return x.matmul(w);
-    };
-    let device = x.device();
-    let out = split_columns(&xp, &wp, m, k, n, threads);
-    Tensor::from_data(TensorData::new(out, [m, n]), &device)
+    crate::host_matmul::matmul(&x, &w).unwrap_or_else(|| x.matmul(w))
 }
 
-/// The column-blocked product of [`matmul`]: block j of `threads` is columns
-/// `[j·c, (j+1)·c)` (c a multiple of 16, one AVX-512 register), computed on its own thread.
-fn split_columns(
-    x: &burn_flex::FlexTensor,
-    w: &burn_flex::FlexTensor,
-    m: usize,
-    k: usize,
-    n: usize,
-    threads: usize,
-) -> Vec<f32> {
-    let mut out = vec![0.0f32; m * n];
-    let (xs, ws) = (x.layout().strides(), w.layout().strides());
-    let (x_rs, x_cs, w_rs, w_cs) = (xs[0], xs[1], ws[0], ws[1]);
-    let x_data = &x.storage::<f32>()[x.layout().start_offset()..];
-    let w_data = &w.storage::<f32>()[w.layout().start_offset()..];
-    let chunk = n.div_ceil(threads * 16) * 16;
-    // Raw addresses cross the threads as integers: the blocks write disjoint columns of `out`.
-    let (out_at, x_at, w_at) = (out.as_mut_ptr() as usize, x_data.as_ptr() as usize, w_data.as_ptr() as usize);
-    rayon::scope(|s| {
-        for lo in (0..n).step_by(chunk) {
-            let cols = chunk.min(n - lo);
-            s.spawn(move |_| {
-                // SAFETY: `x_at` and `w_at` address live buffers (borrowed for the scope) whose
-                // layouts have these strides; block `lo` reads w's columns [lo, lo + cols) and
-                // writes only out's columns [lo, lo + cols) of an [m, n] row-major buffer, which
-                // no other block touches; `read_dst` is false, so `out` is only written.
-                unsafe {
-                    gemm::gemm(
-                        m,
-                        cols,
-                        k,
-                        (out_at as *mut f32).add(lo),
-                        1,
-                        n as isize,
-                        false,
-                        x_at as *const f32,
-                        x_cs,
-                        x_rs,
-                        (w_at as *const f32).offset(lo as isize * w_cs),
-                        w_cs,
-                        w_rs,
-                        0.0,
-                        1.0,
-                        false,
-                        false,
-                        false,
-                        gemm::Parallelism::None,
-                    )
-                }
-            });
-        }
-    });
-    out
+/// `softmax(block·scale + bias)` per row of `sk`, in place: one head's `[Sq, Sk]` scores and its
+/// batch row's bias block (the fused attention's task).
+pub(crate) fn masked_softmax_block(block: &mut [f32], bias: &[f32], sk: usize, scale: f32) {
+    scaled_masked_softmax_rows(block, bias, 1, sk, scale)
+}
+
+/// Softmax per row of `n`, in place.
+pub(crate) fn softmax_block(block: &mut [f32], n: usize) {
+    softmax_rows(block, n)
 }
 
 /// Softmax's backward per row, in place on the incoming gradient: `g ← y ⊙ (g − Σ g ⊙ y)`.
 #[inline(always)]
-fn softmax_backward_body(grad: &mut [f32], y: &[f32], n: usize) {
+fn softmax_backward_body<M: MulAdd>(grad: &mut [f32], y: &[f32], n: usize) {
     for (g, y) in grad.chunks_exact_mut(n).zip(y.chunks_exact(n)) {
         let mut acc = [0.0f32; LANES];
         let (mut gc, mut yc) = (g.chunks_exact(LANES), y.chunks_exact(LANES));
@@ -414,11 +375,11 @@ fn softmax_backward_body(grad: &mut [f32], y: &[f32], n: usize) {
 /// tanh-GELU's derivative times the incoming gradient, in place: with s = σ(2z),
 /// z = c·(x + 0.044715·x³), d/dx [x·s] = s + x·s·(1 − s)·2c·(1 + 3·0.044715·x²).
 #[inline(always)]
-fn gelu_backward_body(grad: &mut [f32], x: &[f32]) {
+fn gelu_backward_body<M: MulAdd>(grad: &mut [f32], x: &[f32]) {
     const C: f32 = 0.797_884_6;
     for (g, &x) in grad.iter_mut().zip(x) {
         let z = C * (x + 0.044715 * x * x * x);
-        let s = 1.0 / (1.0 + exp_f32(-2.0 * z));
+        let s = 1.0 / (1.0 + exp_with::<M>(-2.0 * z));
         let dz = 2.0 * C * (1.0 + 3.0 * 0.044715 * x * x);
         *g *= s + x * s * (1.0 - s) * dz;
     }
@@ -630,37 +591,5 @@ mod tests {
         let reference = q.clone() * cos.clone() + rotated * sin.clone();
         let ours = rope(q, &cos, &sin);
         assert!(close(&values(ours), &values(reference)), "rope differs");
-    }
-
-    /// The column-blocked matmul equals burn's, on contiguous and strided (transposed-view)
-    /// operands, for block counts that do and do not divide the columns, and `matmul` takes it
-    /// for an expert-like shape.
-    #[test]
-    fn column_blocked_matmul_equals_burns() {
-        let device = Device::flex();
-        device.seed(11);
-        let dist = burn::tensor::Distribution::Normal(0.0, 1.0);
-        let x = Tensor::<2>::random([64, 300], dist, &device);
-        let w = Tensor::<2>::random([300, 1000], dist, &device);
-        let reference = values(x.clone().matmul(w.clone()));
-        let close = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| (x - y).abs() <= 1e-4 + 1e-5 * y.abs());
-        let (xp, wp) = (
-            x.clone().try_into_primitive::<burn_flex::Flex>().unwrap(),
-            w.clone().try_into_primitive::<burn_flex::Flex>().unwrap(),
-        );
-        for threads in [2, 3, 5] {
-            assert!(close(&split_columns(&xp, &wp, 64, 300, 1000, threads), &reference), "{threads} blocks differ");
-        }
-        // Strided operands: x and w as transposed views of row-major transposes.
-        let (xs, ws) = (x.clone().transpose().into_data(), w.clone().transpose().into_data());
-        let xv = Tensor::<2>::from_data(xs, &device).transpose();
-        let wv = Tensor::<2>::from_data(ws, &device).transpose();
-        let (xp, wp) = (
-            xv.clone().try_into_primitive::<burn_flex::Flex>().unwrap(),
-            wv.clone().try_into_primitive::<burn_flex::Flex>().unwrap(),
-        );
-        assert!(!xp.is_contiguous() && !wp.is_contiguous(), "the test wants strided operands");
-        assert!(close(&split_columns(&xp, &wp, 64, 300, 1000, 2), &reference), "strided operands differ");
-        assert!(close(&values(matmul(xv, wv)), &reference), "kernels::matmul differs");
     }
 }

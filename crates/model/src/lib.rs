@@ -1,14 +1,15 @@
 //! π0.5 on burn (DESIGN.md §3): `config` (presets), `device` (`DeviceSpec`: which backend),
 //! `vision` (SigLIP), `gemma` (decoder layers), `pi05` (the joint model: embed_prefix,
 //! compute_loss, prefix_cache, denoise_step, sample_actions), `nn` (blocks), `kernels` (host
-//! kernels: masked softmax, softmax, tanh-GELU, RMSNorm with modulation, RoPE, few-row matmuls cut
-//! by columns; softmax and GELU as fused autodiff ops), `weights` (the LeRobot checkpoint
+//! kernels: masked softmax, softmax, tanh-GELU, RMSNorm with modulation, RoPE; softmax and GELU as fused
+//! autodiff ops), `host_matmul` (the inference device's blocked matmuls and fused attention), `weights` (the LeRobot checkpoint
 //! layout), `finetune` (LoRA and parameter groups), `prompt` (tokenizers), `policy` (the
 //! physical-units policy every consumer calls), `parity` (the PyTorch parity contract).
 pub mod config;
 pub mod device;
 pub mod finetune;
 pub mod gemma;
+pub mod host_matmul;
 pub mod kernels;
 pub mod nn;
 pub mod parity;

@@ -227,17 +227,24 @@ pub fn apply_rope(x: Tensor<4>, cos: &Tensor<4>, sin: &Tensor<4>) -> Tensor<4> {
 pub const MASK_VALUE: f32 = -2.381_976_4e38;
 
 /// Scaled dot-product attention with an additive bias, softmax in f32 (HF `eager_attention_forward`).
-/// q `[B, Nh, Sq, Dh]`, k/v `[B, Nkv, Sk, Dh]`, bias `[B, 1, Sq, Sk]`. Grouped-query attention
-/// without repeating k and v: the `Nh/Nkv` query heads of a group are stacked into one
-/// `[rep·Sq, Dh]` matrix per kv head (a view, heads of a group being adjacent), so each group is
-/// one matmul against its shared keys and values.
-pub fn attention(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>, bias: &Tensor<4>, scale: f64) -> Tensor<4> {
+/// q `[B, Nh, Sq, Dh]`, k/v `[B, Nkv, Sk, Dh]`, bias `[B, 1, Sq, Sk]` (absent: every key is
+/// visible). On the inference device this is the fused host attention (`host_matmul`).
+/// Elsewhere grouped-query attention runs without repeating k and v: the `Nh/Nkv` query heads
+/// of a group are stacked into one `[rep·Sq, Dh]` matrix per kv head (a view, heads of a group
+/// being adjacent), so each group is one matmul against its shared keys and values.
+pub fn attention(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>, bias: Option<&Tensor<4>>, scale: f64) -> Tensor<4> {
+    if let Some(out) = crate::host_matmul::attention(&q, &k, &v, bias, scale as f32) {
+        return out;
+    }
     let [b, nh, sq, dh] = q.dims();
     let [_, nkv, sk, _] = k.dims();
     let rep = nh / nkv;
     // burn's fused `module::attention` measured slower here (64 vs 56 ms tiny inference).
     let scores = q.reshape([b, nkv, rep * sq, dh]).matmul(k.swap_dims(2, 3)).reshape([b, nh, sq, sk]);
-    let probs = crate::kernels::attention_probs(scores, bias, scale);
+    let probs = match bias {
+        Some(bias) => crate::kernels::attention_probs(scores, bias, scale),
+        None => crate::kernels::softmax_last(scores.mul_scalar(scale)),
+    };
     probs.reshape([b, nkv, rep * sq, sk]).matmul(v).reshape([b, nh, sq, dh])
 }
 

@@ -348,7 +348,7 @@ impl Pi05 {
             let q = apply_rope(Tensor::cat(vec![p.q, s.q], 2), &cos, &sin);
             let k = apply_rope(Tensor::cat(vec![p.k, s.k], 2), &cos, &sin);
             let v = Tensor::cat(vec![p.v, s.v], 2);
-            let att = attention(q, k, v, bias, scale).swap_dims(1, 2).reshape([b, lp + ls, nhd]);
+            let att = attention(q, k, v, Some(bias), scale).swap_dims(1, 2).reshape([b, lp + ls, nhd]);
             let att_p = att.clone().slice([0..b, 0..lp, 0..nhd]);
             let att_s = att.slice([0..b, lp..lp + ls, 0..nhd]);
             hp = lb.finish(hp, att_p, p.gate, None);
@@ -442,7 +442,7 @@ impl Pi05 {
             // output, projection and MLP over the prefix would never be read.
             if i + 1 < depth {
                 let q = apply_rope(p.q, &cos, &sin);
-                let att = attention(q, k, p.v, &bias, scale).swap_dims(1, 2).reshape([b, lp, nhd]);
+                let att = attention(q, k, p.v, Some(&bias), scale).swap_dims(1, 2).reshape([b, lp, nhd]);
                 h = layer.finish(h, att, p.gate, None);
             }
         }
@@ -472,7 +472,7 @@ impl Pi05 {
             let q = apply_rope(s.q, cos, sin);
             let k = Tensor::cat(vec![cache.keys[i].clone(), apply_rope(s.k, cos, sin)], 2);
             let v = Tensor::cat(vec![cache.values[i].clone(), s.v], 2);
-            let att = attention(q, k, v, bias, scale).swap_dims(1, 2).reshape([b, hz, nhd]);
+            let att = attention(q, k, v, Some(bias), scale).swap_dims(1, 2).reshape([b, hz, nhd]);
             h = layer.finish(h, att, s.gate, Some(&cond));
         }
         self.action_out_proj.forward(self.expert.norm.forward(h, Some(&cond)).0)

@@ -50,8 +50,7 @@ impl SiglipLayer {
             split(self.k_proj.forward(h.clone())),
             split(self.v_proj.forward(h)),
         );
-        let scores = q.matmul(k.swap_dims(2, 3)).mul_scalar((dh as f64).powf(-0.5));
-        let att = crate::kernels::softmax_last(scores).matmul(v).swap_dims(1, 2).reshape([b, n, c]);
+        let att = crate::nn::attention(q, k, v, None, (dh as f64).powf(-0.5)).swap_dims(1, 2).reshape([b, n, c]);
         let x = x + self.out_proj.forward(att);
         let h = self.fc2.forward(gelu_tanh(self.fc1.forward(self.layer_norm2.forward(x.clone()))));
         x + h
