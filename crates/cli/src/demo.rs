@@ -52,6 +52,13 @@ pub struct DemoPlan {
     pub blind_drive_routes: usize,
     /// The GRPO row (open-loop post-training) drives the first this many test routes.
     pub grpo_drive_routes: usize,
+    /// Closed-loop GRPO: steps, training routes per step, rollouts per route, validation routes
+    /// (driven before the first and after the last step), and the test routes its row drives.
+    pub grpo_cl_steps: usize,
+    pub grpo_cl_routes_per_step: usize,
+    pub grpo_cl_group: usize,
+    pub grpo_cl_val_routes: usize,
+    pub grpo_cl_drive_routes: usize,
 }
 
 impl DemoPlan {
@@ -85,6 +92,11 @@ impl DemoPlan {
                 dpo_drive_routes: 3,
                 blind_drive_routes: 3,
                 grpo_drive_routes: 3,
+                grpo_cl_steps: 2,
+                grpo_cl_routes_per_step: 1,
+                grpo_cl_group: 2,
+                grpo_cl_val_routes: 2,
+                grpo_cl_drive_routes: 3,
             }
         } else {
             Self {
@@ -120,6 +132,12 @@ impl DemoPlan {
                 dpo_drive_routes: 18,
                 blind_drive_routes: 36,
                 grpo_drive_routes: 36,
+                // 8 steps of 2 routes × 4 rollouts at 10 Hz: about 4 minutes.
+                grpo_cl_steps: 8,
+                grpo_cl_routes_per_step: 2,
+                grpo_cl_group: 4,
+                grpo_cl_val_routes: 18,
+                grpo_cl_drive_routes: 36,
             }
         }
     }
@@ -237,6 +255,8 @@ struct Runs {
     post_init: &'static str,
     grpo: StageRun,
     grpo_figures: Vec<PathBuf>,
+    grpo_closed_loop: StageRun,
+    grpo_closed_loop_figures: Vec<PathBuf>,
     dpo_wall_s: f64,
     dpo_figures: Vec<(&'static str, Vec<PathBuf>)>,
 }
@@ -291,14 +311,14 @@ fn train_stages(out: &Path, plan: &DemoPlan, seed: u64) -> Result<Runs> {
     let bc = bc_stage(&bc_dir, &vision_dir, plan, &data_arg, seed)?;
     if bc.trained {
         // Post-training started from an older BC policy is stale now.
-        remove_runs(out, &["dagger", "grpo", "dpo", "dpo_anchored"])?;
+        remove_runs(out, &["dagger", "grpo", "grpo_closed_loop", "dpo", "dpo_anchored"])?;
     }
     let bc_figures = pidrive_viz::plot_losses(&bc_dir.join("metrics.jsonl"), out)?;
     let dagger_dir = out.join("dagger");
     let dagger = dagger_stage(&dagger_dir, &bc_dir, &data, plan, seed)?;
     if dagger.trained {
         // Their init may have changed.
-        remove_runs(out, &["grpo", "dpo", "dpo_anchored"])?;
+        remove_runs(out, &["grpo", "grpo_closed_loop", "dpo", "dpo_anchored"])?;
     }
     let dagger_figures = crate::dagger_figures(&dagger_dir)?;
     let post_init = best_on_validation(&dagger_dir)?;
@@ -307,6 +327,9 @@ fn train_stages(out: &Path, plan: &DemoPlan, seed: u64) -> Result<Runs> {
     let grpo_dir = out.join("grpo");
     let grpo = grpo_stage(&grpo_dir, &init_dir, &data, plan, seed)?;
     let grpo_figures = crate::grpo_figures(&grpo_dir)?;
+    let cl_dir = out.join("grpo_closed_loop");
+    let grpo_closed_loop = grpo_closed_loop_stage(&cl_dir, &init_dir, plan, seed)?;
+    let grpo_closed_loop_figures = crate::grpo_closed_loop_figures(&cl_dir)?;
     let dpo_started = std::time::Instant::now();
     let mut dpo_figures = Vec::new();
     for (name, lambda) in [("dpo", 0.0), ("dpo_anchored", DPO_ANCHOR)] {
@@ -325,6 +348,8 @@ fn train_stages(out: &Path, plan: &DemoPlan, seed: u64) -> Result<Runs> {
         post_init,
         grpo,
         grpo_figures,
+        grpo_closed_loop,
+        grpo_closed_loop_figures,
         dpo_wall_s,
         dpo_figures,
     })
@@ -484,6 +509,40 @@ fn grpo_stage(run: &Path, init: &Path, data: &Path, plan: &DemoPlan, seed: u64) 
     stage.run_or_reuse(|resume| pidrive_train::grpo::train(&cfg, run, resume, None, true).map(drop))
 }
 
+/// Closed-loop Flow-GRPO from `init`: returns from its own drives on training routes, the
+/// validation routes' strict score picking `best/`.
+fn grpo_closed_loop_stage(run: &Path, init: &Path, plan: &DemoPlan, seed: u64) -> Result<StageRun> {
+    let sets = vec![
+        format!("init={:?}", init.display().to_string()),
+        "mode=\"closed_loop\"".into(),
+        format!("steps={}", plan.grpo_cl_steps),
+        format!("seed={seed}"),
+        format!("routes_per_step={}", plan.grpo_cl_routes_per_step),
+        format!("group_size={}", plan.grpo_cl_group),
+        format!("cl_val_routes={}", plan.grpo_cl_val_routes),
+        format!("cl_duration_s={:?}", plan.drive_duration_s),
+        format!("cl_drive_noise_scale={:?}", DRIVE_NOISE_SCALE as f64),
+        format!("warmup_steps={}", (plan.grpo_cl_steps / 4).max(1)),
+        format!("eval_every={}", plan.grpo_cl_steps),
+        format!("save_every={}", (plan.grpo_cl_steps / 2).max(1)),
+    ];
+    let cfg = pidrive_train::grpo::GrpoConfig::resolve(None, &sets).map_err(anyhow::Error::msg)?;
+    let stage = Stage {
+        run,
+        steps: plan.grpo_cl_steps,
+        config_toml: cfg.to_toml(),
+        reused: "the finished closed-loop GRPO run".into(),
+        training: format!(
+            "closed-loop Flow-GRPO from {}, {} steps of {} training routes × {} rollouts",
+            init.display(),
+            plan.grpo_cl_steps,
+            cfg.routes_per_step,
+            cfg.group_size
+        ),
+    };
+    stage.run_or_reuse(|resume| pidrive_train::grpo::train(&cfg, run, resume, None, true).map(drop))
+}
+
 /// One Flow-DPO variant (`lambda`: the imitation anchor's weight) from `init`.
 fn dpo_stage(
     run: &Path,
@@ -513,7 +572,7 @@ fn eval_args(out: &Path, data: &Path, seed: u64) -> crate::eval_cmd::EvalArgs {
         device: pidrive_model::DeviceSpec::Cpu,
         data: data.to_path_buf(),
         split: "test".into(),
-        models: ["bc", "dagger", "grpo", "dpo", "dpo_anchored"]
+        models: ["bc", "dagger", "grpo", "grpo_closed_loop", "dpo", "dpo_anchored"]
             .iter()
             .map(|name| format!("{name}={}", out.join(name).display()))
             .collect(),
@@ -541,6 +600,7 @@ fn drive_args(out: &Path, plan: &DemoPlan, models: &[String], best: &str, seed: 
             .chain([
                 format!("{best} (blank camera)={}", plan.blind_drive_routes),
                 format!("grpo={}", plan.grpo_drive_routes),
+                format!("grpo_closed_loop={}", plan.grpo_cl_drive_routes),
             ])
             .collect(),
         device: pidrive_model::DeviceSpec::Cpu,
@@ -576,12 +636,14 @@ fn report_markdown(
     md.push_str(&det_md);
     let drive_md = std::fs::read_to_string(out.join("drive/REPORT.md"))?;
     md.push_str(&format!(
-        "\n**Closed loop** ({:.1} min; the DPO rows drive the first {} routes, GRPO and `{} (blank camera)` the \
-         first {} and {}: subsets, for time): {drive_md}\nAnimations (camera beside top-down): {}\n",
+        "\n**Closed loop** ({:.1} min; the DPO rows drive the first {} routes, GRPO, closed-loop GRPO and `{} \
+         (blank camera)` the first {}, {} and {}: subsets, for time): {drive_md}\nAnimations (camera beside \
+         top-down): {}\n",
         drive_wall_s / 60.0,
         plan.dpo_drive_routes,
         runs.post_init,
         plan.grpo_drive_routes,
+        plan.grpo_cl_drive_routes,
         plan.blind_drive_routes,
         animation_links(&out.join("drive"))?
     ));
@@ -591,6 +653,8 @@ fn report_markdown(
     push_figures(&mut md, &runs.dagger_figures, "dagger ", "dagger/")?;
     md.push_str("\n**GRPO: rollout reward terms, KL to BC and clip fraction, validation curves**\n\n");
     push_figures(&mut md, &runs.grpo_figures, "grpo ", "grpo/")?;
+    md.push_str("\n**Closed-loop GRPO: rollout returns, KL and clip fraction, validation routes**\n\n");
+    push_figures(&mut md, &runs.grpo_closed_loop_figures, "grpo_closed_loop ", "grpo_closed_loop/")?;
     for (run, figs) in &runs.dpo_figures {
         md.push_str(&format!(
             "\n**{run}: L_FM(a⁺), L_FM(a⁻) under policy and reference, margin, anchor; validation**\n\n"
@@ -604,7 +668,8 @@ fn report_markdown(
 fn report_header(plan: &DemoPlan, quick: bool, seed: u64, runs: &Runs, total_s: f64) -> String {
     format!(
         "# π-Drive demo report\n\nCommand: `pidrive demo{}` · {} · total wall time {:.1} min (vision pre-training \
-         {:.1} min, BC stage {:.1} min, DAgger {:.1} min, GRPO {:.1} min, DPO {:.1} min) on {} cores.\n\n\
+         {:.1} min, BC stage {:.1} min, DAgger {:.1} min, GRPO {:.1} min, closed-loop GRPO {:.1} min, DPO {:.1} min) on \
+         {} cores.\n\n\
          Data: the embedded synthetic world, {} train / {} val / {} test clips at {} px (seed {seed}), cut {} per \
          scenario episode at t0s spread over 1.5–16.5 s, {:.0}% of them recovery clips (the expert drifted off its \
          line before t0; its recovery is the label). \
@@ -618,7 +683,10 @@ fn report_header(plan: &DemoPlan, quick: bool, seed: u64, runs: &Runs, total_s: 
          data, the best round on {} validation routes kept (round 0 is BC). Flow-GRPO for {} steps and the \
          DPO ablation for {} steps start from **{}** (the better of BC and DAgger on the validation routes) with the \
          built-in safety judge, naive (`dpo`, λ = 0) and with the imitation anchor (`dpo_anchored`, \
-         λ = {DPO_ANCHOR}). The GRPO and DPO rows are each run's best-by-validation-reward checkpoint, \
+         λ = {DPO_ANCHOR}). Closed-loop GRPO (`grpo_closed_loop`) starts from the same policy: {} steps, each \
+         driving {} training routes {} times at noise scale {DRIVE_NOISE_SCALE} + {} exploration, returns from \
+         the strict score's terms, advantages per route group. The GRPO and DPO rows are each run's \
+         best-by-validation-reward checkpoint, closed-loop GRPO's its best on {} validation routes, \
          the DAgger row its best round on the validation routes. \
          Every table below is on the **test** split and the **test** routes (recipes are chosen on \
          validation). Machine: {}.\n\n",
@@ -629,6 +697,7 @@ fn report_header(plan: &DemoPlan, quick: bool, seed: u64, runs: &Runs, total_s: 
         runs.bc.wall_s / 60.0,
         runs.dagger.wall_s / 60.0,
         runs.grpo.wall_s / 60.0,
+        runs.grpo_closed_loop.wall_s / 60.0,
         runs.dpo_wall_s / 60.0,
         std::thread::available_parallelism().map_or(1, |n| n.get()),
         plan.train,
@@ -650,6 +719,11 @@ fn report_header(plan: &DemoPlan, quick: bool, seed: u64, runs: &Runs, total_s: 
         plan.grpo_steps,
         plan.dpo_steps,
         runs.post_init,
+        plan.grpo_cl_steps,
+        plan.grpo_cl_routes_per_step,
+        plan.grpo_cl_group,
+        pidrive_train::grpo::GrpoConfig::default().cl_exploration_sigma,
+        plan.grpo_cl_val_routes,
         pidrive_eval::machine()
     )
 }

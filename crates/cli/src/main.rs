@@ -449,6 +449,32 @@ pub fn grpo_figures(run: &std::path::Path) -> Result<Vec<PathBuf>> {
     ])
 }
 
+/// A closed-loop GRPO run's figures: the rollouts' return and strict-score terms
+/// (`returns.png`), KL and clipping (`kl_clip.png`), the validation routes' score (`eval.png`).
+pub fn grpo_closed_loop_figures(run: &std::path::Path) -> Result<Vec<PathBuf>> {
+    let metrics = run.join("metrics.jsonl");
+    figures_with_data(vec![
+        pidrive_viz::plot_series(
+            &metrics,
+            &run.join("returns.png"),
+            "Closed-loop GRPO rollouts: return and its terms",
+            &["reward/total", "cl/driving_score", "cl/route_completion", "cl/collision", "cl/off_road"],
+        ),
+        pidrive_viz::plot_series(
+            &metrics,
+            &run.join("kl_clip.png"),
+            "Closed-loop GRPO: KL to the init, clip fraction, |log r|",
+            &["grpo/kl", "grpo/clip_frac", "grpo/max_abs_log_ratio", "train/grad_norm"],
+        ),
+        pidrive_viz::plot_series(
+            &metrics,
+            &run.join("eval.png"),
+            "Closed-loop GRPO: validation routes",
+            &["eval/driving_score", "eval/route_completion", "eval/collision", "eval/off_road", "eval/timeout"],
+        ),
+    ])
+}
+
 /// A DAgger run's figures: the closed-loop validation per round (`eval.png`: strict driving
 /// score, route completion, collisions, off-road) and the fine-tuning loss (`loss.png`).
 pub fn dagger_figures(run: &std::path::Path) -> Result<Vec<PathBuf>> {

@@ -20,6 +20,8 @@ fn quick_demo_writes_the_report_contract() {
         "eval/per_clip.csv",
         "grpo/reward_terms.png",
         "grpo/kl_clip.png",
+        "grpo_closed_loop/returns.png",
+        "grpo_closed_loop/eval.png",
         "dpo/lfm.png",
         "dpo_anchored/lfm.png",
         "drive/REPORT.md",
@@ -50,7 +52,7 @@ fn quick_demo_writes_the_report_contract() {
         }
     }
     // The closed-loop section is keyed like `models`, plus the expert and constant velocity.
-    for name in ["bc", "grpo", "dpo", "dpo_anchored", "expert", "constant_velocity"] {
+    for name in ["bc", "grpo", "grpo_closed_loop", "dpo", "dpo_anchored", "expert", "constant_velocity"] {
         let c = &report["closed_loop"][name];
         for key in [
             "driving_score",
@@ -73,6 +75,7 @@ fn quick_demo_writes_the_report_contract() {
     assert!(ci[0].as_f64().unwrap() <= ci[1].as_f64().unwrap(), "{ci}");
     assert_eq!(report["closed_loop_config"]["split"], "test");
     assert!(report["closed_loop_paired_vs_bc"]["grpo"]["mean"].is_number());
+    assert!(report["closed_loop_paired_vs_bc"]["grpo_closed_loop"]["mean"].is_number());
     assert!(report["machine"].as_str().is_some_and(|m| m.contains("kernels")));
     // The deterministic evaluation (noise scale 0) has the same models and keys.
     assert_eq!(report["noise_scale"], 1.0);
@@ -100,6 +103,7 @@ fn quick_demo_writes_the_report_contract() {
         "reusing the finished vision pre-training",
         "reusing the finished BC run",
         "reusing the finished GRPO run",
+        "reusing the finished closed-loop GRPO run",
     ] {
         assert!(log.contains(stage), "{stage:?} not in {log}");
     }

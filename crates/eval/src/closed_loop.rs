@@ -445,6 +445,30 @@ pub fn drive_observed(
     device: &Device,
     observe: &mut dyn FnMut(Visit) -> Result<()>,
 ) -> Result<(Vec<RouteResult>, ClosedLoopSummary)> {
+    drive_recorded(driver, routes, cfg, device, observe, &mut |_| Ok(()))
+}
+
+/// One decision of a policy driver: the route's position in the driven list, the tick, what the
+/// policy saw (camera frame, state, command) and the chunk it chose (physical units).
+pub struct Decision<'a> {
+    pub route_pos: usize,
+    pub tick: usize,
+    pub rgb: &'a [u8],
+    pub state: EgoState,
+    pub command: Command,
+    pub chunk: &'a [[f64; 2]],
+}
+
+/// `drive_observed`, also handing `decide` every policy decision as it is made (closed-loop
+/// GRPO trains on them).
+pub fn drive_recorded(
+    driver: &Driver,
+    routes: &[Route],
+    cfg: &DriveConfig,
+    device: &Device,
+    observe: &mut dyn FnMut(Visit) -> Result<()>,
+    decide: &mut dyn FnMut(Decision) -> Result<()>,
+) -> Result<(Vec<RouteResult>, ClosedLoopSummary)> {
     anyhow::ensure!(cfg.rate_hz > 0.0 && cfg.rate_hz <= 10.0, "rate_hz must be in (0, 10]");
     let exec = ((1.0 / cfg.rate_hz) / DT_S).round().max(1.0) as usize;
     let budget = (cfg.time_factor * cfg.duration_s / DT_S).round() as usize;
@@ -461,7 +485,7 @@ pub fn drive_observed(
                 let (e, route) = (&eps[i], &routes[i]);
                 observe(Visit { route, world: &e.world, expert: &e.expert, poses: &e.poses, tick })?;
             }
-            replan(driver, &mut eps, routes, &active, tick, exec, cfg, device, &mut clock)?;
+            replan(driver, &mut eps, routes, &active, tick, exec, cfg, device, &mut clock, decide)?;
         }
         let t = Instant::now();
         for &i in &active {
@@ -545,6 +569,7 @@ fn replan(
     cfg: &DriveConfig,
     device: &Device,
     clock: &mut ModelClock,
+    decide: &mut dyn FnMut(Decision) -> Result<()>,
 ) -> Result<()> {
     let t = Instant::now();
     let plans: Vec<Vec<[f64; 2]>> = match driver {
@@ -560,6 +585,10 @@ fn replan(
             let chunks =
                 plan_batch(policy, &inputs.rgb, &inputs.states, &inputs.commands, cfg.seed, active, tick, device)?;
             clock.model_s += t_model.elapsed().as_secs_f64();
+            for (j, (&i, chunk)) in active.iter().zip(&chunks).enumerate() {
+                let (rgb, state, command) = (&inputs.rgb[j][..], inputs.states[j], inputs.commands[j]);
+                decide(Decision { route_pos: i, tick, rgb, state, command, chunk })?;
+            }
             chunks
         }
     };

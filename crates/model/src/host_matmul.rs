@@ -1,5 +1,5 @@
-//! Matrix products of the inference device written straight into their output buffer, and the
-//! fused attention built on them (DESIGN.md §3, "host kernels").
+//! Matrix products of the Flex device written straight into their output buffer (DESIGN.md §3,
+//! "host kernels"); `host_attention` builds the fused attention on them.
 //!
 //! burn-flex's matmul allocates its output zeroed and then copies it once more to realign it
 //! (`FlexTensor::empty` → `Bytes::from_bytes_vec`), and its batched product threads over the
@@ -8,9 +8,8 @@
 //! each product is one or more single-threaded sgemm calls (the gemm crate burn-flex links)
 //! into a fresh buffer that becomes the tensor without a copy; the work is cut into one block
 //! per thread by columns (few rows: the expert's 64 action tokens, SigLIP's patches) or by rows
-//! (many rows: a batch), and attention runs one (batch row, head) pair per task — scores,
-//! masked softmax and the product with the values in a task-local buffer, written into the
-//! `[B, S, Nh, Dh]` layout the output projection reads.
+//! (many rows: a batch). On an autodiff device over Flex the same products run as a custom
+//! autodiff op (`ad`), both backward products included.
 
 use burn::prelude::*;
 use burn::tensor::DType;
@@ -29,10 +28,10 @@ const BIG_WEIGHT: usize = 1 << 20;
 
 /// An f32 matrix inside a host buffer: its first element's address and its strides (elements).
 #[derive(Clone, Copy, Debug)]
-struct Mat {
-    at: usize,
-    rs: isize,
-    cs: isize,
+pub(crate) struct Mat {
+    pub(crate) at: usize,
+    pub(crate) rs: isize,
+    pub(crate) cs: isize,
 }
 
 impl Mat {
@@ -42,7 +41,7 @@ impl Mat {
         Mat { at: (self.at as isize + delta * 4) as usize, ..self }
     }
 
-    fn transposed(self) -> Mat {
+    pub(crate) fn transposed(self) -> Mat {
         Mat { at: self.at, rs: self.cs, cs: self.rs }
     }
 }
@@ -52,10 +51,30 @@ impl Mat {
 ///
 /// # Safety
 /// `lhs`, `rhs` address live f32 buffers holding the `m × k` and `k × n` matrices their
-/// strides describe, and `dst` is valid for writes of the `m × n` matrix (it is only written:
-/// `read_dst` is false), which no other thread touches meanwhile.
-unsafe fn sgemm(m: usize, n: usize, k: usize, dst: *mut f32, dst_rs: isize, lhs: Mat, rhs: Mat, beta: f32) {
-    // SAFETY: the caller's contract is gemm's.
+/// strides describe, and `dst` is valid for writes of the `m × n` matrix (it is only written),
+/// which no other thread touches meanwhile.
+pub(crate) unsafe fn sgemm(m: usize, n: usize, k: usize, dst: *mut f32, dst_rs: isize, lhs: Mat, rhs: Mat, beta: f32) {
+    // SAFETY: the caller's contract.
+    unsafe { sgemm_into(m, n, k, dst, dst_rs, lhs, rhs, beta, false) }
+}
+
+/// [`sgemm`], adding to `dst` (which is then also read) when `accumulate`.
+///
+/// # Safety
+/// As [`sgemm`]; with `accumulate`, `dst` holds initialised values.
+#[allow(clippy::too_many_arguments)]
+pub(crate) unsafe fn sgemm_into(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: *mut f32,
+    dst_rs: isize,
+    lhs: Mat,
+    rhs: Mat,
+    beta: f32,
+    accumulate: bool,
+) {
+    // SAFETY: the caller's contract is gemm's (`read_dst` = `accumulate`, dst ← 1·dst + β·l·r).
     unsafe {
         gemm::gemm(
             m,
@@ -64,14 +83,14 @@ unsafe fn sgemm(m: usize, n: usize, k: usize, dst: *mut f32, dst_rs: isize, lhs:
             dst,
             1,
             dst_rs,
-            false,
+            accumulate,
             lhs.at as *const f32,
             lhs.cs,
             lhs.rs,
             rhs.at as *const f32,
             rhs.cs,
             rhs.rs,
-            0.0,
+            1.0,
             beta,
             false,
             false,
@@ -82,7 +101,7 @@ unsafe fn sgemm(m: usize, n: usize, k: usize, dst: *mut f32, dst_rs: isize, lhs:
 }
 
 /// A tensor on the host path (f32 on the Flex device, no autodiff) as its Flex primitive.
-fn host_primitive<const D: usize>(t: &Tensor<D>) -> Option<FlexTensor> {
+pub(crate) fn host_primitive<const D: usize>(t: &Tensor<D>) -> Option<FlexTensor> {
     if t.is_autodiff() || t.dtype() != DType::F32 || t.device() != Device::flex() {
         return None;
     }
@@ -90,14 +109,14 @@ fn host_primitive<const D: usize>(t: &Tensor<D>) -> Option<FlexTensor> {
 }
 
 /// The address of a Flex tensor's first element and its strides.
-fn layout(t: &FlexTensor) -> (usize, Vec<isize>) {
+pub(crate) fn layout(t: &FlexTensor) -> (usize, Vec<isize>) {
     let data = &t.storage::<f32>()[t.layout().start_offset()..];
     (data.as_ptr() as usize, t.layout().strides().to_vec())
 }
 
 /// A buffer of `len` f32 that `fill` writes completely (through its raw address) before it is
 /// read.
-fn written(len: usize, fill: impl FnOnce(usize)) -> Vec<f32> {
+pub(crate) fn written(len: usize, fill: impl FnOnce(usize)) -> Vec<f32> {
     let mut out = Vec::<f32>::with_capacity(len);
     fill(out.as_mut_ptr() as usize);
     // SAFETY: `fill` wrote every one of the `len` elements (the callers' products cover their
@@ -115,11 +134,25 @@ pub fn matmul(x: &Tensor<2>, w: &Tensor<2>) -> Option<Tensor<2>> {
     Some(Tensor::from_data(TensorData::new(blocked_product(&xp, &wp, m, k, n, threads), [m, n]), &x.device()))
 }
 
-/// The product of [`matmul`] cut into at most `threads` blocks: by columns (a multiple of 16)
-/// when there are few rows, by rows otherwise, one block when the work is too small to share.
+/// A 2-D Flex tensor as a matrix (transposed: its strides swapped).
+fn mat(t: &FlexTensor, transpose: bool) -> Mat {
+    let (at, s) = layout(t);
+    let m = Mat { at, rs: s[0], cs: s[1] };
+    if transpose { m.transposed() } else { m }
+}
+
+/// The product of [`matmul`] on Flex tensors.
 fn blocked_product(x: &FlexTensor, w: &FlexTensor, m: usize, k: usize, n: usize, threads: usize) -> Vec<f32> {
-    let ((xa, xs), (wa, ws)) = (layout(x), layout(w));
-    let (lhs, rhs) = (Mat { at: xa, rs: xs[0], cs: xs[1] }, Mat { at: wa, rs: ws[0], cs: ws[1] });
+    blocked(mat(x, false), mat(w, false), m, k, n, threads)
+}
+
+/// `lhs · rhs` (`m × k` by `k × n`) cut into at most `threads` blocks: by columns (a multiple
+/// of 16) when there are few rows, by rows otherwise, one block when the work is too small to
+/// share.
+///
+/// The operands must address live buffers laid out as their strides say (every caller passes
+/// a borrowed Flex tensor's).
+fn blocked(lhs: Mat, rhs: Mat, m: usize, k: usize, n: usize, threads: usize) -> Vec<f32> {
     // Enough work, or a weight big enough that reading it dominates (the adaRMS projections'
     // single row per Euler step: 14 → 19 GB/s read on two threads).
     let worth = threads > 1 && (m * n * k >= PARALLEL_WORK || k * n >= BIG_WEIGHT);
@@ -144,125 +177,82 @@ fn blocked_product(x: &FlexTensor, w: &FlexTensor, m: usize, k: usize, n: usize,
     })
 }
 
-/// Scaled dot-product attention on the host path, `None` where it does not apply. q
-/// `[B, Nh, Sq, Dh]`, k/v `[B, Nkv, Sk, Dh]` (any strides), bias `[B, 1, Sq, Sk]` (contiguous;
-/// absent: no mask). Returns `[B, Nh, Sq, Dh]` as a view of a `[B, Sq, Nh, Dh]` buffer, so the
-/// callers' `swap_dims(1, 2)` to `[B, Sq, Nh·Dh]` costs nothing.
-pub fn attention(
-    q: &Tensor<4>,
-    k: &Tensor<4>,
-    v: &Tensor<4>,
-    bias: Option<&Tensor<4>>,
-    scale: f32,
-) -> Option<Tensor<4>> {
-    let (qp, kp, vp) = (host_primitive(q)?, host_primitive(k)?, host_primitive(v)?);
-    let bp = match bias {
-        Some(b) => Some(host_primitive(b)?).filter(|p| p.is_contiguous() && p.layout().start_offset() == 0),
-        None => None,
-    };
-    if bias.is_some() && bp.is_none() {
-        return None;
+/// The matmul of an autodiff device over Flex (training, GRPO, DPO) as a custom autodiff
+/// operation: the forward and both backward products (`dx = g·wᵀ`, `dw = xᵀ·g`) are
+/// [`blocked`] products, threaded as the inference device's, where burn-flex threads only
+/// products of more than 192³ multiply-adds. Anything else — another backend, a dtype other
+/// than f32 — gets `None`, and the caller runs burn's matmul.
+pub mod ad {
+    use super::*;
+    use burn_autodiff::Autodiff;
+    use burn_autodiff::checkpoint::base::Checkpointer;
+    use burn_autodiff::checkpoint::strategy::NoCheckpointing;
+    use burn_autodiff::grads::Gradients;
+    use burn_autodiff::ops::{Backward, Ops, OpsKind, binary};
+
+    type Ad = Autodiff<Flex>;
+
+    /// The operands a product's backward pass reads.
+    #[derive(Clone)]
+    pub struct Operands {
+        x: FlexTensor,
+        w: FlexTensor,
     }
-    let [b, nh, sq, dh] = q.dims();
-    let [_, nkv, sk, _] = k.dims();
-    let bias_values = bp.as_ref().map(|p| &p.storage::<f32>()[..b * sq * sk]);
-    let shape = Shape { nh, rep: nh / nkv, sq, sk, dh };
-    let out = written(b * sq * nh * dh, |out| {
-        (0..b * nh).into_par_iter().for_each(|task| {
-            let (bi, h) = (task / nh, task % nh);
-            let bias = bias_values.map(|all| &all[bi * sq * sk..(bi + 1) * sq * sk]);
-            // SAFETY: q, k, v are borrowed for the call; task (bi, h) writes only its own
-            // `[Sq, Dh]` slots of the `[B, Sq, Nh, Dh]` output, which no other task touches.
-            unsafe { attend_head(&shape, (layout(&qp), layout(&kp), layout(&vp)), bias, scale, out, bi, h) }
-        })
-    });
-    Some(Tensor::<4>::from_data(TensorData::new(out, [b, sq, nh, dh]), &q.device()).swap_dims(1, 2))
-}
 
-/// Sizes of one attention call.
-struct Shape {
-    nh: usize,
-    rep: usize,
-    sq: usize,
-    sk: usize,
-    dh: usize,
-}
-
-type Strided = (usize, Vec<isize>);
-
-/// One (batch row, query head) pair of [`attention`]: scores, softmax, then the values.
-///
-/// # Safety
-/// The addresses and strides describe live q/k/v buffers of `shape`, and `out` is valid for
-/// writes of the whole `[B, Sq, Nh, Dh]` output, of which this call writes row `bi`, head `h`.
-unsafe fn attend_head(
-    shape: &Shape,
-    (q, k, v): (Strided, Strided, Strided),
-    bias: Option<&[f32]>,
-    scale: f32,
-    out: usize,
-    bi: usize,
-    h: usize,
-) {
-    let Shape { rep, sq, sk, .. } = *shape;
-    let g = h / rep;
-    let head = |(addr, s): &Strided, head: usize| {
-        let base = Mat { at: *addr, rs: s[2], cs: s[3] };
-        let delta = bi as isize * s[0] + head as isize * s[1];
-        Mat { at: (base.at as isize + 4 * delta) as usize, ..base }
-    };
-    let (qm, km, vm) = (head(&q, h), head(&k, g), head(&v, g));
-    SCORES.with_borrow_mut(|scores| {
-        scores.resize(sq * sk, 0.0);
-        // SAFETY: the caller's contract; `scores` is this thread's own buffer.
-        unsafe { scores_softmax_values(shape, (qm, km, vm), bias, scale, scores, out, bi, h) }
-    })
-}
-
-thread_local! {
-    /// Each thread's `[Sq, Sk]` score buffer, reused from task to task (a fresh one per head
-    /// cost a zeroing pass and page faults).
-    static SCORES: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
-}
-
-/// [`attend_head`]'s work on one head's q and its group's k, v, with `scores` as scratch.
-///
-/// # Safety
-/// As [`attend_head`]; `scores` holds `Sq·Sk` elements.
-#[allow(clippy::too_many_arguments)]
-unsafe fn scores_softmax_values(
-    shape: &Shape,
-    (qm, km, vm): (Mat, Mat, Mat),
-    bias: Option<&[f32]>,
-    scale: f32,
-    scores: &mut [f32],
-    out: usize,
-    bi: usize,
-    h: usize,
-) {
-    let Shape { nh, sq, sk, dh, .. } = *shape;
-    let probs = Mat { at: scores.as_ptr() as usize, rs: sk as isize, cs: 1 };
-    // SAFETY: the caller's contract.
-    unsafe {
-        match bias {
-            Some(bias) => {
-                sgemm(sq, sk, dh, scores.as_mut_ptr(), sk as isize, qm, km.transposed(), 1.0);
-                crate::kernels::masked_softmax_block(scores, bias, sk, scale);
-            }
-            None => {
-                sgemm(sq, sk, dh, scores.as_mut_ptr(), sk as isize, qm, km.transposed(), scale);
-                crate::kernels::softmax_block(scores, sk);
-            }
+    impl core::fmt::Debug for Operands {
+        fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+            write!(f, "Operands({:?} · {:?})", self.x.layout().shape(), self.w.layout().shape())
         }
-        let dst = (out as *mut f32).wrapping_add((bi * sq * nh + h) * dh);
-        sgemm(sq, dh, sk, dst, (nh * dh) as isize, probs, vm, 1.0);
+    }
+
+    #[derive(Debug)]
+    struct MatmulBackward;
+
+    impl Backward<Flex, 2> for MatmulBackward {
+        type State = Operands;
+        fn backward(self, ops: Ops<Operands, 2>, grads: &mut Gradients, _: &mut Checkpointer) {
+            let Operands { x, w } = ops.state;
+            binary::<Flex, _, _>(
+                ops.parents,
+                ops.node,
+                grads,
+                |g| product(&g, false, &w, true),
+                |g| product(&x, true, &g, false),
+            );
+        }
+    }
+
+    /// `a·b` with either operand transposed (a stride swap, no copy), as a new Flex tensor.
+    fn product(a: &FlexTensor, ta: bool, b: &FlexTensor, tb: bool) -> FlexTensor {
+        let dims = |t: &FlexTensor, tr: bool| {
+            let s = t.layout().shape();
+            if tr { (s[1], s[0]) } else { (s[0], s[1]) }
+        };
+        let ((m, k), (_, n)) = (dims(a, ta), dims(b, tb));
+        let out = blocked(mat(a, ta), mat(b, tb), m, k, n, rayon::current_num_threads());
+        FlexTensor::from_data(TensorData::new(out, [m, n]))
+    }
+
+    /// `x · w` (`[M, K]` by `[K, N]`) as a tracked product on `Autodiff<Flex>`.
+    pub fn matmul(x: &Tensor<2>, w: &Tensor<2>) -> Option<Tensor<2>> {
+        if x.dtype() != DType::F32 || w.dtype() != DType::F32 || !x.is_autodiff() || !w.is_autodiff() {
+            return None;
+        }
+        let (xa, wa) = (x.clone().try_into_primitive::<Ad>().ok()?, w.clone().try_into_primitive::<Ad>().ok()?);
+        let (xp, wp) = (xa.primitive().clone(), wa.primitive().clone());
+        let y = product(&xp, false, &wp, false);
+        let out = match MatmulBackward.prepare::<NoCheckpointing>([xa.node(), wa.node()]).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => prep.finish(Operands { x: xp, w: wp }, y),
+            OpsKind::UnTracked(prep) => prep.finish(y),
+        };
+        Some(Tensor::from_primitive::<Ad>(out))
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use burn::tensor::{Distribution, activation};
+    use burn::tensor::Distribution;
 
     fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
         t.into_data().try_to_vec::<f32>().unwrap()
@@ -300,37 +290,30 @@ mod tests {
         assert!(matmul(&Tensor::<2>::ones([2, 2], &device).autodiff(), &Tensor::ones([2, 2], &device)).is_none());
     }
 
-    /// The fused attention equals the decomposed one (burn's matmuls and softmax): grouped
-    /// queries, a padding mask, no mask, and strided (heads-first view) queries and keys.
+    /// The autodiff product gives burn's values and both gradients, on a strided operand too,
+    /// and with only one operand tracked.
     #[test]
-    fn fused_attention_equals_the_decomposed_ops() {
+    fn autodiff_product_matches_burns_values_and_gradients() {
         let device = Device::flex();
-        device.seed(5);
-        let dist = Distribution::Normal(0.0, 1.5);
-        let (b, nh, nkv, sq, sk, dh) = (2, 4, 2, 5, 9, 8);
-        let q = Tensor::<4>::random([b, sq, nh, dh], dist, &device).swap_dims(1, 2);
-        let k = Tensor::<4>::random([b, sk, nkv, dh], dist, &device).swap_dims(1, 2);
-        let v = Tensor::<4>::random([b, nkv, sk, dh], dist, &device);
-        let allowed: Vec<bool> = (0..b * sq * sk).map(|i| i % 5 != 2).collect();
-        let bias = crate::nn::mask_bias(&allowed, b, sq, sk, &device);
-        let scale = 0.35;
-        let reference = |bias: Option<&Tensor<4>>| {
-            let mut scores = q.clone().matmul(repeat_kv(k.clone(), nh / nkv).swap_dims(2, 3)).mul_scalar(scale);
-            if let Some(bias) = bias {
-                scores = scores + bias.clone();
-            }
-            values(activation::softmax(scores, 3).matmul(repeat_kv(v.clone(), nh / nkv)))
-        };
-        for bias in [Some(&bias), None] {
-            let ours = attention(&q, &k, &v, bias, scale as f32).expect("host path");
-            assert_eq!(ours.dims(), [b, nh, sq, dh]);
-            assert!(close(&values(ours), &reference(bias)), "mask {}: attention differs", bias.is_some());
+        device.seed(3);
+        let dist = Distribution::Normal(0.0, 1.0);
+        for (m, k, n) in [(500, 64, 96), (40, 300, 1000), (3, 5, 7)] {
+            let x0 = Tensor::<2>::random([m, k], dist, &device);
+            let w0 = strided(Tensor::<2>::random([k, n], dist, &device));
+            let probe = Tensor::<2>::random([m, n], dist, &device).autodiff();
+            let run = |ours: bool| {
+                let (x, w) = (x0.clone().autodiff().require_grad(), w0.clone().autodiff().require_grad());
+                let y = if ours { ad::matmul(&x, &w).expect("the custom op") } else { x.clone().matmul(w.clone()) };
+                let grads = (y.clone() * probe.clone()).sum().backward();
+                (values(y.inner()), values(x.grad(&grads).unwrap()), values(w.grad(&grads).unwrap()))
+            };
+            let (a, b) = (run(true), run(false));
+            assert!(close(&a.0, &b.0) && close(&a.1, &b.1) && close(&a.2, &b.2), "{m}×{k}×{n} differs");
         }
-    }
-
-    /// `[B, Nkv, S, Dh]` → `[B, Nkv·rep, S, Dh]`, each kv head repeated for its `rep` query heads.
-    fn repeat_kv(t: Tensor<4>, rep: usize) -> Tensor<4> {
-        let [b, nkv, s, dh] = t.dims();
-        t.unsqueeze_dim::<5>(2).repeat_dim(2, rep).reshape([b, nkv * rep, s, dh])
+        // Only the weight tracked (an input that needs no gradient).
+        let w = Tensor::<2>::ones([4, 3], &device).autodiff().require_grad();
+        let y = ad::matmul(&Tensor::<2>::ones([2, 4], &device).autodiff(), &w).unwrap();
+        let g = w.grad(&y.sum().backward()).unwrap();
+        assert_eq!(values(g), vec![2.0; 12]);
     }
 }

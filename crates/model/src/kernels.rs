@@ -217,6 +217,66 @@ fn rope_body<M: MulAdd>(buf: &mut [f32], cos: &[f32], sin: &[f32], n: usize, s: 
     }
 }
 
+/// `softmax(row·scale + bias_row)` per row of `sk`, in place (bias empty: none), keeping each
+/// row's maximum and 1/Σ so that a backward pass recomputes the same probabilities
+/// ([`softmax_recompute_body`]) instead of storing them.
+#[inline(always)]
+fn softmax_stats_body<M: MulAdd>(
+    buf: &mut [f32],
+    bias: &[f32],
+    sk: usize,
+    scale: f32,
+    max: &mut [f32],
+    inv: &mut [f32],
+) {
+    for (i, row) in buf.chunks_exact_mut(sk).enumerate() {
+        scale_bias_row::<M>(row, bias, i, scale);
+        let m = row_max::<M>(row);
+        let r = 1.0 / exp_shift_sum::<M>(row, m);
+        for v in row.iter_mut() {
+            *v *= r;
+        }
+        (max[i], inv[i]) = (m, r);
+    }
+}
+
+/// `row ← row·scale + bias_row` (row `i` of `bias`; empty: no bias).
+#[inline(always)]
+fn scale_bias_row<M: MulAdd>(row: &mut [f32], bias: &[f32], i: usize, scale: f32) {
+    if bias.is_empty() {
+        row.iter_mut().for_each(|v| *v *= scale);
+    } else {
+        let n = row.len();
+        for (v, b) in row.iter_mut().zip(&bias[i * n..(i + 1) * n]) {
+            *v = M::mul_add(*v, scale, *b);
+        }
+    }
+}
+
+/// The probabilities [`softmax_stats_body`] produced, from the same scores and its statistics:
+/// the same operations in the same order, so the same values.
+#[inline(always)]
+fn softmax_recompute_body<M: MulAdd>(buf: &mut [f32], bias: &[f32], sk: usize, scale: f32, max: &[f32], inv: &[f32]) {
+    for (i, row) in buf.chunks_exact_mut(sk).enumerate() {
+        scale_bias_row::<M>(row, bias, i, scale);
+        for v in row.iter_mut() {
+            *v = exp_with::<M>(*v - max[i]) * inv[i];
+        }
+    }
+}
+
+/// Softmax's backward to the scaled scores, in place on `dp` (the gradient of the
+/// probabilities): `dp ← scale · p ⊙ (dp − dᵢ)` with `dᵢ = Σⱼ p ⊙ dp` per row.
+#[inline(always)]
+fn softmax_score_grad_body<M: MulAdd>(dp: &mut [f32], p: &[f32], sk: usize, scale: f32) {
+    for (g, y) in dp.chunks_exact_mut(sk).zip(p.chunks_exact(sk)) {
+        let d: f32 = g.iter().zip(y).map(|(a, b)| a * b).sum();
+        for (gv, yv) in g.iter_mut().zip(y) {
+            *gv = yv * (*gv - d) * scale;
+        }
+    }
+}
+
 /// Each kernel body compiled twice — for the baseline x86-64 target and with AVX2 and FMA (its
 /// multiply-adds fused) — and the AVX2 build chosen at run time where the CPU has both;
 /// elsewhere the portable build.
@@ -243,6 +303,9 @@ multiversion!(scaled_masked_softmax_rows, scaled_masked_softmax_avx2, scaled_mas
 multiversion!(softmax_rows, softmax_rows_avx2, softmax_rows_body, (buf: &mut [f32], n: usize));
 multiversion!(gelu_tanh_in_place, gelu_tanh_avx2, gelu_tanh_body, (buf: &mut [f32]));
 multiversion!(rms_modulate_rows, rms_modulate_avx2, rms_modulate_body, (buf: &mut [f32], d: usize, eps: f32, scale: &[f32], shift: Option<&[f32]>, batch: usize));
+multiversion!(softmax_stats_rows, softmax_stats_avx2, softmax_stats_body, (buf: &mut [f32], bias: &[f32], sk: usize, scale: f32, max: &mut [f32], inv: &mut [f32]));
+multiversion!(softmax_recompute_rows, softmax_recompute_avx2, softmax_recompute_body, (buf: &mut [f32], bias: &[f32], sk: usize, scale: f32, max: &[f32], inv: &[f32]));
+multiversion!(softmax_score_grad_rows, softmax_score_grad_avx2, softmax_score_grad_body, (dp: &mut [f32], p: &[f32], sk: usize, scale: f32));
 multiversion!(rope_rows, rope_avx2, rope_body, (buf: &mut [f32], cos: &[f32], sin: &[f32], n: usize, s: usize, dh: usize));
 
 /// The vector instruction set the host kernels run with on this CPU ("avx2+fma", else the x86-64
@@ -338,9 +401,10 @@ pub fn rope(x: Tensor<4>, cos: &Tensor<4>, sin: &Tensor<4>) -> Tensor<4> {
 }
 
 /// `x · w`, `x` `[M, K]`, `w` `[K, N]`: on the inference device the blocked host product
-/// (`host_matmul`), elsewhere burn's matmul.
+/// (`host_matmul`), on an autodiff device over Flex the same as a custom autodiff op
+/// (`host_matmul::ad`), elsewhere burn's matmul.
 pub fn matmul(x: Tensor<2>, w: Tensor<2>) -> Tensor<2> {
-    crate::host_matmul::matmul(&x, &w).unwrap_or_else(|| x.matmul(w))
+    crate::host_matmul::matmul(&x, &w).or_else(|| crate::host_matmul::ad::matmul(&x, &w)).unwrap_or_else(|| x.matmul(w))
 }
 
 /// `softmax(block·scale + bias)` per row of `sk`, in place: one head's `[Sq, Sk]` scores and its
@@ -352,6 +416,22 @@ pub(crate) fn masked_softmax_block(block: &mut [f32], bias: &[f32], sk: usize, s
 /// Softmax per row of `n`, in place.
 pub(crate) fn softmax_block(block: &mut [f32], n: usize) {
     softmax_rows(block, n)
+}
+
+/// The autodiff attention's softmax rows (`host_attention::ad`): forward with statistics, the
+/// recomputation from them, and the backward to the scores.
+pub(crate) mod attention_rows {
+    pub(crate) fn forward(block: &mut [f32], bias: &[f32], sk: usize, scale: f32, max: &mut [f32], inv: &mut [f32]) {
+        super::softmax_stats_rows(block, bias, sk, scale, max, inv)
+    }
+
+    pub(crate) fn recompute(block: &mut [f32], bias: &[f32], sk: usize, scale: f32, max: &[f32], inv: &[f32]) {
+        super::softmax_recompute_rows(block, bias, sk, scale, max, inv)
+    }
+
+    pub(crate) fn score_grad(dp: &mut [f32], p: &[f32], sk: usize, scale: f32) {
+        super::softmax_score_grad_rows(dp, p, sk, scale)
+    }
 }
 
 /// Softmax's backward per row, in place on the incoming gradient: `g ← y ⊙ (g − Σ g ⊙ y)`.

@@ -228,12 +228,15 @@ pub const MASK_VALUE: f32 = -2.381_976_4e38;
 
 /// Scaled dot-product attention with an additive bias, softmax in f32 (HF `eager_attention_forward`).
 /// q `[B, Nh, Sq, Dh]`, k/v `[B, Nkv, Sk, Dh]`, bias `[B, 1, Sq, Sk]` (absent: every key is
-/// visible). On the inference device this is the fused host attention (`host_matmul`).
+/// visible). On the Flex device, with or without autodiff, this is the fused host attention
+/// (`host_attention`).
 /// Elsewhere grouped-query attention runs without repeating k and v: the `Nh/Nkv` query heads
 /// of a group are stacked into one `[rep·Sq, Dh]` matrix per kv head (a view, heads of a group
 /// being adjacent), so each group is one matmul against its shared keys and values.
 pub fn attention(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>, bias: Option<&Tensor<4>>, scale: f64) -> Tensor<4> {
-    if let Some(out) = crate::host_matmul::attention(&q, &k, &v, bias, scale as f32) {
+    if let Some(out) = crate::host_attention::attention(&q, &k, &v, bias, scale as f32)
+        .or_else(|| crate::host_attention::ad::attention(&q, &k, &v, bias, scale as f32))
+    {
         return out;
     }
     let [b, nh, sq, dh] = q.dims();

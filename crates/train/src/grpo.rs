@@ -36,6 +36,7 @@ use burn::prelude::*;
 use indicatif::ProgressBar;
 use pidrive_core::reward::RewardConfig;
 use pidrive_eval::EvalClip;
+use pidrive_eval::closed_loop::Route;
 use pidrive_model::Pi05;
 use pidrive_model::finetune::Finetune;
 use pidrive_model::policy::{ModelNorm, load_policy};
@@ -112,6 +113,35 @@ pub struct GrpoConfig {
     /// with `--features cuda`).
     #[serde(default = "crate::config::cpu")]
     pub device: String,
+    /// `open_loop` (the paper's: chunks scored against recorded clips) or `closed_loop` (returns
+    /// from the policy's own drives on training routes, `grpo_closed`). The keys below are the
+    /// closed loop's; `data`, `scenes_per_step`, the reward weights, `eval_scenes` and
+    /// `select_by` are the open loop's.
+    pub mode: String,
+    /// Training routes per step, each driven `group_size` times.
+    pub routes_per_step: usize,
+    /// The pool of training routes the steps draw from.
+    pub cl_route_pool: usize,
+    /// The deployed policy's sampling temperature, and the exploration added to it in rollouts.
+    pub cl_drive_noise_scale: f64,
+    pub cl_exploration_sigma: f64,
+    /// Replanning rate (Hz) and the expert's drive that sets each route's goal (s), as
+    /// `pidrive drive`'s `--rate` and `--duration`.
+    pub cl_rate_hz: f64,
+    pub cl_duration_s: f64,
+    /// Decisions (with a non-zero advantage) per update, drawn from all rollouts of the step.
+    pub decisions_per_update: usize,
+    /// The return's weights (`grpo_closed::rollout_return`).
+    pub cl_w_progress: f64,
+    pub cl_w_wrong_lane: f64,
+    pub cl_w_comfort: f64,
+    pub cl_penalty_collision: f64,
+    pub cl_penalty_off_road: f64,
+    pub cl_penalty_deviation: f64,
+    /// Validation routes driven at every evaluation (their strict score picks `best/`), and
+    /// the seed of their route seeds.
+    pub cl_val_routes: usize,
+    pub cl_val_route_seed: u64,
 }
 
 impl Default for GrpoConfig {
@@ -153,6 +183,22 @@ impl Default for GrpoConfig {
             eval_scenes: 64,
             save_every: 50,
             select_by: "reward".into(),
+            mode: "open_loop".into(),
+            routes_per_step: 2,
+            cl_route_pool: 64,
+            cl_drive_noise_scale: 0.0,
+            cl_exploration_sigma: 0.5,
+            cl_rate_hz: 10.0,
+            cl_duration_s: 12.0,
+            decisions_per_update: 32,
+            cl_w_progress: 1.0,
+            cl_w_wrong_lane: 0.5,
+            cl_w_comfort: 0.1,
+            cl_penalty_collision: 1.0,
+            cl_penalty_off_road: 1.0,
+            cl_penalty_deviation: 0.5,
+            cl_val_routes: 18,
+            cl_val_route_seed: 0,
         }
     }
 }
@@ -208,7 +254,35 @@ impl GrpoConfig {
         }
         self.exploration()?;
         self.finetune_mode()?;
-        Ok(())
+        self.validate_closed_loop()
+    }
+
+    /// Whether the run drives (`mode = "closed_loop"`).
+    pub fn closed_loop(&self) -> bool {
+        self.mode == "closed_loop"
+    }
+
+    fn validate_closed_loop(&self) -> Result<(), String> {
+        use pidrive_core::range::{Range, check_all, check_count};
+        if !matches!(self.mode.as_str(), "open_loop" | "closed_loop") {
+            return Err(format!("mode {:?}: expected open_loop or closed_loop", self.mode));
+        }
+        check_count("cl_route_pool", self.cl_route_pool, 1, 100_000)?;
+        check_count("routes_per_step", self.routes_per_step, 1, self.cl_route_pool)?;
+        check_count("decisions_per_update", self.decisions_per_update, 1, 100_000)?;
+        check_count("cl_val_routes", self.cl_val_routes, 1, 100_000)?;
+        check_all(&[
+            ("cl_drive_noise_scale", self.cl_drive_noise_scale, Range::closed(0.0, 10.0)),
+            ("cl_exploration_sigma", self.cl_exploration_sigma, Range::closed(0.0, 10.0)),
+            ("cl_rate_hz", self.cl_rate_hz, Range { lo: 0.0, lo_open: true, hi: 10.0, hi_open: false }),
+            ("cl_duration_s", self.cl_duration_s, Range { lo: 0.0, lo_open: true, hi: 600.0, hi_open: false }),
+            ("cl_w_progress", self.cl_w_progress, Range::NON_NEGATIVE),
+            ("cl_w_wrong_lane", self.cl_w_wrong_lane, Range::NON_NEGATIVE),
+            ("cl_w_comfort", self.cl_w_comfort, Range::NON_NEGATIVE),
+            ("cl_penalty_collision", self.cl_penalty_collision, Range::NON_NEGATIVE),
+            ("cl_penalty_off_road", self.cl_penalty_off_road, Range::NON_NEGATIVE),
+            ("cl_penalty_deviation", self.cl_penalty_deviation, Range::NON_NEGATIVE),
+        ])
     }
 
     pub fn exploration(&self) -> Result<Exploration, String> {
@@ -255,7 +329,7 @@ pub struct StepMetrics {
 }
 
 impl StepMetrics {
-    fn push(&mut self, key: &str, value: f64) {
+    pub(crate) fn push(&mut self, key: &str, value: f64) {
         self.entries.push((key.to_string(), value));
     }
 
@@ -284,6 +358,10 @@ pub struct GrpoTrainer {
     pub norm: ModelNorm,
     pub train: Vec<LoadedSample>,
     pub val: Vec<EvalClip>,
+    /// Closed loop: the training route pool and the validation routes (empty in open loop,
+    /// where `train` and `val` are the clips).
+    pub routes: Vec<Route>,
+    pub val_routes: Vec<Route>,
     pub device: Device,
     pub inner: Device,
 }
@@ -302,12 +380,18 @@ impl GrpoTrainer {
             "the init model's vocabulary ({}) is smaller than the built-in one",
             model.cfg.vocab_size
         );
-        let train = load_split(&cfg.data, "train", size, None)?;
-        let val = load_split(&cfg.data, "val", size, Some(cfg.eval_scenes))?
-            .into_iter()
-            .map(|p| EvalClip { sample: p.sample, rgb: p.rgb })
-            .collect();
-        Ok(Self { cfg: cfg.clone(), model, reference, norm: init.norm, train, val, device, inner })
+        let (mut train, mut val, mut routes, mut val_routes) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        if cfg.closed_loop() {
+            routes = cfg.training_routes();
+            val_routes = cfg.validation_routes();
+        } else {
+            train = load_split(&cfg.data, "train", size, None)?;
+            val = load_split(&cfg.data, "val", size, Some(cfg.eval_scenes))?
+                .into_iter()
+                .map(|p| EvalClip { sample: p.sample, rgb: p.rgb })
+                .collect();
+        }
+        Ok(Self { cfg: cfg.clone(), model, reference, norm: init.norm, train, val, routes, val_routes, device, inner })
     }
 
     /// The host batch of step `step`'s scenes (commands possibly dropped to `drive`).
@@ -326,6 +410,9 @@ impl GrpoTrainer {
     /// One GRPO step on the current model; returns the updated model's metrics. `optim` is the
     /// run's optimiser.
     pub fn step(&mut self, step: usize, optim: &mut burn::optim::ModuleOptimizer) -> Result<StepMetrics> {
+        if self.cfg.closed_loop() {
+            return self.closed_loop_step(step, optim);
+        }
         let cfg = self.cfg.clone();
         let mut m = StepMetrics::default();
         // 1–2. Rollouts from θ_old, scored.
@@ -345,12 +432,7 @@ impl GrpoTrainer {
         let t1 = Instant::now();
         let u = self.update(step, &host, &candidates, &adv, optim)?;
         let update_s = t1.elapsed().as_secs_f64();
-        m.push("grpo/kl", u.kl_first);
-        m.push("grpo/clip_frac", u.clip_sum / cfg.epochs as f64);
-        m.push("grpo/max_abs_log_ratio", u.ratio_dev);
-        m.push("train/loss", u.loss_last);
-        m.push("train/grad_norm", u.grad_norm_sum / cfg.epochs as f64);
-        m.push("train/lr", u.lr);
+        u.log(&mut m, cfg.epochs);
         m.push("train/rollout_scenes_per_s", s as f64 / rollout_s);
         m.push("train/update_scenes_per_s", s as f64 / update_s);
         Ok(m)
@@ -420,23 +502,39 @@ impl GrpoTrainer {
         adv: &[f64],
         optim: &mut burn::optim::ModuleOptimizer,
     ) -> Result<UpdateStats> {
-        let cfg = self.cfg.clone();
-        let (h, d, g) = (self.model.cfg.action_horizon, self.model.cfg.action_dim, cfg.group_size);
+        let g = self.cfg.group_size;
         let s = candidates.len() / g;
+        let scene_of: Vec<usize> = (0..s).flat_map(|j| std::iter::repeat_n(j, g)).collect();
+        let actions: Vec<f32> = candidates.iter().flat_map(|c| c.normalised.iter().copied()).collect();
+        self.update_on(step, &host.observation(&self.device), &scene_of, &actions, adv, optim)
+    }
+
+    /// The update on given candidates: `actions` (`C·H·D`, normalised) against observation rows
+    /// `scene_of`, with advantages `adv`; shared (t, ε) draws, θ_old's and the reference's
+    /// surrogates on them, then `epochs` of the clipped objective + β·KL.
+    pub(crate) fn update_on(
+        &mut self,
+        step: usize,
+        obs: &pidrive_model::Observation,
+        scene_of: &[usize],
+        actions: &[f32],
+        adv: &[f64],
+        optim: &mut burn::optim::ModuleOptimizer,
+    ) -> Result<UpdateStats> {
+        let cfg = self.cfg.clone();
+        let (h, d) = (self.model.cfg.action_horizon, self.model.cfg.action_dim);
         let draws = FlowDraws::sample(
-            s * g,
+            scene_of.len(),
             cfg.flow_draws,
             h * d,
             (cfg.time_beta_alpha, cfg.time_beta_beta),
             &mut step_rng(cfg.seed, DRAW_STREAM, step as u64),
         )?;
-        let scene_of: Vec<usize> = (0..s).flat_map(|j| std::iter::repeat_n(j, g)).collect();
-        let actions: Vec<f32> = candidates.iter().flat_map(|c| c.normalised.iter().copied()).collect();
+        let (scene_of, actions) = (scene_of.to_vec(), actions.to_vec());
         // θ_old's surrogate through the same kernels as the update's (a frozen copy on the
         // autodiff device), so the first epoch's ratio is exactly 1.
-        let obs = host.observation(&self.device);
-        let old_sur = surrogate(&self.model.clone().no_grad(), &obs, &scene_of, &actions, &draws);
-        let ref_sur = surrogate(&self.reference, &obs, &scene_of, &actions, &draws);
+        let old_sur = surrogate(&self.model.clone().no_grad(), obs, &scene_of, &actions, &draws);
+        let ref_sur = surrogate(&self.reference, obs, &scene_of, &actions, &draws);
         let (l_old, l_ref, v_ref) = (old_sur.loss, ref_sur.loss, ref_sur.velocity);
         let adv_t = Tensor::<1>::from_data(
             TensorData::new(adv.iter().map(|a| *a as f32).collect::<Vec<_>>(), [adv.len()]),
@@ -445,7 +543,7 @@ impl GrpoTrainer {
         let lr = cfg.lr_at(step);
         let mut u = UpdateStats { lr, ..Default::default() };
         for epoch in 0..cfg.epochs {
-            let sur = surrogate(&self.model, &obs, &scene_of, &actions, &draws);
+            let sur = surrogate(&self.model, obs, &scene_of, &actions, &draws);
             let log_ratio = l_old.clone() - sur.loss.clone();
             let lr_values: Vec<f32> = log_ratio.clone().try_into_vec_as()?;
             if let Some(bad) = lr_values.iter().find(|v| !v.is_finite()) {
@@ -491,13 +589,37 @@ impl GrpoTrainer {
 /// What a step's update did: the first epoch's KL, the clip fractions and gradient norms summed
 /// over the epochs, the largest |log ratio|, the last epoch's loss, the learning rate.
 #[derive(Default)]
-struct UpdateStats {
-    kl_first: f64,
-    clip_sum: f64,
-    ratio_dev: f64,
-    loss_last: f64,
-    grad_norm_sum: f64,
-    lr: f64,
+pub(crate) struct UpdateStats {
+    pub(crate) kl_first: f64,
+    pub(crate) clip_sum: f64,
+    pub(crate) ratio_dev: f64,
+    pub(crate) loss_last: f64,
+    pub(crate) grad_norm_sum: f64,
+    pub(crate) lr: f64,
+}
+
+impl UpdateStats {
+    /// The update's lines of `metrics.jsonl` (clip fraction and gradient norm: epoch means).
+    pub(crate) fn log(&self, m: &mut StepMetrics, epochs: usize) {
+        m.push("grpo/kl", self.kl_first);
+        m.push("grpo/clip_frac", self.clip_sum / epochs as f64);
+        m.push("grpo/max_abs_log_ratio", self.ratio_dev);
+        m.push("train/loss", self.loss_last);
+        m.push("train/grad_norm", self.grad_norm_sum / epochs as f64);
+        m.push("train/lr", self.lr);
+    }
+}
+
+/// The evaluation line of step `step` and its selection score (lower is better): open loop the
+/// validation clips' reward (or ADE, `select_by`), closed loop the validation routes' strict
+/// driving score.
+fn evaluate_for_log(trainer: &GrpoTrainer, step: usize) -> Result<(serde_json::Value, f64)> {
+    if trainer.cfg.closed_loop() {
+        return trainer.closed_loop_eval_line(step);
+    }
+    let e = trainer.evaluate()?;
+    let score = if trainer.cfg.select_by == "ade" { e.ade_mean } else { -e.reward };
+    Ok((eval_json(step, &e), score))
 }
 
 /// Runs (or resumes) GRPO into `run`; `stop_after` ends early after that many steps (tests).
@@ -520,8 +642,7 @@ pub fn train(
     } else {
         let _ = std::fs::remove_file(&metrics);
         // Step 0: the BC policy itself, for the curves.
-        let e = trainer.evaluate()?;
-        append_jsonl(&metrics, &eval_json(0, &e))?;
+        append_jsonl(&metrics, &evaluate_for_log(&trainer, 0)?.0)?;
     }
     std::fs::write(run.join("config.toml"), cfg.to_toml())?;
     std::fs::write(run.join("norm_stats.json"), serde_json::to_string_pretty(&trainer.norm)?)?;
@@ -547,9 +668,8 @@ pub fn train(
         bar.set_message(format!("{last_reward:.3}"));
         let mut improved = false;
         if state.step.is_multiple_of(cfg.eval_every) || state.step == cfg.steps {
-            let e = trainer.evaluate()?;
-            append_jsonl(&metrics, &eval_json(state.step, &e))?;
-            let score = if cfg.select_by == "ade" { e.ade_mean } else { -e.reward };
+            let (line, score) = evaluate_for_log(&trainer, state.step)?;
+            append_jsonl(&metrics, &line)?;
             if state.best_score.is_none_or(|b| score < b) {
                 state.best_score = Some(score);
                 state.best_step = Some(state.step);

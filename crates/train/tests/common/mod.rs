@@ -38,6 +38,7 @@ pub fn fixture(root: &Path) -> (PathBuf, PathBuf) {
 
 /// The `--set`s both post-training tests start from: 4 short steps of 2 scenes from `init`,
 /// evaluated every 2 steps, checkpointed every step.
+#[allow(dead_code)] // each test binary compiles this module; the closed-loop one needs no data
 pub fn post_sets(data: &Path, init: &Path) -> Vec<String> {
     vec![
         format!("data=\"{}\"", data.display()),

@@ -1,0 +1,308 @@
+//! Closed-loop Flow-GRPO (`mode = "closed_loop"`, DESIGN.md §5.5): the rewards come from the
+//! policy's own driving in the synthetic world instead of a scored chunk against a recorded
+//! clip.
+//!
+//! One step:
+//! 1. `routes_per_step` routes from a pool of *training* route seeds (`RouteSplit::Train`; the
+//!    validation and test seeds are never drawn), each driven `group_size` times from the same
+//!    start state, all in one lockstep drive. At every replanning the policy samples its chunk
+//!    at temperature `drive_noise_scale + exploration_sigma` (the deployed policy's noise plus
+//!    exploration); each copy of a route draws its own noise.
+//! 2. Each rollout's return is the strict score's terms made dense ([`rollout_return`]):
+//!    route completion, minus the time on an oncoming lane, plus comfort, minus a penalty for
+//!    each infraction that ends a route (collision, leaving the road, route deviation).
+//! 3. Advantages are standardised within each route's group and shared by every decision of the
+//!    rollout (Flow-GRPO's one advantage per trajectory: the score is a route-level quantity —
+//!    completion and the infractions are known at the end — so returns-to-go would need a
+//!    per-step reward the benchmark does not define, and would credit the last decisions
+//!    before a crash with all of it).
+//! 4. `decisions_per_update` decisions with a non-zero advantage are drawn; the update is the
+//!    open-loop trainer's: the flow-loss surrogate on each decision's chunk with K shared (t, ε)
+//!    draws, θ_old's and the reference's surrogates once, then `epochs` of the PPO-clipped
+//!    objective + β·KL.
+//!
+//! Validation drives `val_routes` validation routes at `drive_noise_scale`; the strict driving
+//! score picks `best/`.
+
+use crate::data::step_rng;
+use crate::grpo::{GrpoConfig, GrpoTrainer, StepMetrics};
+use crate::rollout::group_advantages;
+use anyhow::{Result, bail};
+use burn::module::Module;
+use pidrive_core::scene::{Command, EgoState};
+use pidrive_eval::closed_loop::{
+    ClosedLoopSummary, Decision, DriveConfig, Driver, Route, RouteResult, RouteSplit, benchmark_routes, drive,
+    drive_recorded,
+};
+use pidrive_model::policy::{Policy, PolicyInput, observation};
+use rand::seq::SliceRandom;
+use std::path::PathBuf;
+use std::time::Instant;
+
+/// Streams of `data::step_rng`.
+const ROUTE_STREAM: u64 = 13;
+const DECISION_STREAM: u64 = 14;
+
+/// The return's weights (`GrpoConfig`'s `cl_*` keys).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ReturnWeights {
+    pub progress: f64,
+    pub wrong_lane: f64,
+    pub comfort: f64,
+    pub collision: f64,
+    pub off_road: f64,
+    pub deviation: f64,
+}
+
+/// A rollout's return: `progress·RC − wrong_lane·(fraction of time on an oncoming lane) +
+/// comfort·(fraction of comfortable steps; 0 when undefined) − collision·[any collision] −
+/// off_road·[left the road] − deviation·[left the route corridor]`.
+pub fn rollout_return(r: &RouteResult, w: &ReturnWeights) -> f64 {
+    let flag = |b: bool| b as u8 as f64;
+    let comfort = if r.comfort.is_finite() { r.comfort } else { 0.0 };
+    w.progress * r.route_completion - w.wrong_lane * r.wrong_lane_fraction + w.comfort * comfort
+        - w.collision * flag(r.collision_vehicle || r.collision_static)
+        - w.off_road * flag(r.off_road)
+        - w.deviation * flag(r.route_deviation)
+}
+
+/// A decision kept for the update: what the policy saw, its normalised chunk, its rollout.
+struct Recorded {
+    rollout: usize,
+    rgb: Vec<u8>,
+    state: EgoState,
+    command: Command,
+    actions: Vec<f32>,
+}
+
+/// The closed-loop drives' settings: a lockstep drive of `routes` at `rate_hz`, `seed` seeding
+/// the policy's noise.
+pub fn drive_config(cfg: &GrpoConfig, routes: usize, split: RouteSplit, seed: u64) -> DriveConfig {
+    DriveConfig {
+        routes,
+        seed,
+        split,
+        rate_hz: cfg.cl_rate_hz,
+        duration_s: cfg.cl_duration_s,
+        ..DriveConfig::default()
+    }
+}
+
+impl GrpoConfig {
+    /// The pool of training routes closed-loop GRPO draws from (training route seeds only).
+    pub fn training_routes(&self) -> Vec<Route> {
+        benchmark_routes(&drive_config(self, self.cl_route_pool, RouteSplit::Train, self.seed))
+    }
+
+    /// The validation routes of every closed-loop evaluation.
+    pub fn validation_routes(&self) -> Vec<Route> {
+        benchmark_routes(&drive_config(self, self.cl_val_routes, RouteSplit::Val, self.cl_val_route_seed))
+    }
+
+    pub fn return_weights(&self) -> ReturnWeights {
+        ReturnWeights {
+            progress: self.cl_w_progress,
+            wrong_lane: self.cl_w_wrong_lane,
+            comfort: self.cl_w_comfort,
+            collision: self.cl_penalty_collision,
+            off_road: self.cl_penalty_off_road,
+            deviation: self.cl_penalty_deviation,
+        }
+    }
+}
+
+impl GrpoTrainer {
+    /// The current policy (no autodiff) sampling at `noise_scale`.
+    fn driving_policy(&self, noise_scale: f64) -> Policy {
+        Policy {
+            model: self.model.valid(),
+            norm: self.norm.clone(),
+            dir: PathBuf::new(),
+            noise_scale: noise_scale as f32,
+        }
+    }
+
+    /// One closed-loop GRPO step (the module docs give the parts).
+    pub(crate) fn closed_loop_step(
+        &mut self,
+        step: usize,
+        optim: &mut burn::optim::ModuleOptimizer,
+    ) -> Result<StepMetrics> {
+        let cfg = self.cfg.clone();
+        let g = cfg.group_size;
+        let mut m = StepMetrics::default();
+        let t0 = Instant::now();
+        let mut pool: Vec<usize> = (0..self.routes.len()).collect();
+        pool.shuffle(&mut step_rng(cfg.seed, ROUTE_STREAM, step as u64));
+        let routes: Vec<Route> =
+            pool[..cfg.routes_per_step].iter().flat_map(|&i| std::iter::repeat_n(self.routes[i].clone(), g)).collect();
+        let (results, decisions) = self.drive_rollouts(step, &routes)?;
+        let rollout_s = t0.elapsed().as_secs_f64();
+        let returns: Vec<f64> = results.iter().map(|r| rollout_return(r, &cfg.return_weights())).collect();
+        if let Some(bad) = returns.iter().find(|r| !r.is_finite()) {
+            bail!("step {step}: a return is {bad}");
+        }
+        let adv = group_advantages(&returns, g, cfg.adv_eps);
+        log_rollouts(&mut m, &results, &returns, &adv, g, decisions.len());
+        let mut useful: Vec<usize> = (0..decisions.len()).filter(|&i| adv[decisions[i].rollout].abs() > 1e-9).collect();
+        useful.shuffle(&mut step_rng(cfg.seed, DECISION_STREAM, step as u64));
+        useful.truncate(cfg.decisions_per_update);
+        useful.sort_unstable();
+        m.push("cl/decisions_trained", useful.len() as f64);
+        let t1 = Instant::now();
+        let u = if useful.is_empty() {
+            crate::grpo::UpdateStats { lr: cfg.lr_at(step), ..Default::default() }
+        } else {
+            let inputs: Vec<PolicyInput> = useful
+                .iter()
+                .map(|&i| {
+                    let d = &decisions[i];
+                    PolicyInput { rgb: &d.rgb, state: d.state, command: d.command }
+                })
+                .collect();
+            let obs = observation(&inputs, &self.model, &self.norm, &self.device)?;
+            let actions: Vec<f32> = useful.iter().flat_map(|&i| decisions[i].actions.iter().copied()).collect();
+            let dec_adv: Vec<f64> = useful.iter().map(|&i| adv[decisions[i].rollout]).collect();
+            let scene_of: Vec<usize> = (0..useful.len()).collect();
+            self.update_on(step, &obs, &scene_of, &actions, &dec_adv, optim)?
+        };
+        u.log(&mut m, cfg.epochs);
+        m.push("train/rollout_routes_per_s", routes.len() as f64 / rollout_s);
+        m.push("train/update_decisions_per_s", useful.len() as f64 / t1.elapsed().as_secs_f64().max(1e-9));
+        Ok(m)
+    }
+
+    /// The step's lockstep drive: every route copy's result and every policy decision.
+    fn drive_rollouts(&self, step: usize, routes: &[Route]) -> Result<(Vec<RouteResult>, Vec<Recorded>)> {
+        let cfg = &self.cfg;
+        let policy = self.driving_policy(cfg.cl_drive_noise_scale + cfg.cl_exploration_sigma);
+        let seed = cfg.seed ^ (step as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        let drive_cfg = drive_config(cfg, routes.len(), RouteSplit::Train, seed);
+        let mut decisions = Vec::new();
+        let mut record = |d: Decision| -> Result<()> {
+            let actions = self.norm.normalise_actions(d.chunk);
+            decisions.push(Recorded {
+                rollout: d.route_pos,
+                rgb: d.rgb.to_vec(),
+                state: d.state,
+                command: d.command,
+                actions,
+            });
+            Ok(())
+        };
+        let (results, _) =
+            drive_recorded(&Driver::Policy(&policy), routes, &drive_cfg, &self.inner, &mut |_| Ok(()), &mut record)?;
+        Ok((results, decisions))
+    }
+
+    /// The `eval/*` line of step `step` and its selection score (−strict driving score).
+    pub(crate) fn closed_loop_eval_line(&self, step: usize) -> Result<(serde_json::Value, f64)> {
+        let s = self.evaluate_closed_loop()?;
+        Ok((eval_json(step, &s), -s.driving_score))
+    }
+
+    /// The current policy on the validation routes at the deployed temperature.
+    pub fn evaluate_closed_loop(&self) -> Result<ClosedLoopSummary> {
+        let cfg = &self.cfg;
+        let policy = self.driving_policy(cfg.cl_drive_noise_scale);
+        let drive_cfg = drive_config(cfg, self.val_routes.len(), RouteSplit::Val, cfg.cl_val_route_seed);
+        Ok(drive(&Driver::Policy(&policy), &self.val_routes, &drive_cfg, &self.inner)?.1)
+    }
+}
+
+/// The rollouts' metrics: the return and its within-route spread, the strict score's terms, and
+/// the largest |mean advantage| of a group (0 up to rounding).
+fn log_rollouts(
+    m: &mut StepMetrics,
+    results: &[RouteResult],
+    returns: &[f64],
+    adv: &[f64],
+    g: usize,
+    decisions: usize,
+) {
+    let n = results.len() as f64;
+    let mean = |f: &dyn Fn(&RouteResult) -> f64| results.iter().map(f).sum::<f64>() / n;
+    m.push("reward/total", returns.iter().sum::<f64>() / n);
+    let spread = returns
+        .chunks(g)
+        .map(|grp| {
+            let mu = grp.iter().sum::<f64>() / grp.len() as f64;
+            (grp.iter().map(|r| (r - mu).powi(2)).sum::<f64>() / grp.len() as f64).sqrt()
+        })
+        .sum::<f64>()
+        / (results.len() / g) as f64;
+    m.push("reward/group_std", spread);
+    m.push("cl/driving_score", mean(&|r| r.driving_score));
+    m.push("cl/route_completion", mean(&|r| r.route_completion));
+    m.push("cl/collision", mean(&|r| (r.collision_vehicle || r.collision_static) as u8 as f64));
+    m.push("cl/off_road", mean(&|r| r.off_road as u8 as f64));
+    m.push("cl/route_deviation", mean(&|r| r.route_deviation as u8 as f64));
+    m.push("cl/wrong_lane_time", mean(&|r| r.wrong_lane_fraction));
+    m.push("cl/decisions", decisions as f64);
+    let worst = adv.chunks(g).map(|grp| (grp.iter().sum::<f64>() / grp.len() as f64).abs()).fold(0.0, f64::max);
+    m.push("cl/adv_group_mean_max", worst);
+}
+
+/// The `eval/*` line of a closed-loop evaluation.
+pub fn eval_json(step: usize, s: &ClosedLoopSummary) -> serde_json::Value {
+    serde_json::json!({
+        "step": step,
+        "eval/driving_score": s.driving_score,
+        "eval/driving_score_lo": s.driving_score_ci95[0],
+        "eval/driving_score_hi": s.driving_score_ci95[1],
+        "eval/route_completion": s.route_completion,
+        "eval/collision": s.collision_vehicle + s.collision_static,
+        "eval/off_road": s.off_road,
+        "eval/route_deviation": s.route_deviation,
+        "eval/timeout": s.timeout,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn result(rc: f64, wrong_lane: f64, comfort: f64, collision: bool, off_road: bool, deviation: bool) -> RouteResult {
+        RouteResult {
+            route: 0,
+            kind: "bend".into(),
+            night: false,
+            route_completion: rc,
+            collision_vehicle: collision,
+            collision_static: false,
+            off_road,
+            timeout: false,
+            completed: false,
+            penalty: 1.0,
+            driving_score: 0.0,
+            driving_score_b2d: 0.0,
+            route_deviation: deviation,
+            at_fault_collision: collision,
+            wrong_lane_count: 0,
+            wrong_lane_fraction: wrong_lane,
+            driven_s: 5.0,
+            comfort,
+            jerk_rms_mps3: 0.0,
+            mean_speed_mps: 5.0,
+            frames: Vec::new(),
+        }
+    }
+
+    /// A hand-built rollout's return is the formula with the config's weights.
+    #[test]
+    fn the_return_of_a_hand_built_rollout_is_the_formula() {
+        let w = GrpoConfig::default().return_weights();
+        let r = result(0.8, 0.1, 0.9, true, false, false);
+        let expected = w.progress * 0.8 - w.wrong_lane * 0.1 + w.comfort * 0.9 - w.collision;
+        assert!((rollout_return(&r, &w) - expected).abs() < 1e-12);
+        // Every infraction costs its own penalty; an undefined comfort counts 0.
+        let r = result(0.5, 0.0, f64::NAN, false, true, true);
+        let expected = w.progress * 0.5 - w.off_road - w.deviation;
+        assert!((rollout_return(&r, &w) - expected).abs() < 1e-12);
+        // A clean full drive beats a crash at the same completion.
+        assert!(
+            rollout_return(&result(1.0, 0.0, 1.0, false, false, false), &w)
+                > rollout_return(&result(1.0, 0.0, 1.0, true, false, false), &w)
+        );
+    }
+}

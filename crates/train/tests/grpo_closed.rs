@@ -1,0 +1,107 @@
+//! Closed-loop Flow-GRPO on the `debug` preset: the ratio at θ_old, advantages centred per
+//! route group, exact resume, and training routes apart from the validation and test routes.
+
+use pidrive_eval::closed_loop::{DriveConfig, RouteSplit, benchmark_routes};
+use pidrive_train::checkpoint::latest;
+use pidrive_train::grpo::{GrpoConfig, train};
+use std::collections::HashSet;
+use std::path::Path;
+
+mod common;
+use common::fixture;
+
+fn config(init: &Path, extra: &[&str]) -> GrpoConfig {
+    let mut sets: Vec<String> = [
+        format!("init=\"{}\"", init.display()),
+        "mode=\"closed_loop\"".into(),
+        "steps=4".into(),
+        "group_size=3".into(),
+        "routes_per_step=2".into(),
+        "cl_route_pool=4".into(),
+        "cl_rate_hz=2.0".into(),
+        "cl_duration_s=4.0".into(),
+        "cl_exploration_sigma=1.0".into(),
+        "decisions_per_update=6".into(),
+        "flow_draws=1".into(),
+        "cl_val_routes=2".into(),
+        "eval_every=2".into(),
+        "save_every=1".into(),
+        "lr=1e-3".into(),
+    ]
+    .into();
+    sets.extend(extra.iter().map(|s| s.to_string()));
+    GrpoConfig::resolve(None, &sets).unwrap()
+}
+
+fn metric_rows(run: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+#[test]
+fn at_the_old_policy_the_ratio_is_one_and_advantages_are_centred_per_route() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (_, bc) = fixture(tmp.path());
+    let cfg = config(&bc, &["epochs=1", "steps=1"]);
+    let run = tmp.path().join("grpo");
+    train(&cfg, &run, false, None, false).unwrap();
+    let rows = metric_rows(&run);
+    let step = rows.iter().find(|r| r.get("reward/total").is_some()).expect("a step line");
+    assert!(step["cl/decisions_trained"].as_f64().unwrap() > 0.0, "no decision had an advantage: {step}");
+    // One epoch: the only ratio is θ_old's own, exactly 1 (log ratio 0).
+    assert_eq!(step["grpo/max_abs_log_ratio"].as_f64(), Some(0.0), "{step}");
+    assert!(step["cl/adv_group_mean_max"].as_f64().unwrap() < 1e-9, "{step}");
+    for k in ["cl/driving_score", "cl/route_completion", "cl/collision", "reward/group_std", "grpo/kl", "train/lr"] {
+        assert!(step[k].as_f64().is_some_and(f64::is_finite), "{k} missing in {step}");
+    }
+    // The validation routes are driven before the first step.
+    assert!(rows[0]["eval/driving_score"].as_f64().is_some(), "{}", rows[0]);
+}
+
+#[test]
+fn two_closed_loop_steps_then_resume_to_four_equals_four_straight() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (_, bc) = fixture(tmp.path());
+    let cfg = config(&bc, &[]);
+    let (straight, split) = (tmp.path().join("straight"), tmp.path().join("split"));
+    let a = train(&cfg, &straight, false, None, false).unwrap();
+    assert_eq!(train(&cfg, &split, false, Some(2), false).unwrap().steps, 2);
+    let b = train(&cfg, &split, true, None, false).unwrap();
+    assert_eq!((a.steps, b.steps), (4, 4));
+    let weights = |run: &Path| std::fs::read(latest(run).unwrap().unwrap().join("model.safetensors")).unwrap();
+    assert!(weights(&straight) == weights(&split), "resumed weights differ from the straight run's");
+    assert_eq!(a.final_reward, b.final_reward);
+    let evals: Vec<u64> = metric_rows(&split)
+        .iter()
+        .filter(|r| r.get("eval/driving_score").is_some())
+        .map(|r| r["step"].as_u64().unwrap())
+        .collect();
+    assert_eq!(evals, vec![0, 2, 4]);
+    assert!(a.best_step.is_some());
+}
+
+#[test]
+fn training_route_seeds_never_coincide_with_validation_or_test_seeds() {
+    let seeds = |split: RouteSplit, seed: u64| -> HashSet<u64> {
+        benchmark_routes(&DriveConfig { routes: 120, split, seed, ..DriveConfig::default() })
+            .iter()
+            .map(|r| r.seed)
+            .collect()
+    };
+    for seed in [0, 1, 7] {
+        let cfg = GrpoConfig { seed, cl_route_pool: 120, ..GrpoConfig::default() };
+        let train: HashSet<u64> = cfg.training_routes().iter().map(|r| r.seed).collect();
+        assert_eq!(train.len(), 120);
+        for other in [0, 1, 7] {
+            for split in [RouteSplit::Val, RouteSplit::Test] {
+                assert!(
+                    train.is_disjoint(&seeds(split, other)),
+                    "GRPO seed {seed}: a {split:?} route (seed {other}) is a training route"
+                );
+            }
+        }
+    }
+}
