@@ -323,7 +323,11 @@ fn train_cmd(command: TrainCommand) -> Result<()> {
             all.extend(sets);
             let cfg = pidrive_train::grpo::GrpoConfig::resolve(config.as_deref(), &all).map_err(anyhow::Error::msg)?;
             let summary = pidrive_train::grpo::train(&cfg, &out, resume, None, true)?;
-            grpo_figures(&out)?;
+            if cfg.closed_loop() {
+                grpo_closed_loop_figures(&out)?
+            } else {
+                grpo_figures(&out)?
+            };
             serde_json::to_string_pretty(&summary)?
         }
         TrainCommand::Dagger { init, data, run: RunArgs { config, sets, out, resume } } => {
@@ -373,11 +377,14 @@ fn train_cmd(command: TrainCommand) -> Result<()> {
     Ok(())
 }
 
-/// `pidrive plot`: a run's figures, by what its metrics hold (GRPO, DPO, or a loss curve).
+/// `pidrive plot`: a run's figures, by what its metrics hold (closed-loop or open-loop GRPO,
+/// DPO, or a loss curve).
 fn plot(run: &std::path::Path) -> Result<()> {
     let metrics = std::fs::read_to_string(run.join("metrics.jsonl"))
         .with_context(|| format!("{}/metrics.jsonl", run.display()))?;
-    let written = if metrics.contains("\"reward/total\"") {
+    let written = if metrics.contains("\"cl/driving_score\"") {
+        grpo_closed_loop_figures(run)?
+    } else if metrics.contains("\"reward/total\"") {
         grpo_figures(run)?
     } else if metrics.contains("\"dpo/margin\"") || metrics.contains("\"judge/pairs\"") {
         dpo_figures(run)?
