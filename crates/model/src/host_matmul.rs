@@ -53,6 +53,7 @@ impl Mat {
 /// `lhs`, `rhs` address live f32 buffers holding the `m × k` and `k × n` matrices their
 /// strides describe, and `dst` is valid for writes of the `m × n` matrix (it is only written),
 /// which no other thread touches meanwhile.
+#[allow(clippy::too_many_arguments)] // gemm's own shape: sizes, destination, operands, scale
 pub(crate) unsafe fn sgemm(m: usize, n: usize, k: usize, dst: *mut f32, dst_rs: isize, lhs: Mat, rhs: Mat, beta: f32) {
     // SAFETY: the caller's contract.
     unsafe { sgemm_into(m, n, k, dst, dst_rs, lhs, rhs, beta, false) }
