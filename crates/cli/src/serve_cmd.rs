@@ -77,6 +77,9 @@ pub struct LimitArgs {
     /// Largest request message, MiB (bigger ones get an error frame and a close).
     #[arg(long, default_value_t = 32.0)]
     pub max_message_mb: f64,
+    /// Seconds a client may stay silent between requests before it is closed (its slot freed).
+    #[arg(long, default_value_t = 60.0)]
+    pub idle_timeout_s: f64,
 }
 
 impl LimitArgs {
@@ -90,6 +93,10 @@ impl LimitArgs {
                 Range { lo: 0.0, lo_open: true, hi: 4096.0, hi_open: false }
                     .check("--max-message-mb", self.max_message_mb)
             })
+            .and_then(|_| {
+                Range { lo: 0.0, lo_open: true, hi: 86_400.0, hi_open: false }
+                    .check("--idle-timeout-s", self.idle_timeout_s)
+            })
             .map_err(anyhow::Error::msg)?;
         Ok(ServeConfig {
             api_key,
@@ -100,6 +107,7 @@ impl LimitArgs {
                 max_batch: self.max_batch,
                 batch_wait: Duration::from_secs_f64(self.batch_wait_ms / 1e3),
             },
+            idle_timeout: Duration::from_secs_f64(self.idle_timeout_s),
             log,
         })
     }

@@ -58,6 +58,8 @@ pub enum NdArrayError {
     Field(&'static str),
     #[error("unsupported dtype {0:?} (supported: <f4 <f8 |u1 <i4 <i8 |b1)")]
     DType(String),
+    #[error("ndarray shape {0:?} has more elements than this machine can address")]
+    Overflow(Vec<usize>),
     #[error("ndarray of shape {shape:?} and dtype {dtype} needs {need} bytes, got {got}")]
     Size { shape: Vec<usize>, dtype: &'static str, need: usize, got: usize },
 }
@@ -124,7 +126,11 @@ impl NdArray {
                 .ok_or(NdArrayError::Field("shape"))?,
             _ => return Err(NdArrayError::Field("shape")),
         };
-        let need = shape.iter().product::<usize>() * dtype.item_size();
+        // Checked: a shape such as 2³² × 2³² × 3 must be an error, not a wrapped product.
+        let need = shape
+            .iter()
+            .try_fold(dtype.item_size(), |n, &d| n.checked_mul(d))
+            .ok_or_else(|| NdArrayError::Overflow(shape.clone()))?;
         if need != data.len() {
             return Err(NdArrayError::Size { shape, dtype: dtype.numpy_str(), need, got: data.len() });
         }

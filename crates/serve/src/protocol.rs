@@ -52,6 +52,8 @@ pub enum RequestError {
     StateShape(Vec<usize>),
     #[error("`observation/state` field {field} is not finite ({value})")]
     StateNotFinite { field: &'static str, value: f32 },
+    #[error("`observation/state` field {field} = {value:e} is outside the physically possible [{lo}, {hi}]")]
+    StateOutOfRange { field: &'static str, value: f32, lo: f32, hi: f32 },
     #[error("`prompt` must be a string (the navigation command), got {0}")]
     PromptType(&'static str),
     #[error("unknown command {0:?} in `prompt`; expected one of: {list}", list = command_list())]
@@ -59,6 +61,12 @@ pub enum RequestError {
     #[error("`noise_seed` must be a non-negative integer, got {0}")]
     NoiseSeed(String),
 }
+
+/// What a car can physically report, per `EgoState::FIELDS` entry: speed (m/s; a little
+/// reversing), acceleration (m/s², ±2 g), curvature (1/m: a 1 m radius), yaw rate (rad/s). The
+/// data sets' rows are checked against the same speed range (`pidrive_data`); a state outside
+/// these is a sensor or client bug, and the model's answer to it would mean nothing.
+pub const STATE_RANGES: [(f32, f32); 4] = [(-1.0, 70.0), (-20.0, 20.0), (-1.0, 1.0), (-5.0, 5.0)];
 
 fn command_list() -> String {
     Command::ALL.iter().map(|c| format!("{:?}", c.as_str())).collect::<Vec<_>>().join(", ")
@@ -111,9 +119,12 @@ pub fn parse_request(bytes: &[u8], image_size: usize) -> Result<InferRequest, Re
         return Err(RequestError::StateShape(state.shape));
     }
     let values = state.to_f32().expect("f32");
-    for (field, &value) in EgoState::FIELDS.iter().zip(&values) {
+    for ((field, &value), (lo, hi)) in EgoState::FIELDS.iter().zip(&values).zip(STATE_RANGES) {
         if !value.is_finite() {
             return Err(RequestError::StateNotFinite { field, value });
+        }
+        if !(lo..=hi).contains(&value) {
+            return Err(RequestError::StateOutOfRange { field, value, lo, hi });
         }
     }
     let state = EgoState::from_array([values[0] as f64, values[1] as f64, values[2] as f64, values[3] as f64]);
@@ -294,6 +305,19 @@ mod tests {
         assert!(err(request(image(4, 4), f64_state, "drive".into())).to_string().contains("float32"));
         assert_eq!(err(request(image(4, 4), state([0.0; 4]), Value::from(3))), RequestError::PromptType("an integer"));
         assert!(matches!(err(vec![0x85, 0xa1]), RequestError::NotMsgpack(_)));
+        // Finite but impossible states are refused, naming the field and the range.
+        for (bad, field) in [
+            ([1e20, 0.0, 0.0, 0.0], "speed_mps"),
+            ([-50.0, 0.0, 0.0, 0.0], "speed_mps"),
+            ([5.0, 0.0, 3.0, 0.0], "curvature_per_m"),
+        ] {
+            let msg = err(request(image(4, 4), state(bad), "drive".into())).to_string();
+            assert!(msg.contains(field) && msg.contains("physically possible"), "{msg}");
+        }
+        // A shape whose byte count overflows is an error, not a panic or a wrapped size.
+        let huge = NdArray { dtype: DType::U8, shape: vec![1 << 32, 1 << 32, 3], data: Vec::new() };
+        let msg = err(request(huge, good_state.clone(), "drive".into())).to_string();
+        assert!(msg.contains("more elements than this machine can address"), "{msg}");
         assert_eq!(err(to_bytes(&Value::from(1))), RequestError::NotAMap("an integer"));
     }
 }

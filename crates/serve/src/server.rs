@@ -46,6 +46,9 @@ pub struct ServeConfig {
     pub max_clients: usize,
     pub queue_capacity: usize,
     pub batch: BatchConfig,
+    /// A websocket client that sends nothing for this long (between requests) is closed and
+    /// its slot freed.
+    pub idle_timeout: Duration,
     /// Log connections to stderr.
     pub log: bool,
 }
@@ -58,6 +61,7 @@ impl Default for ServeConfig {
             max_clients: 64,
             queue_capacity: 32,
             batch: BatchConfig { max_batch: 16, batch_wait: Duration::ZERO },
+            idle_timeout: Duration::from_secs(60),
             log: true,
         }
     }
@@ -174,7 +178,11 @@ fn key_matches(authorization: Option<&str>, key: &str) -> bool {
         return false;
     };
     let (a, b) = (presented.as_bytes(), key.as_bytes());
-    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+    // Every byte of our key is compared whatever the presented length (a missing byte compares
+    // as 0 and the lengths' difference joins the result): no early return that times the length.
+    let diff =
+        b.iter().enumerate().fold(a.len() ^ b.len(), |acc, (i, y)| acc | (a.get(i).copied().unwrap_or(0) ^ y) as usize);
+    diff == 0
 }
 
 async fn handle_connection(mut stream: TcpStream, shared: &Shared) -> io::Result<()> {
@@ -268,6 +276,12 @@ async fn read_failed(ws: &mut Ws, e: WsError) {
     let _ = ws.close(Some(CloseFrame { code: CloseCode::Size, reason: "message too large".into() })).await;
 }
 
+/// Closes a connection that sent nothing for `idle` (its slot is freed when the session ends).
+async fn close_idle(ws: &mut Ws, idle: Duration) {
+    let reason = format!("idle for {:.0} s", idle.as_secs_f64());
+    let _ = ws.close(Some(CloseFrame { code: CloseCode::Policy, reason: reason.into() })).await;
+}
+
 async fn session(mut ws: Ws, shared: &Shared) {
     if ws.send(Message::binary(shared.metadata.clone())).await.is_err() {
         return;
@@ -277,10 +291,11 @@ async fn session(mut ws: Ws, shared: &Shared) {
     loop {
         let msg = match buffered.take() {
             Some(m) => m,
-            None => match ws.next().await {
-                None => return,
-                Some(Ok(m)) => m,
-                Some(Err(e)) => return read_failed(&mut ws, e).await,
+            None => match tokio::time::timeout(shared.cfg.idle_timeout, ws.next()).await {
+                Err(_) => return close_idle(&mut ws, shared.cfg.idle_timeout).await,
+                Ok(None) => return,
+                Ok(Some(Ok(m))) => m,
+                Ok(Some(Err(e))) => return read_failed(&mut ws, e).await,
             },
         };
         let received = Instant::now();
@@ -416,6 +431,8 @@ mod tests {
         assert!(!key_matches(Some("Bearer s3cret"), "s3cret"));
         assert!(!key_matches(Some("Api-Key"), "s3cret"));
         assert!(!key_matches(None, "s3cret"));
+        assert!(!key_matches(Some("Api-Key s3cret2"), "s3cret"), "a longer key with our key as its prefix");
+        assert!(!key_matches(Some("Api-Key "), "s3cret"));
     }
 
     #[test]

@@ -116,6 +116,17 @@ async fn clients_beyond_the_limit_are_refused_with_503() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_silent_client_is_closed_after_the_idle_timeout_and_its_slot_freed() {
+    let cfg = ServeConfig { max_clients: 1, idle_timeout: Duration::from_millis(300), ..Default::default() };
+    let (url, _) = start(cfg, Duration::ZERO).await;
+    let _silent = Client::connect(&url, None).await.unwrap();
+    assert!(Client::connect(&url, None).await.is_err(), "the only slot is taken");
+    tokio::time::sleep(Duration::from_millis(800)).await;
+    let mut c = Client::connect(&url, None).await.expect("the silent client's slot was freed");
+    assert!(matches!(c.send_raw(request("drive")).await.unwrap(), Reply::Ok(_)));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn text_frames_and_garbage_get_error_frames_on_an_open_connection() {
     let (url, _) = start(ServeConfig::default(), Duration::ZERO).await;
     let mut c = Client::connect(&url, None).await.unwrap();
