@@ -449,7 +449,8 @@ pub fn drive_observed(
 }
 
 /// One decision of a policy driver: the route's position in the driven list, the tick, what the
-/// policy saw (camera frame, state, command) and the chunk it chose (physical units).
+/// policy saw (camera frame, state, command) and the chunk it chose (physical units). Under
+/// `Driver::Mixed` an interval the expert drives still has its (unexecuted) decision.
 pub struct Decision<'a> {
     pub route_pos: usize,
     pub tick: usize,
