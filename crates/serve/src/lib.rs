@@ -2,6 +2,7 @@
 //! `openpi_client.websocket_client_policy.WebsocketClientPolicy` drives a π-Drive policy.
 //!
 //! - `msgpack_numpy`: openpi-client's `__ndarray__` encoding of numpy arrays.
+//! - `msgpack_limits`: a request's value count, nesting and lengths checked on its raw bytes.
 //! - `protocol`: request keys and validation, the reply and the metadata map.
 //! - `engine`: `Engine` (a batched policy) and `PolicyEngine` (π0.5 on burn), per-request noise.
 //! - `worker`: the one thread that owns the model; batching, panic isolation.
@@ -9,6 +10,7 @@
 //! - `client`: a Rust client of the same protocol (benchmark, tests).
 pub mod client;
 pub mod engine;
+pub mod msgpack_limits;
 pub mod msgpack_numpy;
 pub mod protocol;
 pub mod server;

@@ -33,6 +33,8 @@ pub struct InferRequest {
 pub enum RequestError {
     #[error("the request is not valid msgpack: {0}")]
     NotMsgpack(String),
+    #[error("the request is not valid msgpack within the server's limits (checked before decoding): {0}")]
+    Structure(String),
     #[error("the request must be a msgpack map of observations, got {0}")]
     NotAMap(&'static str),
     #[error("missing key `{0}` (a request holds `observation/image`, `observation/state` and `prompt`)")]
@@ -94,6 +96,7 @@ fn get<'a>(map: &'a [(Value, Value)], key: &str) -> Option<&'a Value> {
 
 /// Decodes and validates one request; the image is resized to `image_size` (bilinear).
 pub fn parse_request(bytes: &[u8], image_size: usize) -> Result<InferRequest, RequestError> {
+    crate::msgpack_limits::check_structure(bytes).map_err(RequestError::Structure)?;
     let value = rmpv::decode::read_value(&mut &bytes[..]).map_err(|e| RequestError::NotMsgpack(e.to_string()))?;
     let Value::Map(map) = &value else { return Err(RequestError::NotAMap(kind(&value))) };
     let array = |key: &'static str| -> Result<NdArray, RequestError> {
@@ -304,7 +307,7 @@ mod tests {
         let f64_state = NdArray { dtype: DType::F64, shape: vec![4], data: vec![0; 32] };
         assert!(err(request(image(4, 4), f64_state, "drive".into())).to_string().contains("float32"));
         assert_eq!(err(request(image(4, 4), state([0.0; 4]), Value::from(3))), RequestError::PromptType("an integer"));
-        assert!(matches!(err(vec![0x85, 0xa1]), RequestError::NotMsgpack(_)));
+        assert!(matches!(err(vec![0x85, 0xa1]), RequestError::Structure(_)));
         // Finite but impossible states are refused, naming the field and the range.
         for (bad, field) in [
             ([1e20, 0.0, 0.0, 0.0], "speed_mps"),
