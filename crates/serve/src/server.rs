@@ -33,7 +33,7 @@ use tokio::net::{TcpListener, TcpStream};
 use tokio::sync::{Semaphore, mpsc};
 use tokio_tungstenite::WebSocketStream;
 use tokio_tungstenite::tungstenite::Message;
-use tokio_tungstenite::tungstenite::error::{CapacityError, Error as WsError};
+use tokio_tungstenite::tungstenite::error::{CapacityError, Error as WsError, ProtocolError};
 use tokio_tungstenite::tungstenite::protocol::frame::coding::CloseCode;
 use tokio_tungstenite::tungstenite::protocol::{CloseFrame, WebSocketConfig};
 
@@ -276,6 +276,32 @@ async fn read_failed(ws: &mut Ws, e: WsError) {
     let _ = ws.close(Some(CloseFrame { code: CloseCode::Size, reason: "message too large".into() })).await;
 }
 
+/// `frame` (binary or text) as one unmasked server frame (RFC 6455 §5.2) written straight to
+/// the socket, then the socket's shutdown.
+async fn write_raw_frame(stream: &mut Rewind, frame: &Message) -> io::Result<()> {
+    let (opcode, payload): (u8, &[u8]) = match frame {
+        Message::Binary(b) => (0x2, b),
+        Message::Text(t) => (0x1, t.as_bytes()),
+        _ => return Ok(()),
+    };
+    let n = payload.len();
+    let mut head = vec![0x80 | opcode];
+    match n {
+        0..=125 => head.push(n as u8),
+        126..=0xffff => {
+            head.push(126);
+            head.extend_from_slice(&(n as u16).to_be_bytes());
+        }
+        _ => {
+            head.push(127);
+            head.extend_from_slice(&(n as u64).to_be_bytes());
+        }
+    }
+    stream.write_all(&head).await?;
+    stream.write_all(payload).await?;
+    stream.shutdown().await
+}
+
 /// Closes a connection that sent nothing for `idle` (its slot is freed when the session ends).
 async fn close_idle(ws: &mut Ws, idle: Duration) {
     let reason = format!("idle for {:.0} s", idle.as_secs_f64());
@@ -288,6 +314,7 @@ async fn session(mut ws: Ws, shared: &Shared) {
     }
     let mut prev_total_ms = None;
     let mut buffered: Option<Message> = None;
+    let mut read_closed = false;
     loop {
         let msg = match buffered.take() {
             Some(m) => m,
@@ -317,8 +344,14 @@ async fn session(mut ws: Ws, shared: &Shared) {
                 let result = loop {
                     tokio::select! {
                         r = &mut rx => break r,
-                        m = ws.next(), if buffered.is_none() => match m {
-                            None | Some(Ok(Message::Close(_))) => return,
+                        m = ws.next(), if buffered.is_none() && !read_closed => match m {
+                            // A half-closed socket (the client shut its sending side; tungstenite
+                            // reads the EOF as a reset): answer the request in flight, then end
+                            // the session.
+                            None | Some(Err(WsError::Protocol(ProtocolError::ResetWithoutClosingHandshake))) => {
+                                read_closed = true
+                            }
+                            Some(Ok(Message::Close(_))) => return,
                             Some(Ok(m @ (Message::Binary(_) | Message::Text(_)))) => buffered = Some(m),
                             Some(Ok(_)) => {}
                             Some(Err(e)) => return read_failed(&mut ws, e).await,
@@ -353,6 +386,12 @@ async fn session(mut ws: Ws, shared: &Shared) {
             Ok(bytes) => Message::binary(bytes),
             Err(text) => Message::text(text),
         };
+        if read_closed {
+            // tungstenite will not write after its reader met the EOF: the reply goes out as
+            // one raw frame on the socket, whose sending side is still open.
+            let _ = write_raw_frame(ws.get_mut(), &frame).await;
+            return;
+        }
         if ws.send(frame).await.is_err() {
             return;
         }

@@ -127,6 +127,23 @@ async fn a_silent_client_is_closed_after_the_idle_timeout_and_its_slot_freed() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_client_that_half_closes_after_its_request_still_gets_the_reply() {
+    use futures_util::{SinkExt, StreamExt};
+    use tokio::io::AsyncWriteExt;
+    use tokio_tungstenite::tungstenite::Message;
+    let (url, _) = start(ServeConfig::default(), Duration::from_millis(100)).await;
+    let (mut ws, _) = tokio_tungstenite::connect_async(url.as_str()).await.unwrap();
+    assert!(matches!(ws.next().await, Some(Ok(Message::Binary(_)))), "no metadata frame");
+    ws.send(Message::binary(request("drive"))).await.unwrap();
+    match ws.get_mut() {
+        tokio_tungstenite::MaybeTlsStream::Plain(tcp) => tcp.shutdown().await.unwrap(),
+        _ => unreachable!("a ws:// connection is plain TCP"),
+    }
+    let reply = tokio::time::timeout(Duration::from_secs(5), ws.next()).await.expect("a reply within 5 s");
+    assert!(matches!(reply, Some(Ok(Message::Binary(_)))), "{reply:?}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn text_frames_and_garbage_get_error_frames_on_an_open_connection() {
     let (url, _) = start(ServeConfig::default(), Duration::ZERO).await;
     let mut c = Client::connect(&url, None).await.unwrap();
