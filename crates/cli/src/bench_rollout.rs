@@ -4,7 +4,7 @@
 //! expert labelling every `label_every`-th visited state on a copy of the world).
 
 use crate::serve_cmd::ModelSource;
-use anyhow::{Context, Result};
+use anyhow::Result;
 use clap::Args;
 use pidrive_eval::closed_loop::{DriveConfig, DriveTiming, Driver, RouteSplit, Visit, benchmark_routes};
 use std::time::Instant;
@@ -79,7 +79,7 @@ pub fn run(args: &RolloutBenchArgs) -> Result<()> {
     Ok(())
 }
 
-/// DAgger's collection on `routes`: the β = 0.5 mixture drives, the expert labels.
+/// DAgger's collection on `routes`: the β = 0.5 mixture drives, the expert labels as DAgger does.
 fn dagger_collection(
     policy: &pidrive_model::policy::Policy,
     routes: &[pidrive_eval::closed_loop::Route],
@@ -88,8 +88,7 @@ fn dagger_collection(
     device: &burn::prelude::Device,
     preset: &str,
 ) -> Result<serde_json::Value> {
-    let size = policy.model.cfg.vision.image_size as u32;
-    let synth = pidrive_sim::SynthConfig { camera: pidrive_sim::Camera::new(size, size, 70.0), ..Default::default() };
+    let synth = pidrive_train::dagger::label_config(policy.model.cfg.vision.image_size);
     let (mut label_s, mut labelled, mut visited) = (0.0, 0usize, 0usize);
     let mut observe = |v: Visit| -> Result<()> {
         if !v.tick.is_multiple_of(label_every) {
@@ -98,17 +97,7 @@ fn dagger_collection(
         visited += 1;
         let t = Instant::now();
         let id = format!("bench-route{:03}-t{:03}", v.route.index, v.tick);
-        let label = pidrive_sim::episode::label_state(
-            v.route.seed,
-            &v.route.scenario,
-            v.world,
-            v.expert,
-            v.poses,
-            &id,
-            "train",
-            &synth,
-        )
-        .with_context(|| format!("labelling {id}"))?;
+        let label = pidrive_train::dagger::label_visit(&v, &id, &synth)?;
         label_s += t.elapsed().as_secs_f64();
         labelled += label.is_some() as usize;
         Ok(())

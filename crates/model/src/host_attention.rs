@@ -13,6 +13,7 @@
 //! `dK = dSᵀ·Q`, the query heads of a kv group accumulating into its dK and dV.
 
 use crate::host_matmul::{Mat, host_primitive, layout, sgemm, written};
+use crate::kernels::attention_rows;
 use burn::prelude::*;
 use burn_flex::FlexTensor;
 use rayon::prelude::*;
@@ -36,26 +37,29 @@ pub fn attention(
     if bias.is_some() && bp.is_none() {
         return None;
     }
-    let [b, nh, sq, dh] = q.dims();
-    let [_, nkv, sk, _] = k.dims();
-    let bias_values = bp.as_ref().map(|p| &p.storage::<f32>()[..b * sq * sk]);
-    let shape = Shape { nh, rep: nh / nkv, sq, sk, dh };
+    let ([b, nh, sq, dh], [_, nkv, sk, _]) = (q.dims(), k.dims());
+    let d = Dims { b, nh, nkv, sq, sk, dh };
+    let bias_values = bp.as_ref().map_or(&[][..], |p| &p.storage::<f32>()[..b * sq * sk]);
+    let layouts = (layout(&qp), layout(&kp), layout(&vp));
     let out = written(b * sq * nh * dh, |out| {
         (0..b * nh).into_par_iter().for_each(|task| {
             let (bi, h) = (task / nh, task % nh);
-            let bias = bias_values.map(|all| &all[bi * sq * sk..(bi + 1) * sq * sk]);
+            let bias =
+                if bias_values.is_empty() { bias_values } else { &bias_values[bi * sq * sk..(bi + 1) * sq * sk] };
             // SAFETY: q, k, v are borrowed for the call; task (bi, h) writes only its own
             // `[Sq, Dh]` slots of the `[B, Sq, Nh, Dh]` output, which no other task touches.
-            unsafe { attend_head(&shape, (layout(&qp), layout(&kp), layout(&vp)), bias, scale, out, bi, h) }
+            unsafe { attend_head(&d, &layouts, bias, scale, out, (bi, h), None) }
         })
     });
     Some(Tensor::<4>::from_data(TensorData::new(out, [b, sq, nh, dh]), &q.device()).swap_dims(1, 2))
 }
 
 /// Sizes of one attention call.
-struct Shape {
+#[derive(Clone, Copy, Debug)]
+struct Dims {
+    b: usize,
     nh: usize,
-    rep: usize,
+    nkv: usize,
     sq: usize,
     sk: usize,
     dh: usize,
@@ -63,33 +67,9 @@ struct Shape {
 
 type Strided = (usize, Vec<isize>);
 
-/// One (batch row, query head) pair of [`attention`]: scores, softmax, then the values.
-///
-/// # Safety
-/// The addresses and strides describe live q/k/v buffers of `shape`, and `out` is valid for
-/// writes of the whole `[B, Sq, Nh, Dh]` output, of which this call writes row `bi`, head `h`.
-unsafe fn attend_head(
-    shape: &Shape,
-    (q, k, v): (Strided, Strided, Strided),
-    bias: Option<&[f32]>,
-    scale: f32,
-    out: usize,
-    bi: usize,
-    h: usize,
-) {
-    let Shape { rep, sq, sk, .. } = *shape;
-    let g = h / rep;
-    let head = |(addr, s): &Strided, head: usize| {
-        let base = Mat { at: *addr, rs: s[2], cs: s[3] };
-        let delta = bi as isize * s[0] + head as isize * s[1];
-        Mat { at: (base.at as isize + 4 * delta) as usize, ..base }
-    };
-    let (qm, km, vm) = (head(&q, h), head(&k, g), head(&v, g));
-    SCORES.with_borrow_mut(|scores| {
-        scores.resize(sq * sk, 0.0);
-        // SAFETY: the caller's contract; `scores` is this thread's own buffer.
-        unsafe { scores_softmax_values(shape, (qm, km, vm), bias, scale, scores, out, bi, h) }
-    })
+/// Head `head` of batch row `bi` of a `[B, N, S, Dh]` tensor (its rows S, columns Dh).
+fn head((addr, s): &Strided, bi: usize, head: usize) -> Mat {
+    Mat { at: (*addr as isize + 4 * (bi as isize * s[0] + head as isize * s[1])) as usize, rs: s[2], cs: s[3] }
 }
 
 thread_local! {
@@ -98,45 +78,48 @@ thread_local! {
     static SCORES: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
-/// [`attend_head`]'s work on one head's q and its group's k, v, with `scores` as scratch.
+/// One (batch row `bi`, query head `h`) pair of the forward: scores, mask and softmax (`bias`
+/// this row's `[Sq, Sk]` block, empty without a mask), then the values, written as head h of
+/// row bi of the `[B, Sq, Nh, Dh]` output at `out`. With `stats` the softmax also keeps each
+/// row's maximum and 1/Σ there (the autodiff op's backward reads them).
 ///
 /// # Safety
-/// As [`attend_head`]; `scores` holds `Sq·Sk` elements.
-#[allow(clippy::too_many_arguments)]
-unsafe fn scores_softmax_values(
-    shape: &Shape,
-    (qm, km, vm): (Mat, Mat, Mat),
-    bias: Option<&[f32]>,
+/// The addresses and strides describe live q/k/v buffers of `d`, and `out` is valid for writes
+/// of the whole output, of which no other task writes head h of row bi.
+unsafe fn attend_head(
+    d: &Dims,
+    (q, k, v): &(Strided, Strided, Strided),
+    bias: &[f32],
     scale: f32,
-    scores: &mut [f32],
     out: usize,
-    bi: usize,
-    h: usize,
+    (bi, h): (usize, usize),
+    stats: Option<(&mut [f32], &mut [f32])>,
 ) {
-    let Shape { nh, sq, sk, dh, .. } = *shape;
-    let probs = Mat { at: scores.as_ptr() as usize, rs: sk as isize, cs: 1 };
-    // SAFETY: the caller's contract.
-    unsafe {
-        match bias {
-            Some(bias) => {
-                sgemm(sq, sk, dh, scores.as_mut_ptr(), sk as isize, qm, km.transposed(), 1.0);
-                crate::kernels::masked_softmax_block(scores, bias, sk, scale);
+    let g = h / (d.nh / d.nkv);
+    let (qm, km, vm) = (head(q, bi, h), head(k, bi, g), head(v, bi, g));
+    let dst = (out as *mut f32).wrapping_add((bi * d.sq * d.nh + h) * d.dh);
+    SCORES.with_borrow_mut(|p| {
+        p.resize(d.sq * d.sk, 0.0);
+        let pm = Mat { at: p.as_ptr() as usize, rs: d.sk as isize, cs: 1 };
+        // SAFETY: the caller's contract; `p` is this thread's own buffer of Sq·Sk values.
+        unsafe {
+            // Without a mask or statistics the scale goes into the product (one pass fewer).
+            let beta = if bias.is_empty() && stats.is_none() { scale } else { 1.0 };
+            sgemm(d.sq, d.sk, d.dh, p.as_mut_ptr(), d.sk as isize, qm, km.transposed(), beta);
+            match stats {
+                Some((mx, iv)) => attention_rows::forward(p, bias, d.sk, scale, mx, iv),
+                None if bias.is_empty() => crate::kernels::softmax_block(p, d.sk),
+                None => crate::kernels::masked_softmax_block(p, bias, d.sk, scale),
             }
-            None => {
-                sgemm(sq, sk, dh, scores.as_mut_ptr(), sk as isize, qm, km.transposed(), scale);
-                crate::kernels::softmax_block(scores, sk);
-            }
+            sgemm(d.sq, d.dh, d.sk, dst, (d.nh * d.dh) as isize, pm, vm, 1.0);
         }
-        let dst = (out as *mut f32).wrapping_add((bi * sq * nh + h) * dh);
-        sgemm(sq, dh, sk, dst, (nh * dh) as isize, probs, vm, 1.0);
-    }
+    })
 }
 
 /// Attention as a custom autodiff op on `Autodiff<Flex>` (the module docs give the passes).
 pub mod ad {
     use super::*;
     use crate::host_matmul::sgemm_into;
-    use crate::kernels::attention_rows;
     use burn::tensor::DType;
     use burn_autodiff::Autodiff;
     use burn_autodiff::checkpoint::base::Checkpointer;
@@ -147,17 +130,6 @@ pub mod ad {
     use std::sync::Arc;
 
     type Ad = Autodiff<Flex>;
-
-    /// Sizes of one call.
-    #[derive(Clone, Copy, Debug)]
-    struct Dims {
-        b: usize,
-        nh: usize,
-        nkv: usize,
-        sq: usize,
-        sk: usize,
-        dh: usize,
-    }
 
     /// What the backward pass reads: the inputs, the bias, each row's softmax maximum and 1/Σ
     /// (`[B, Nh, Sq]`).
@@ -193,11 +165,6 @@ pub mod ad {
                 }
             }
         }
-    }
-
-    /// Head `head` of batch row `bi` of a `[B, N, S, Dh]` tensor (its rows S, columns Dh).
-    fn head((addr, s): &(usize, Vec<isize>), bi: usize, head: usize) -> Mat {
-        Mat { at: (*addr as isize + 4 * (bi as isize * s[0] + head as isize * s[1])) as usize, rs: s[2], cs: s[3] }
     }
 
     /// Batch row `bi`'s block of the bias (empty without one).
@@ -256,23 +223,14 @@ pub mod ad {
         d: Dims,
         scale: f32,
     ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
-        let (ql, kl, vl) = (layout(q), layout(k), layout(v));
+        let layouts = (layout(q), layout(k), layout(v));
         let (mut max, mut inv) = (vec![0.0f32; d.b * d.nh * d.sq], vec![0.0f32; d.b * d.nh * d.sq]);
         let out = written(d.b * d.sq * d.nh * d.dh, |out| {
             max.par_chunks_mut(d.sq).zip(inv.par_chunks_mut(d.sq)).enumerate().for_each(|(task, (mx, iv))| {
                 let (bi, h) = (task / d.nh, task % d.nh);
-                let g = h / (d.nh / d.nkv);
-                let (qm, km, vm) = (head(&ql, bi, h), head(&kl, bi, g), head(&vl, bi, g));
-                let mut p = vec![0.0f32; d.sq * d.sk];
-                let pm = Mat { at: p.as_ptr() as usize, rs: d.sk as isize, cs: 1 };
-                let dst = (out as *mut f32).wrapping_add((bi * d.sq * d.nh + h) * d.dh);
                 // SAFETY: q, k, v are borrowed for the call and laid out as their strides say;
-                // `p` is this task's; the task writes only head h of row bi of the output.
-                unsafe {
-                    sgemm(d.sq, d.sk, d.dh, p.as_mut_ptr(), d.sk as isize, qm, km.transposed(), 1.0);
-                    attention_rows::forward(&mut p, bias_block(bias, d, bi), d.sk, scale, mx, iv);
-                    sgemm(d.sq, d.dh, d.sk, dst, (d.nh * d.dh) as isize, pm, vm, 1.0);
-                }
+                // the task writes only head h of row bi of the output.
+                unsafe { attend_head(&d, &layouts, bias_block(bias, d, bi), scale, out, (bi, h), Some((mx, iv))) }
             })
         });
         (out, max, inv)

@@ -45,6 +45,19 @@ use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+/// The synthesis settings of an expert label for a policy reading `image_size` px frames.
+pub fn label_config(image_size: usize) -> pidrive_sim::SynthConfig {
+    let size = image_size as u32;
+    pidrive_sim::SynthConfig { camera: pidrive_sim::Camera::new(size, size, 70.0), ..Default::default() }
+}
+
+/// The expert's label of a visited state (`pidrive_sim::episode::label_state` on a copy of its
+/// world), a sample `id` of the train split; `None` where the expert cannot drive on cleanly.
+pub fn label_visit(v: &Visit, id: &str, synth: &pidrive_sim::SynthConfig) -> Result<Option<Sample>> {
+    pidrive_sim::episode::label_state(v.route.seed, &v.route.scenario, v.world, v.expert, v.poses, id, "train", synth)
+        .with_context(|| format!("labelling {id}"))
+}
+
 /// Streams of `data::step_rng`.
 const BATCH_STREAM: u64 = 20;
 const AUGMENT_STREAM: u64 = 21;
@@ -339,9 +352,7 @@ impl Dagger {
         let drive = cfg.round_drive(round);
         let routes = benchmark_routes(&drive);
         let policy = self.policy();
-        let size = policy.model.cfg.vision.image_size as u32;
-        let synth =
-            pidrive_sim::SynthConfig { camera: pidrive_sim::Camera::new(size, size, 70.0), ..Default::default() };
+        let synth = label_config(policy.model.cfg.vision.image_size);
         let mut got = Collected::default();
         let mut observe = |v: Visit| -> Result<()> {
             if !v.tick.is_multiple_of(cfg.label_every) {
@@ -349,18 +360,7 @@ impl Dagger {
             }
             got.visited += 1;
             let id = format!("dagger-r{round:02}-route{:03}-t{:03}", v.route.index, v.tick);
-            let label = pidrive_sim::episode::label_state(
-                v.route.seed,
-                &v.route.scenario,
-                v.world,
-                v.expert,
-                v.poses,
-                &id,
-                "train",
-                &synth,
-            )
-            .with_context(|| format!("labelling {id}"))?;
-            match label {
+            match label_visit(&v, &id, &synth)? {
                 Some(s) => got.samples.push(s),
                 None => got.unlabelled += 1,
             }

@@ -462,7 +462,7 @@ impl GrpoTrainer {
     /// The rollouts' metrics: each reward term's mean, the within-group spread, the collision
     /// rate and the ADE to the recorded future.
     fn log_rollouts(&self, m: &mut StepMetrics, idx: &[usize], candidates: &[Candidate], rewards: &[f64]) {
-        let (g, s, n) = (self.cfg.group_size, idx.len(), candidates.len() as f64);
+        let (g, n) = (self.cfg.group_size, candidates.len() as f64);
         for (key, _) in candidates[0].terms.log_entries() {
             let mean = candidates
                 .iter()
@@ -471,15 +471,7 @@ impl GrpoTrainer {
                 / n;
             m.push(key, mean);
         }
-        let within_std = rewards
-            .chunks(g)
-            .map(|grp| {
-                let mu = grp.iter().sum::<f64>() / g as f64;
-                (grp.iter().map(|r| (r - mu).powi(2)).sum::<f64>() / g as f64).sqrt()
-            })
-            .sum::<f64>()
-            / s as f64;
-        m.push("reward/group_std", within_std);
+        m.push("reward/group_std", crate::rollout::mean_group_std(rewards, g));
         m.push("rollout/collision_rate", candidates.iter().filter(|c| c.terms.collision).count() as f64 / n);
         let ades: f64 = idx
             .iter()

@@ -223,15 +223,7 @@ fn log_rollouts(
     let n = results.len() as f64;
     let mean = |f: &dyn Fn(&RouteResult) -> f64| results.iter().map(f).sum::<f64>() / n;
     m.push("reward/total", returns.iter().sum::<f64>() / n);
-    let spread = returns
-        .chunks(g)
-        .map(|grp| {
-            let mu = grp.iter().sum::<f64>() / grp.len() as f64;
-            (grp.iter().map(|r| (r - mu).powi(2)).sum::<f64>() / grp.len() as f64).sqrt()
-        })
-        .sum::<f64>()
-        / (results.len() / g) as f64;
-    m.push("reward/group_std", spread);
+    m.push("reward/group_std", crate::rollout::mean_group_std(returns, g));
     m.push("cl/driving_score", mean(&|r| r.driving_score));
     m.push("cl/route_completion", mean(&|r| r.route_completion));
     m.push("cl/collision", mean(&|r| (r.collision_vehicle || r.collision_static) as u8 as f64));

@@ -134,6 +134,20 @@ pub fn group_advantages(rewards: &[f64], group: usize, eps: f64) -> Vec<f64> {
         .collect()
 }
 
+/// The mean over consecutive groups of `group` rewards of each group's population std: how much
+/// a group's candidates (or rollouts) differ, i.e. how much signal the advantages carry.
+pub fn mean_group_std(rewards: &[f64], group: usize) -> f64 {
+    let groups = rewards.chunks(group);
+    let n = groups.len().max(1) as f64;
+    groups
+        .map(|g| {
+            let mu = g.iter().sum::<f64>() / g.len() as f64;
+            (g.iter().map(|r| (r - mu).powi(2)).sum::<f64>() / g.len() as f64).sqrt()
+        })
+        .sum::<f64>()
+        / n
+}
+
 /// K flow draws (t, ε) per candidate, fixed for a whole update: old, new and reference policy
 /// are all evaluated on these. The draws are i.i.d., so a caller may read the `candidates · k`
 /// rows in either order: GRPO/DPO read them candidate-major, BC's extra draws

@@ -3,6 +3,7 @@
 
 #[allow(dead_code)]
 mod common;
+use common::metric_rows;
 
 use pidrive_core::geometry::Pose2;
 use pidrive_core::kinematics::HISTORY;
@@ -78,14 +79,6 @@ fn a_round_labels_the_states_the_policy_visited() {
         visited.len() as u64
     );
     assert!(run.join("best/model.safetensors").exists());
-}
-
-fn metric_rows(run: &Path) -> Vec<serde_json::Value> {
-    std::fs::read_to_string(run.join("metrics.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect()
 }
 
 /// The keys that do not measure wall time.

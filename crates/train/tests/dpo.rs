@@ -11,21 +11,13 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 
 mod common;
-use common::{fixture, post_sets};
+use common::{fixture, metric_rows, post_sets};
 
 fn config(data: &Path, init: &Path, extra: &[String]) -> DpoConfig {
     let mut sets = post_sets(data, init);
     sets.extend(["candidates=3".into(), "judge_backoff_ms=1".into()]);
     sets.extend(extra.iter().cloned());
     DpoConfig::resolve(None, &sets).unwrap()
-}
-
-fn rows(run: &Path) -> Vec<serde_json::Value> {
-    std::fs::read_to_string(run.join("metrics.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect()
 }
 
 #[test]
@@ -37,7 +29,7 @@ fn safety_judged_dpo_logs_every_diagnostic_and_the_anchor_switches_on() {
         let s = train(&config(&data, &bc, &[format!("anchor_lambda={lambda}")]), &run, false, None, false).unwrap();
         assert_eq!(s.steps, 4);
         assert_eq!(s.pairs + s.skipped, 8, "every scene is judged or skipped");
-        let updates: Vec<_> = rows(&run).into_iter().filter(|r| r.get("dpo/margin").is_some()).collect();
+        let updates: Vec<_> = metric_rows(&run).into_iter().filter(|r| r.get("dpo/margin").is_some()).collect();
         assert!(!updates.is_empty());
         for r in &updates {
             for k in [
@@ -197,6 +189,6 @@ fn a_judge_that_never_answers_well_is_skipped_with_a_logged_reason() {
     let skips = std::fs::read_to_string(run.join("judge_skips.jsonl")).unwrap();
     assert_eq!(skips.lines().count(), 2);
     assert!(skips.contains("judge failed 3 times") && skips.contains("not a candidate number"), "{skips}");
-    let m = rows(&run);
+    let m = metric_rows(&run);
     assert!(m.iter().any(|r| r["judge/skipped"].as_f64() == Some(2.0)));
 }

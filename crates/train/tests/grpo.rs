@@ -9,7 +9,7 @@ use pidrive_train::rollout::{FlowDraws, surrogate};
 use std::path::Path;
 
 mod common;
-use common::{fixture, post_sets};
+use common::{fixture, metric_rows, post_sets};
 
 fn config(data: &Path, init: &Path, extra: &[&str]) -> GrpoConfig {
     let mut sets = post_sets(data, init);
@@ -62,14 +62,6 @@ fn at_the_old_policy_the_ratio_is_exactly_one_and_at_the_reference_the_kl_is_zer
     let rho = new.loss - l_ref;
     let kl_k3 = (rho.clone().exp() - rho - 1.0).mean().into_scalar::<f32>();
     assert_eq!((kl_velocity, kl_k3), (0.0, 0.0));
-}
-
-fn metric_rows(run: &Path) -> Vec<serde_json::Value> {
-    std::fs::read_to_string(run.join("metrics.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect()
 }
 
 #[test]

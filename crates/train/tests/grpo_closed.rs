@@ -8,7 +8,7 @@ use std::collections::HashSet;
 use std::path::Path;
 
 mod common;
-use common::fixture;
+use common::{fixture, metric_rows};
 
 fn config(init: &Path, extra: &[&str]) -> GrpoConfig {
     let mut sets: Vec<String> = [
@@ -31,14 +31,6 @@ fn config(init: &Path, extra: &[&str]) -> GrpoConfig {
     .into();
     sets.extend(extra.iter().map(|s| s.to_string()));
     GrpoConfig::resolve(None, &sets).unwrap()
-}
-
-fn metric_rows(run: &Path) -> Vec<serde_json::Value> {
-    std::fs::read_to_string(run.join("metrics.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect()
 }
 
 #[test]

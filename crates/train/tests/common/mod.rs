@@ -52,3 +52,13 @@ pub fn post_sets(data: &Path, init: &Path) -> Vec<String> {
         "lr=1e-3".into(),
     ]
 }
+
+/// Every line of a run's `metrics.jsonl`, parsed.
+#[allow(dead_code)] // each test binary compiles this module; not all of them read metrics
+pub fn metric_rows(run: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
