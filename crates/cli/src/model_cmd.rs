@@ -23,6 +23,35 @@ pub enum ModelCommand {
         /// Writes `loss` and `sampled_actions`.
         #[arg(long)]
         out: PathBuf,
+        /// cpu, cuda or cuda:N.
+        #[arg(long, default_value = "cpu")]
+        device: pidrive_model::DeviceSpec,
+        /// Also compare with these outputs (LeRobot's): one JSON line, exit 1 beyond `--tolerance`.
+        #[arg(long)]
+        reference: Option<PathBuf>,
+        #[arg(long, default_value_t = 1e-3)]
+        tolerance: f32,
+    },
+    /// The device check: a preset with seeded random weights on seeded inputs, run on `--device`;
+    /// writes the outputs (`--write`, the committed CPU fixtures) or compares them with a fixture
+    /// (`--reference`): one JSON line, exit 1 when a relative error exceeds `--tolerance`.
+    DeviceCheck {
+        #[arg(long, default_value = "tiny")]
+        preset: String,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// cpu, cuda or cuda:N.
+        #[arg(long, default_value = "cpu")]
+        device: pidrive_model::DeviceSpec,
+        /// Write `loss` and `sampled_actions` here (safetensors).
+        #[arg(long, conflicts_with = "reference")]
+        write: Option<PathBuf>,
+        /// Compare with these outputs.
+        #[arg(long, required_unless_present = "write")]
+        reference: Option<PathBuf>,
+        /// Largest relative error (max |a − b| / max |b|) that passes.
+        #[arg(long, default_value_t = 1e-3)]
+        tolerance: f32,
     },
     /// Save an untrained policy (random weights, the training-start init, and nominal norm stats)
     /// as a checkpoint `pidrive serve` and `pidrive eval` load: for tests and benchmarks.
@@ -58,10 +87,23 @@ pub fn parse_finetune(s: &str) -> Result<Finetune> {
 
 pub fn run(cmd: ModelCommand) -> Result<()> {
     match cmd {
-        ModelCommand::Parity { config, weights, inputs, out } => {
-            pidrive_model::parity::run_to_file(&config, &weights, &inputs, &out, &Device::flex())
+        ModelCommand::Parity { config, weights, inputs, out, device, reference, tolerance } => {
+            let dev = device.device().map_err(anyhow::Error::msg)?;
+            let start = std::time::Instant::now();
+            pidrive_model::parity::run_to_file(&config, &weights, &inputs, &out, &dev)
                 .with_context(|| format!("parity run of {}", weights.display()))?;
+            let seconds = start.elapsed().as_secs_f64();
             println!("wrote {}", out.display());
+            if let Some(reference) = reference {
+                let ours = pidrive_model::weights::read_safetensors(&out)?;
+                let get = |k: &str| ours.get(k).map(|(_, v)| v.clone()).unwrap_or_default();
+                let label =
+                    serde_json::json!({ "fixture": inputs.display().to_string(), "device": device.to_string() });
+                compare(label, &get("loss"), &get("sampled_actions"), &reference, tolerance, seconds)?;
+            }
+        }
+        ModelCommand::DeviceCheck { preset, seed, device, write, reference, tolerance } => {
+            device_check(&preset, seed, &device, write.as_deref(), reference.as_deref(), tolerance)?
         }
         ModelCommand::Init { preset, out, seed } => {
             let cfg = Pi05Config::preset(&preset)?;
@@ -86,5 +128,73 @@ pub fn run(cmd: ModelCommand) -> Result<()> {
             }
         }
     }
+    Ok(())
+}
+
+fn device_check(
+    preset: &str,
+    seed: u64,
+    spec: &pidrive_model::DeviceSpec,
+    write: Option<&std::path::Path>,
+    reference: Option<&std::path::Path>,
+    tolerance: f32,
+) -> Result<()> {
+    use pidrive_model::parity::run_seeded;
+    let cfg = Pi05Config::preset(preset)?;
+    let device = spec.device().map_err(anyhow::Error::msg)?;
+    let start = std::time::Instant::now();
+    let (loss, sampled) = run_seeded(&cfg, seed, &device)?;
+    let loss: Vec<f32> = loss.try_into_vec_as().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let sampled: Vec<f32> = sampled.try_into_vec_as().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let seconds = start.elapsed().as_secs_f64();
+    if let Some(out) = write {
+        let (h, d) = (cfg.action_horizon, cfg.action_dim);
+        let mut e = pidrive_model::weights::Export::default();
+        e.put("loss".into(), &Tensor::<3>::from_data(TensorData::new(loss, [2, h, d]), &Device::flex()));
+        e.put("sampled_actions".into(), &Tensor::<3>::from_data(TensorData::new(sampled, [2, h, d]), &Device::flex()));
+        e.save(out)?;
+        println!("wrote the {preset} seed-{seed} outputs on {spec} to {}", out.display());
+        return Ok(());
+    }
+    let path = reference.expect("clap requires --write or --reference");
+    let label = serde_json::json!({ "preset": preset, "seed": seed, "device": spec.to_string() });
+    compare(label, &loss, &sampled, path, tolerance, seconds)?;
+    Ok(())
+}
+
+/// Prints `label` with the relative errors of `loss` and `sampled` against the outputs in
+/// `reference`; an error when either is beyond `tolerance`.
+fn compare(
+    mut label: serde_json::Value,
+    loss: &[f32],
+    sampled: &[f32],
+    reference: &std::path::Path,
+    tolerance: f32,
+    seconds: f64,
+) -> Result<()> {
+    use pidrive_model::parity::max_relative_error;
+    let golden = pidrive_model::weights::read_safetensors(reference)
+        .with_context(|| format!("reading {}", reference.display()))?;
+    let field =
+        |k: &str| golden.get(k).map(|(_, v)| v).with_context(|| format!("{} has no {k:?}", reference.display()));
+    let (loss_ref, sampled_ref) = (field("loss")?, field("sampled_actions")?);
+    anyhow::ensure!(
+        loss.len() == loss_ref.len() && sampled.len() == sampled_ref.len(),
+        "{} holds outputs of another shape",
+        reference.display()
+    );
+    let (e_loss, e_sampled) = (max_relative_error(loss, loss_ref), max_relative_error(sampled, sampled_ref));
+    let pass = e_loss < tolerance && e_sampled < tolerance;
+    for (k, v) in [
+        ("loss_rel_err", serde_json::json!(e_loss)),
+        ("sampled_rel_err", serde_json::json!(e_sampled)),
+        ("tolerance", serde_json::json!(tolerance)),
+        ("pass", serde_json::json!(pass)),
+        ("seconds", serde_json::json!(seconds)),
+    ] {
+        label[k] = v;
+    }
+    println!("{label}");
+    anyhow::ensure!(pass, "outputs differ from {} beyond {tolerance}", reference.display());
     Ok(())
 }

@@ -64,6 +64,20 @@ impl DeviceSpec {
 
 #[cfg(feature = "cuda")]
 fn cuda(index: usize) -> Result<Device, String> {
+    use cudarc::driver::result;
+    // SAFETY: only tries to open the driver library by its known names (libloading).
+    if !unsafe { cudarc::driver::sys::is_culib_present() } {
+        return Err(format!(
+            "device cuda:{index}: no CUDA driver on this machine (libcuda.so was not found; \
+             it comes with the NVIDIA driver — is LD_LIBRARY_PATH set?)"
+        ));
+    }
+    let count = result::init()
+        .and_then(|_| result::device::get_count())
+        .map_err(|e| format!("device cuda:{index}: the CUDA driver did not start: {e}"))?;
+    if index >= count as usize {
+        return Err(format!("device cuda:{index}: this machine has {count} CUDA device(s)"));
+    }
     Ok(Device::cuda(index))
 }
 
@@ -71,7 +85,7 @@ fn cuda(index: usize) -> Result<Device, String> {
 fn cuda(index: usize) -> Result<Device, String> {
     Err(format!(
         "device cuda:{index}: this binary was built without CUDA; build it with \
-         `cargo build --release -p pidrive --features cuda` (needs the CUDA toolkit at run time)"
+         `scripts/setup-gpu-build.sh && cargo build --release -p pidrive --features cuda` (README, *GPU*)"
     ))
 }
 

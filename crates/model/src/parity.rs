@@ -97,6 +97,43 @@ pub fn run_to_file(
     Ok(e.save(out)?)
 }
 
+/// The device check's inputs (`pidrive model device-check`): batch 2, every image random
+/// in [−1, 1] but the second row's last camera masked, 24 tokens with the last 5 of row 1 padding,
+/// normal actions and noise, times in [0.05, 0.95]; all drawn on the host from ChaCha8(`seed`),
+/// so every device sees the same numbers.
+pub fn seeded_inputs(cfg: &Pi05Config, seed: u64, device: &Device) -> (Observation, Tensor<3>, Tensor<3>, Vec<f32>) {
+    use rand::{Rng, SeedableRng};
+    use rand_distr::{Distribution, StandardNormal};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_c0de);
+    let (b, l, s) = (2usize, 24usize.min(cfg.max_tokens), cfg.vision.image_size);
+    let images = (0..cfg.num_images)
+        .map(|_| {
+            let v: Vec<f32> = (0..b * 3 * s * s).map(|_| rng.random_range(-1.0..1.0)).collect();
+            Tensor::<4>::from_data(TensorData::new(v, [b, 3, s, s]), device)
+        })
+        .collect();
+    let last = cfg.num_images - 1;
+    let image_masks = (0..cfg.num_images).map(|i| vec![true, i != last || cfg.num_images == 1]).collect();
+    let tokens = (0..b).map(|_| (0..l).map(|_| rng.random_range(0..cfg.vocab_size as u32)).collect()).collect();
+    let token_mask = (0..b).map(|r| (0..l).map(|k| r == 0 || k + 5 < l).collect()).collect();
+    let (h, d) = (cfg.action_horizon, cfg.action_dim);
+    let mut normal = |n: usize| -> Vec<f32> { (0..n).map(|_| StandardNormal.sample(&mut rng)).collect() };
+    let actions = Tensor::<3>::from_data(TensorData::new(normal(b * h * d), [b, h, d]), device);
+    let noise = Tensor::<3>::from_data(TensorData::new(normal(b * h * d), [b, h, d]), device);
+    let time = (0..b).map(|_| rng.random_range(0.05..0.95)).collect();
+    (Observation { images, image_masks, tokens, token_mask }, actions, noise, time)
+}
+
+/// The device check: a `preset` model with every weight random from ChaCha8(`seed`) on the host,
+/// run on `device` over `seeded_inputs`; returns `(loss, sampled_actions)`.
+pub fn run_seeded(cfg: &Pi05Config, seed: u64, device: &Device) -> Result<(Tensor<3>, Tensor<3>), ParityError> {
+    let model = Pi05::new(cfg, &crate::Weights::random_all(seed, device))?;
+    let (obs, actions, noise, time) = seeded_inputs(cfg, seed, device);
+    let loss = model.compute_loss(&obs, actions, noise.clone(), &time);
+    let sampled = model.sample_actions(&obs, noise, cfg.num_steps);
+    Ok((loss, sampled))
+}
+
 /// Largest |a − b| / (|b| + 1e-6·max|b| ) style relative error: max|a − b| / max|b|.
 pub fn max_relative_error(a: &[f32], b: &[f32]) -> f32 {
     let scale = b.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-12);

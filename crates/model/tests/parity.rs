@@ -34,3 +34,24 @@ fn loss_and_sampled_actions_match_lerobot_within_1e_4() {
 fn manifest_dir() -> String {
     std::env::var("CARGO_MANIFEST_DIR").unwrap_or_else(|_| env!("CARGO_MANIFEST_DIR").to_string())
 }
+
+/// The GPU check's fixtures (scripts/gpu-check.sh compares a GPU's outputs with them): the CPU
+/// still computes them, so a change to the model that moves them is caught here, not on a GPU.
+#[test]
+fn the_device_check_reproduces_its_committed_cpu_fixtures() {
+    let device = Device::flex();
+    for preset in ["tiny", "small"] {
+        let cfg = pidrive_model::Pi05Config::preset(preset).unwrap();
+        let (loss, sampled) = pidrive_model::parity::run_seeded(&cfg, 0, &device).unwrap();
+        let path =
+            PathBuf::from(manifest_dir()).join(format!("tests/fixtures/device_check/{preset}-seed0.safetensors"));
+        let golden = read_safetensors(&path).unwrap();
+        let loss: Vec<f32> = loss.try_into_vec_as().unwrap();
+        let sampled: Vec<f32> = sampled.try_into_vec_as().unwrap();
+        let e_loss = max_relative_error(&loss, &golden["loss"].1);
+        let e_sample = max_relative_error(&sampled, &golden["sampled_actions"].1);
+        assert!(e_loss < 1e-4 && e_sample < 1e-4, "{preset}: loss {e_loss:.2e}, sampled {e_sample:.2e}");
+        // Not a degenerate function: the outputs vary.
+        assert!(sampled.iter().any(|v| (v - sampled[0]).abs() > 1e-3), "{preset}: constant sampled actions");
+    }
+}
