@@ -9,6 +9,7 @@ mod eval_cmd;
 mod import_cmd;
 mod model_cmd;
 mod serve_cmd;
+mod serve_load;
 mod synth;
 
 use anyhow::{Context, Result, bail};

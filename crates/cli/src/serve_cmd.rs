@@ -122,6 +122,7 @@ pub fn run(args: &ServeArgs) -> Result<()> {
     let cfg = args.limits.config(api_key, true)?;
     let engine = args.model.engine()?;
     let info = pidrive_serve::Engine::info(&engine);
+    pidrive_serve::log_panics_briefly();
     let rt = runtime()?;
     rt.block_on(async {
         let listener = tokio::net::TcpListener::bind((args.host.as_str(), args.port))

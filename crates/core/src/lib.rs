@@ -3,6 +3,7 @@
 //! and every number a report prints comes from here, so the RL reward, the evaluation tables and
 //! the closed-loop scores agree by construction.
 pub mod geometry;
+pub mod image;
 pub mod kinematics;
 pub mod linalg;
 pub mod metrics;

@@ -6,6 +6,7 @@ use crate::pi05::{Observation, Pi05};
 use crate::prompt::{BuiltinVocab, Tokenizer, prompt_text};
 use anyhow::Context;
 use burn::prelude::*;
+pub use pidrive_core::image::resize_rgb;
 use pidrive_core::norm::{ChannelStats, NormError, NormStats};
 use pidrive_core::sample::Sample;
 use pidrive_core::scene::{Command, EgoState};
@@ -100,35 +101,6 @@ pub fn decode_png(bytes: &[u8]) -> anyhow::Result<(u32, u32, Vec<u8>)> {
         other => anyhow::bail!("unsupported PNG colour type {other:?}"),
     };
     Ok((info.width, info.height, rgb))
-}
-
-/// Bilinear resize of RGB8 to `size × size` (align_corners = false, as torch's interpolate).
-pub fn resize_rgb(w: u32, h: u32, rgb: &[u8], size: usize) -> Vec<u8> {
-    if w as usize == size && h as usize == size {
-        return rgb.to_vec();
-    }
-    let (w, h) = (w as usize, h as usize);
-    let mut out = vec![0u8; size * size * 3];
-    let (sx, sy) = (w as f64 / size as f64, h as f64 / size as f64);
-    for y in 0..size {
-        let fy = ((y as f64 + 0.5) * sy - 0.5).clamp(0.0, (h - 1) as f64);
-        let (y0, ty) = (fy.floor() as usize, fy - fy.floor());
-        let y1 = (y0 + 1).min(h - 1);
-        for x in 0..size {
-            let fx = ((x as f64 + 0.5) * sx - 0.5).clamp(0.0, (w - 1) as f64);
-            let (x0, tx) = (fx.floor() as usize, fx - fx.floor());
-            let x1 = (x0 + 1).min(w - 1);
-            for c in 0..3 {
-                let p = |xx: usize, yy: usize| rgb[(yy * w + xx) * 3 + c] as f64;
-                let v = p(x0, y0) * (1.0 - tx) * (1.0 - ty)
-                    + p(x1, y0) * tx * (1.0 - ty)
-                    + p(x0, y1) * (1.0 - tx) * ty
-                    + p(x1, y1) * tx * ty;
-                out[(y * size + x) * 3 + c] = v.round().clamp(0.0, 255.0) as u8;
-            }
-        }
-    }
-    out
 }
 
 /// The π0.5 text of a sample: its command (or `drive`) and its discretised normalised state.

@@ -6,7 +6,7 @@ use crate::protocol::{IMAGE_KEY, NOISE_SEED_KEY, PROMPT_KEY, STATE_KEY};
 use futures_util::{SinkExt, StreamExt};
 use rmpv::Value;
 use tokio::net::TcpStream;
-use tokio_tungstenite::tungstenite::Message;
+pub use tokio_tungstenite::tungstenite::Message;
 use tokio_tungstenite::tungstenite::client::IntoClientRequest;
 use tokio_tungstenite::{MaybeTlsStream, WebSocketStream};
 
@@ -39,7 +39,12 @@ impl Client {
 
     /// Sends raw bytes as one binary frame and waits for the answer.
     pub async fn send_raw(&mut self, bytes: Vec<u8>) -> anyhow::Result<Reply> {
-        self.ws.send(Message::binary(bytes)).await?;
+        self.send_message(Message::binary(bytes)).await
+    }
+
+    /// Sends one frame of any kind (a text frame is not a request) and waits for the answer.
+    pub async fn send_message(&mut self, message: Message) -> anyhow::Result<Reply> {
+        self.ws.send(message).await?;
         loop {
             match self.ws.next().await {
                 Some(Ok(Message::Binary(b))) => return Ok(Reply::Ok(rmpv::decode::read_value(&mut &b[..])?)),

@@ -2,7 +2,9 @@
 //! action chunks. `PolicyEngine` is the π0.5 policy on burn; tests plug in fakes.
 
 use crate::protocol::{InferRequest, ModelInfo};
+#[cfg(feature = "engine")]
 use burn::prelude::*;
+#[cfg(feature = "engine")]
 use pidrive_model::policy::{self, Policy, PolicyInput};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -24,6 +26,7 @@ pub fn request_noise(seed: u64, len: usize) -> Vec<f32> {
 }
 
 /// The π0.5 policy: `sample_actions` over the batch, then un-normalised to physical units.
+#[cfg(feature = "engine")]
 pub struct PolicyEngine {
     pub policy: Policy,
     pub device: Device,
@@ -31,6 +34,7 @@ pub struct PolicyEngine {
     pub checkpoint: Option<String>,
 }
 
+#[cfg(feature = "engine")]
 impl Engine for PolicyEngine {
     fn info(&self) -> ModelInfo {
         let cfg = &self.policy.model.cfg;

@@ -112,7 +112,7 @@ pub fn parse_request(bytes: &[u8], image_size: usize) -> Result<InferRequest, Re
     if h == 0 || w == 0 {
         return Err(RequestError::ImageShape(image.shape));
     }
-    let rgb = pidrive_model::policy::resize_rgb(w as u32, h as u32, &image.data, image_size);
+    let rgb = pidrive_core::image::resize_rgb(w as u32, h as u32, &image.data, image_size);
 
     let state = array(STATE_KEY)?;
     if state.dtype != DType::F32 {

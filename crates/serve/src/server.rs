@@ -14,7 +14,8 @@
 //! Errors: a bad request gets a text frame saying what is wrong and the connection stays open
 //! (openpi closes it; keeping it is what lets the next good request on the same client succeed).
 //! An oversized message gets a text frame and a close (1009), since the rest of its frame is never
-//! read. A panic while handling one request becomes that request's error frame.
+//! read. A panic while handling one request becomes that request's error frame, which says an
+//! internal error happened and nothing of the panic; the panic is logged (`log_panics_briefly`).
 
 use crate::engine::Engine;
 use crate::protocol::{self, Limits, Timing};
@@ -22,7 +23,6 @@ use crate::worker::{self, BatchConfig, Job};
 use futures_util::{SinkExt, StreamExt};
 use pidrive_core::kinematics::{DT_S, action_to_traj};
 use std::io;
-use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::pin::Pin;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -32,10 +32,10 @@ use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt, ReadBuf};
 use tokio::net::{TcpListener, TcpStream};
 use tokio::sync::{Semaphore, mpsc};
 use tokio_tungstenite::WebSocketStream;
-use tokio_tungstenite::tungstenite::Message;
 use tokio_tungstenite::tungstenite::error::{CapacityError, Error as WsError, ProtocolError};
 use tokio_tungstenite::tungstenite::protocol::frame::coding::CloseCode;
 use tokio_tungstenite::tungstenite::protocol::{CloseFrame, WebSocketConfig};
+use tokio_tungstenite::tungstenite::{Bytes, Message};
 
 /// Server settings (`pidrive serve` flags).
 #[derive(Clone, Debug)]
@@ -129,6 +129,20 @@ pub async fn serve<E: Engine>(
             },
         }
     }
+}
+
+/// Makes every panic one line on stderr, `pidrive serve: internal error: panicked at FILE:LINE: MESSAGE`,
+/// without the backtrace note (the client that caused it got an error frame without either). With
+/// `RUST_BACKTRACE` set the standard hook runs instead, backtrace and all. Process-wide: `pidrive
+/// serve` installs it at start.
+pub fn log_panics_briefly() {
+    if std::env::var_os("RUST_BACKTRACE").is_some() {
+        return;
+    }
+    std::panic::set_hook(Box::new(|info| {
+        let message = info.to_string().replace('\n', " ");
+        eprintln!("pidrive serve: internal error: {message}");
+    }));
 }
 
 /// The parts of an HTTP request head we look at.
@@ -338,7 +352,7 @@ async fn session(mut ws: Ws, shared: &Shared) {
             Message::Close(_) => return,
             _ => continue, // ping/pong: tungstenite answers pings itself
         };
-        let outcome = match submit(shared, &data, received) {
+        let outcome = match submit(shared, data, received).await {
             Err(text) => Err(text),
             Ok((mut rx, speed_mps, seed)) => {
                 let result = loop {
@@ -402,9 +416,15 @@ async fn session(mut ws: Ws, shared: &Shared) {
 type Pending = (tokio::sync::oneshot::Receiver<Result<worker::JobOutput, String>>, f64, u64);
 
 /// Validates a request and queues it for the model; the error is the client's error frame.
-fn submit(shared: &Shared, data: &[u8], received: Instant) -> Result<Pending, String> {
-    let parsed = catch_unwind(AssertUnwindSafe(|| protocol::parse_request(data, shared.image_size)))
-        .map_err(|_| "internal error while reading the request (a bug: please report it)".to_string())?
+///
+/// The msgpack structure check and the decode run on tokio's blocking pool, never on the async
+/// workers that serve every connection: a large request costs its own thread, not everyone's
+/// latency. A panic there is logged by the panic hook and answered without its text.
+async fn submit(shared: &Shared, data: Bytes, received: Instant) -> Result<Pending, String> {
+    let image_size = shared.image_size;
+    let parsed = tokio::task::spawn_blocking(move || protocol::parse_request(&data, image_size))
+        .await
+        .map_err(|_| INTERNAL_ERROR_READING.to_string())?
         .map_err(|e| format!("invalid request: {e}"))?;
     let seed = parsed.noise_seed.unwrap_or_else(|| shared.next_seed.fetch_add(1, Ordering::Relaxed));
     let speed_mps = parsed.state.speed_mps;
@@ -421,6 +441,9 @@ fn submit(shared: &Shared, data: &[u8], received: Instant) -> Result<Pending, St
         }
     }
 }
+
+/// What a client is told of a panic while its request was read (the server's log has the rest).
+const INTERNAL_ERROR_READING: &str = "internal error while reading the request (logged by the server)";
 
 /// A TCP stream whose first bytes (the request head we already read) are replayed.
 pub struct Rewind {

@@ -1,7 +1,7 @@
 //! The inference worker: one OS thread owns the engine (the model's tensors never cross threads)
 //! and drains a bounded queue, batching requests that are waiting together into one model call.
 //!
-//! A panic inside the engine is caught; a failed batch of several requests is retried one
+//! A panic inside the engine is caught (the client is told only that one happened); a failed batch of several requests is retried one
 //! request at a time, so a request that breaks the model fails alone.
 
 use crate::engine::Engine;
@@ -67,14 +67,6 @@ pub fn spawn<E: Engine>(
         .expect("spawning the inference thread")
 }
 
-fn panic_text(payload: Box<dyn std::any::Any + Send>) -> String {
-    payload
-        .downcast_ref::<&str>()
-        .map(|s| s.to_string())
-        .or_else(|| payload.downcast_ref::<String>().cloned())
-        .unwrap_or_else(|| "unknown panic payload".into())
-}
-
 fn infer_guarded<E: Engine>(engine: &mut E, jobs: &[Job]) -> Result<Vec<Vec<[f64; 2]>>, String> {
     let requests: Vec<&InferRequest> = jobs.iter().map(|j| &j.request).collect();
     let seeds: Vec<u64> = jobs.iter().map(|j| j.seed).collect();
@@ -82,7 +74,8 @@ fn infer_guarded<E: Engine>(engine: &mut E, jobs: &[Job]) -> Result<Vec<Vec<[f64
         Ok(Ok(chunks)) if chunks.len() == jobs.len() => Ok(chunks),
         Ok(Ok(chunks)) => Err(format!("the model returned {} chunks for {} requests", chunks.len(), jobs.len())),
         Ok(Err(e)) => Err(format!("inference failed: {e:#}")),
-        Err(payload) => Err(format!("inference panicked: {}", panic_text(payload))),
+        // The panic's text and place went to the server's log (`log_panics_briefly`), not to the client.
+        Err(_) => Err("internal error during inference: the model panicked (logged by the server)".into()),
     }
 }
 

@@ -64,7 +64,10 @@ async fn a_panic_in_one_request_fails_only_that_request() {
     }
     for t in tasks {
         match t.await.unwrap() {
-            ("change lane right", Reply::Error(e)) => assert!(e.contains("panicked"), "{e}"),
+            ("change lane right", Reply::Error(e)) => {
+                assert!(e.starts_with("internal error during inference"), "{e}");
+                assert!(!e.contains("refusing"), "the panic's text reached the client: {e}");
+            }
             ("change lane right", Reply::Ok(_)) => panic!("the panicking request succeeded"),
             (_, Reply::Ok(v)) => assert!(field(&v, "trajectory").is_some()),
             (p, Reply::Error(e)) => panic!("{p}: {e}"),
