@@ -633,8 +633,14 @@ pub fn train(
         truncate_metrics(&metrics, state.step)?;
     } else {
         let _ = std::fs::remove_file(&metrics);
-        // Step 0: the BC policy itself, for the curves.
-        append_jsonl(&metrics, &evaluate_for_log(&trainer, 0)?.0)?;
+        // Step 0: the initial policy itself, for the curves and as the first candidate for
+        // `best/` (a run whose updates never beat it on validation exports the init).
+        let (line, score) = evaluate_for_log(&trainer, 0)?;
+        append_jsonl(&metrics, &line)?;
+        state.best_score = Some(score);
+        state.best_step = Some(0);
+        let dir = checkpoint::save(run, &trainer.model, &optim, 0, &state, &cfg.to_toml(), &trainer.norm)?;
+        checkpoint::mark_best(run, &dir)?;
     }
     std::fs::write(run.join("config.toml"), cfg.to_toml())?;
     std::fs::write(run.join("norm_stats.json"), serde_json::to_string_pretty(&trainer.norm)?)?;

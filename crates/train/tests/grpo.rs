@@ -105,6 +105,17 @@ fn two_steps_then_resume_to_four_equals_four_straight_and_every_term_is_logged()
     let evals: Vec<u64> =
         rows.iter().filter(|r| r.get("eval/ade").is_some()).map(|r| r["step"].as_u64().unwrap()).collect();
     assert_eq!(evals, vec![0, 2, 4]);
+    // `best/` is the best of these evaluations by validation reward, the initial policy (step 0)
+    // among the candidates, and it is there from the start.
+    let reward = |r: &serde_json::Value| r["eval/reward"].as_f64().unwrap();
+    let best = rows.iter().filter(|r| r.get("eval/ade").is_some()).fold(None::<&serde_json::Value>, |best, r| {
+        if best.is_none_or(|b| reward(r) > reward(b)) { Some(r) } else { best }
+    });
+    let best_step = best.unwrap()["step"].as_u64().unwrap() as usize;
+    assert_eq!((a.best_step, b.best_step), (Some(best_step), Some(best_step)));
+    let stopped = tmp.path().join("stopped");
+    train(&cfg, &stopped, false, Some(0), false).unwrap();
+    assert!(stopped.join("best/model.safetensors").exists(), "no best/ before the first update");
     // The run moved the policy: the KL is positive after the first update.
     assert!(rows.iter().filter(|r| r["step"].as_u64() > Some(1)).any(|r| r["grpo/kl"].as_f64().unwrap_or(0.0) > 0.0));
     // A GRPO checkpoint loads as a policy.
