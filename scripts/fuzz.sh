@@ -25,7 +25,8 @@ export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-target}"
 corpus=fuzz/corpus
 mkdir -p "$corpus/request" "$corpus/shard"
 if [ -z "$(ls -A "$corpus/request")" ]; then
-    cargo run --quiet --release -p pidrive-serve --example fuzz_seeds -- "$corpus/request"
+    # Without the `engine` feature: the example needs the protocol only, not burn.
+    cargo run --quiet --release -p pidrive-serve --no-default-features --example fuzz_seeds -- "$corpus/request"
 fi
 if [ -z "$(ls -A "$corpus/shard")" ]; then
     seeds=$(mktemp -d)

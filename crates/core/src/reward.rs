@@ -10,7 +10,10 @@
 //!   corners all are) inside the drivable area.
 //! - TTC: at every waypoint the ego box is projected forward at its finite-difference velocity
 //!   for `ttc_horizon_s` (NAVSIM: 1 s) in 0.1 s steps against the agents' boxes at the matching
-//!   times; only agents ahead of the ego count (the ego is not blamed for being rear-ended).
+//!   times. A projected overlap counts only with agents whose centre is ahead of the ego's; an
+//!   actual overlap (τ = 0) counts unless it is a rear collision — the agent's centre behind the
+//!   ego's rear edge — as NAVSIM does not blame the ego for being rear-ended, while a side-swipe
+//!   of a car alongside, its centre a little behind the ego's, is the ego's collision.
 //!   TTC = min over waypoints of (first overlap time / horizon), 1 with no overlap, 0 for an
 //!   actual collision. `ttc_binary` gives NAVSIM's 0/1 form.
 //! - comfort: fraction of (step, bound) checks within the NAVSIM comfort bounds (graded, so the
@@ -20,7 +23,9 @@
 //!   minimum-progress rule).
 //! - R_cmd: 1 when the candidate's inferred meta-action equals the command, when the command is
 //!   `drive`, or when it equals the ground truth's own meta-action (the intent was not executed
-//!   within the horizon by the human either, e.g. waiting behind a stopped car before the turn).
+//!   within the horizon by the human either, e.g. waiting behind a stopped car before the turn);
+//!   0 otherwise, also when the candidate executes the command's manoeuvre and the ground truth
+//!   another one (tests/reward.rs).
 
 use crate::geometry::{Polyline, Pose2, Vec2, wrap_angle};
 use crate::kinematics::DT_S;
@@ -211,8 +216,11 @@ pub fn ttc(traj: &[Pose2], scene: &SceneContext, horizon_s: f64) -> (f64, f64, b
             projected.centre = ego_box.centre + vel[i].scale(tau);
             let hit = scene.agents.iter().any(|agent| {
                 let agent_box = agent.box_at(t_i + tau);
-                let ahead = (agent_box.centre - projected.centre).dot(Vec2::from_angle(pose.heading)) > 0.0;
-                ahead && projected.intersects(&agent_box)
+                let along = (agent_box.centre - projected.centre).dot(Vec2::from_angle(pose.heading));
+                // A projected overlap counts with agents ahead; an actual one unless it is a rear
+                // collision (the agent's centre behind the ego's rear edge: being rear-ended).
+                let counts = if k == 0 { along > -ego_box.length_m / 2.0 } else { along > 0.0 };
+                counts && projected.intersects(&agent_box)
             });
             if hit {
                 if k == 0 {

@@ -79,6 +79,20 @@ fn a_car_behind_is_not_the_egos_fault() {
     assert!(!r.collision);
 }
 
+#[test]
+fn side_swiping_a_car_alongside_is_a_collision_even_with_its_centre_behind() {
+    // The ego at 10 m/s moves 3.5 m left within 2 s, into the lane of a car driving beside it at
+    // the same speed, its centre 1 m behind the centre of the ego's box (1.45 m ahead of the
+    // rear axle the trajectory gives).
+    let gt = straight(10.0);
+    let merge: Vec<Pose2> =
+        gt.iter().enumerate().map(|(i, p)| Pose2::new(p.x, 3.5 * ((i + 1) as f64 / 20.0).min(1.0), 0.0)).collect();
+    let mut alongside = car(1, 0.45, 10.0);
+    alongside.poses.iter_mut().for_each(|p| p.y = 3.5);
+    let r = score(&merge, &straight_road(vec![alongside]), Command::FollowLane, &gt, &RewardConfig::default()).unwrap();
+    assert!(r.collision && r.ttc == 0.0, "collision {} ttc {}", r.collision, r.ttc);
+}
+
 fn turn(speed: f64, kappa: f64) -> Vec<Pose2> {
     // 1.5 s straight, then a quarter-turn-ish arc, then straight.
     let actions: Vec<[f64; 2]> =
@@ -188,4 +202,31 @@ fn nan_in_a_trajectory_is_an_error_not_a_score() {
         score(short, &scene, Command::FollowLane, &gt, &RewardConfig::default()),
         Err(RewardError::LengthMismatch { .. })
     ));
+}
+
+#[test]
+fn r_cmd_accepts_the_ground_truths_own_manoeuvre_and_nothing_else_off_command() {
+    let mut scene = straight_road(vec![]);
+    scene.drivable_area = DrivableArea::Polygons {
+        polygons: vec![Polygon::new(vec![
+            Vec2::new(-100.0, -100.0),
+            Vec2::new(100.0, -100.0),
+            Vec2::new(100.0, 100.0),
+            Vec2::new(-100.0, 100.0),
+        ])],
+    };
+    let cfg = RewardConfig::default();
+    // Commanded to turn left, the driver waited behind a stopped car: its path goes straight.
+    let waited = straight(3.0);
+    let straight_on = score(&straight(3.0), &scene, Command::TurnLeft, &waited, &cfg).unwrap();
+    assert_eq!((straight_on.meta_action, straight_on.r_cmd), (Command::FollowLane, 1.0));
+    // Turning left as commanded is right whatever the ground truth did.
+    let left = score(&turn(6.0, 0.1), &scene, Command::TurnLeft, &waited, &cfg).unwrap();
+    assert_eq!((left.meta_action, left.r_cmd), (Command::TurnLeft, 1.0));
+    // Turning right is neither the command nor the ground truth's manoeuvre.
+    let right = score(&turn(6.0, -0.1), &scene, Command::TurnLeft, &waited, &cfg).unwrap();
+    assert_eq!((right.meta_action, right.r_cmd), (Command::TurnRight, 0.0));
+    // When the ground truth turned right under `turn left`, a right turn is accepted as its own.
+    let gt_right = turn(6.0, -0.1);
+    assert_eq!(score(&gt_right, &scene, Command::TurnLeft, &gt_right, &cfg).unwrap().r_cmd, 1.0);
 }
