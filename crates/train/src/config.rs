@@ -266,8 +266,7 @@ impl TrainConfig {
     /// The flow loss's per-channel weights (acceleration, curvature), averaging 1; `None` for
     /// the plain mean.
     pub fn action_loss_weights(&self) -> Option<[f32; 2]> {
-        let c = self.curvature_loss_weight;
-        (c != 1.0).then(|| [(2.0 / (1.0 + c)) as f32, (2.0 * c / (1.0 + c)) as f32])
+        channel_weights(self.curvature_loss_weight)
     }
 
     pub fn model_config(&self) -> Pi05Config {
@@ -405,4 +404,10 @@ mod tests {
         assert!(c.lr_at(50) < 1.0 && c.lr_at(50) > 0.1);
         assert!((c.lr_at(100) - 0.1).abs() < 1e-9);
     }
+}
+
+/// Per-channel flow-loss weights (acceleration, curvature) averaging 1 for a curvature weight
+/// `c` relative to acceleration; `None` for the plain mean (c = 1).
+pub fn channel_weights(c: f64) -> Option<[f32; 2]> {
+    (c != 1.0).then(|| [(2.0 / (1.0 + c)) as f32, (2.0 * c / (1.0 + c)) as f32])
 }

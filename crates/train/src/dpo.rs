@@ -346,8 +346,8 @@ impl DpoTrainer {
             k: cfg.flow_draws,
         };
         let obs = host.observation(&self.device);
-        let ref_l = surrogate(&self.reference, &obs, &scene_of, &actions, &draws).loss.reshape([p, 2]);
-        let pol_l = surrogate(&self.model, &obs, &scene_of, &actions, &draws).loss.reshape([p, 2]);
+        let ref_l = surrogate(&self.reference, &obs, &scene_of, &actions, &draws, None).loss.reshape([p, 2]);
+        let pol_l = surrogate(&self.model, &obs, &scene_of, &actions, &draws, None).loss.reshape([p, 2]);
         let split = |t: Tensor<2>| {
             let pos = t.clone().slice([0..p, 0..1]).reshape([p]);
             let neg = t.slice([0..p, 1..2]).reshape([p]);
@@ -369,8 +369,9 @@ impl DpoTrainer {
             (cfg.time_beta_alpha, cfg.time_beta_beta),
             &mut step_rng(cfg.seed, ANCHOR_STREAM, step as u64),
         )?;
-        let anchor =
-            surrogate(&self.model, &obs, &(0..idx.len()).collect::<Vec<_>>(), &host.actions, &gt_draws).loss.mean();
+        let anchor = surrogate(&self.model, &obs, &(0..idx.len()).collect::<Vec<_>>(), &host.actions, &gt_draws, None)
+            .loss
+            .mean();
         let scalar = |t: Tensor<1>| t.into_scalar::<f32>() as f64;
         let values = [
             ("dpo/loss", scalar(dpo.clone())),

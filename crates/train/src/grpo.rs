@@ -75,6 +75,10 @@ pub struct GrpoConfig {
     pub clip_eps: f64,
     /// β of the KL penalty.
     pub kl_beta: f64,
+    /// The surrogate's flow-loss weight on the curvature channel, as BC's key of the same name;
+    /// 0 (the default): the init's own (its checkpoint's `config.toml`, else 1), so the ratio is
+    /// built from the loss the policy was trained with.
+    pub curvature_loss_weight: f64,
     /// `velocity` or `k3`.
     pub kl_estimator: String,
     /// `ode` (initial noise only) or `sde` (Flow-GRPO's stochastic Euler steps).
@@ -158,6 +162,7 @@ impl Default for GrpoConfig {
             epochs: 2,
             clip_eps: 0.2,
             kl_beta: 0.05,
+            curvature_loss_weight: 0.0,
             kl_estimator: "velocity".into(),
             exploration: "ode".into(),
             sde_noise_level: 0.7,
@@ -231,6 +236,7 @@ impl GrpoConfig {
         pidrive_core::range::check_all(&[
             ("clip_eps", self.clip_eps, pidrive_core::range::Range::open(0.0, 1.0)),
             ("sde_noise_level", self.sde_noise_level, pidrive_core::range::Range::NON_NEGATIVE),
+            ("curvature_loss_weight", self.curvature_loss_weight, pidrive_core::range::Range::closed(0.0, 1e3)),
             ("time_beta_alpha", self.time_beta_alpha, pidrive_core::range::Range::POSITIVE),
             ("time_beta_beta", self.time_beta_beta, pidrive_core::range::Range::POSITIVE),
         ])?;
@@ -364,6 +370,23 @@ pub struct GrpoTrainer {
     pub val_routes: Vec<Route>,
     pub device: Device,
     pub inner: Device,
+    /// The surrogate's per-channel flow-loss weights (`curvature_loss_weight` resolved).
+    pub channel_weights: Option<[f32; 2]>,
+}
+
+/// The curvature weight the surrogate uses: `configured`, or with 0 the init checkpoint's own
+/// training key (BC and DAgger write it to `config.toml`), else 1.
+pub fn resolve_curvature_weight(configured: f64, init: &Path) -> Result<f64> {
+    if configured > 0.0 {
+        return Ok(configured);
+    }
+    let dir = checkpoint::resolve(init)?;
+    let Ok(text) = std::fs::read_to_string(dir.join("config.toml")) else { return Ok(1.0) };
+    let table: toml::Table = text.parse().with_context(|| format!("{}/config.toml", dir.display()))?;
+    Ok(table
+        .get("curvature_loss_weight")
+        .and_then(|v| v.as_float().or(v.as_integer().map(|i| i as f64)))
+        .unwrap_or(1.0))
 }
 
 impl GrpoTrainer {
@@ -391,7 +414,21 @@ impl GrpoTrainer {
                 .map(|p| EvalClip { sample: p.sample, rgb: p.rgb })
                 .collect();
         }
-        Ok(Self { cfg: cfg.clone(), model, reference, norm: init.norm, train, val, routes, val_routes, device, inner })
+        let weight = resolve_curvature_weight(cfg.curvature_loss_weight, &cfg.init)?;
+        let channel_weights = crate::config::channel_weights(weight);
+        Ok(Self {
+            cfg: cfg.clone(),
+            model,
+            reference,
+            norm: init.norm,
+            train,
+            val,
+            routes,
+            val_routes,
+            device,
+            inner,
+            channel_weights,
+        })
     }
 
     /// The host batch of step `step`'s scenes (commands possibly dropped to `drive`).
@@ -525,8 +562,9 @@ impl GrpoTrainer {
         let (scene_of, actions) = (scene_of.to_vec(), actions.to_vec());
         // θ_old's surrogate through the same kernels as the update's (a frozen copy on the
         // autodiff device), so the first epoch's ratio is exactly 1.
-        let old_sur = surrogate(&self.model.clone().no_grad(), obs, &scene_of, &actions, &draws);
-        let ref_sur = surrogate(&self.reference, obs, &scene_of, &actions, &draws);
+        let w = self.channel_weights.as_ref().map(|w| w.as_slice());
+        let old_sur = surrogate(&self.model.clone().no_grad(), obs, &scene_of, &actions, &draws, w);
+        let ref_sur = surrogate(&self.reference, obs, &scene_of, &actions, &draws, w);
         let (l_old, l_ref, v_ref) = (old_sur.loss, ref_sur.loss, ref_sur.velocity);
         let adv_t = Tensor::<1>::from_data(
             TensorData::new(adv.iter().map(|a| *a as f32).collect::<Vec<_>>(), [adv.len()]),
@@ -535,7 +573,7 @@ impl GrpoTrainer {
         let lr = cfg.lr_at(step);
         let mut u = UpdateStats { lr, ..Default::default() };
         for epoch in 0..cfg.epochs {
-            let sur = surrogate(&self.model, obs, &scene_of, &actions, &draws);
+            let sur = surrogate(&self.model, obs, &scene_of, &actions, &draws, w);
             let log_ratio = l_old.clone() - sur.loss.clone();
             let lr_values: Vec<f32> = log_ratio.clone().try_into_vec_as()?;
             if let Some(bad) = lr_values.iter().find(|v| !v.is_finite()) {

@@ -193,6 +193,7 @@ pub fn surrogate(
     scene_of: &[usize],
     normalised: &[f32],
     draws: &FlowDraws,
+    channel_weights: Option<&[f32]>,
 ) -> Surrogate {
     let (h, d) = (model.cfg.action_horizon, model.cfg.action_dim);
     let (c, k) = (scene_of.len(), draws.k);
@@ -204,7 +205,12 @@ pub fn surrogate(
     let a = Tensor::<3>::from_data(TensorData::new(actions, [c * k, h, d]), &device);
     let e = Tensor::<3>::from_data(TensorData::new(draws.noise.clone(), [c * k, h, d]), &device);
     let (v, u) = model.flow_on_cache(&cache, a, e, &draws.t);
-    let per_draw = (u - v.clone()).square().reshape([c, k * h * d]).mean_dim(1).reshape([c]);
+    let mut sq = (u - v.clone()).square();
+    if let Some(w) = channel_weights {
+        let w = Tensor::<1>::from_data(TensorData::new(w.to_vec(), [d]), &device).reshape([1, 1, d]);
+        sq = sq * w;
+    }
+    let per_draw = sq.reshape([c, k * h * d]).mean_dim(1).reshape([c]);
     Surrogate { loss: per_draw, velocity: v }
 }
 

@@ -4,7 +4,7 @@ use burn::prelude::*;
 use pidrive_model::prompt::BuiltinVocab;
 use pidrive_train::checkpoint::latest;
 use pidrive_train::data::{BatchOptions, assemble, step_rng};
-use pidrive_train::grpo::{GrpoConfig, GrpoTrainer, train};
+use pidrive_train::grpo::{GrpoConfig, GrpoTrainer, resolve_curvature_weight, train};
 use pidrive_train::rollout::{FlowDraws, surrogate};
 use std::path::Path;
 
@@ -22,7 +22,11 @@ fn config(data: &Path, init: &Path, extra: &[&str]) -> GrpoConfig {
 fn at_the_old_policy_the_ratio_is_exactly_one_and_at_the_reference_the_kl_is_zero() {
     let tmp = tempfile::tempdir().unwrap();
     let (data, bc) = fixture(tmp.path());
-    let trainer = GrpoTrainer::new(&config(&data, &bc, &[])).unwrap();
+    // The surrogate weights the curvature channel 4× (as the demo's BC): the identities hold
+    // for the weighted loss too.
+    let trainer = GrpoTrainer::new(&config(&data, &bc, &["curvature_loss_weight=4"])).unwrap();
+    assert_eq!(trainer.channel_weights, Some([0.4, 1.6]));
+    let w = trainer.channel_weights.as_ref().map(|w| w.as_slice());
     let opts = BatchOptions::plain((1.5, 1.0));
     let host = assemble(
         &trainer.train,
@@ -46,22 +50,45 @@ fn at_the_old_policy_the_ratio_is_exactly_one_and_at_the_reference_the_kl_is_zer
         .collect();
     let draws = FlowDraws::sample(scene_of.len(), 2, h * d, (1.5, 1.0), &mut step_rng(4, 5, 6)).unwrap();
     // θ = θ_old: the old surrogate (a frozen copy) against the trained model's.
-    let old =
-        surrogate(&trainer.model.clone().no_grad(), &host.observation(&trainer.device), &scene_of, &actions, &draws);
-    let new = surrogate(&trainer.model, &host.observation(&trainer.device), &scene_of, &actions, &draws);
+    let obs = host.observation(&trainer.device);
+    let old = surrogate(&trainer.model.clone().no_grad(), &obs, &scene_of, &actions, &draws, w);
+    let new = surrogate(&trainer.model, &obs, &scene_of, &actions, &draws, w);
     let old_l: Vec<f32> = old.loss.try_into_vec_as().unwrap();
     let new_l: Vec<f32> = new.loss.clone().try_into_vec_as().unwrap();
     let ratios: Vec<f32> = old_l.iter().zip(&new_l).map(|(o, n)| (o - n).exp()).collect();
     assert!(ratios.iter().all(|r| *r == 1.0), "ratios at θ = θ_old: {ratios:?}");
     assert!(old_l.iter().all(|l| l.is_finite() && *l > 0.0));
     // KL to the reference, which the model still equals: both estimators are exactly zero.
-    let reference = surrogate(&trainer.reference, &host.observation(&trainer.device), &scene_of, &actions, &draws);
+    let reference = surrogate(&trainer.reference, &obs, &scene_of, &actions, &draws, w);
     let v_ref = reference.velocity;
     let kl_velocity = (new.velocity - v_ref).square().mean().into_scalar::<f32>();
     let l_ref = reference.loss;
     let rho = new.loss - l_ref;
     let kl_k3 = (rho.clone().exp() - rho - 1.0).mean().into_scalar::<f32>();
     assert_eq!((kl_velocity, kl_k3), (0.0, 0.0));
+    // The weighted loss is the channels' losses mixed by the weights: L(0.4, 1.6) = 0.2·L(2, 0)
+    // + 0.8·L(0, 2) per candidate.
+    let per = |w: [f32; 2]| -> Vec<f32> {
+        surrogate(&trainer.reference, &obs, &scene_of, &actions, &draws, Some(&w)).loss.try_into_vec_as().unwrap()
+    };
+    let (accel, curv, mixed) = (per([2.0, 0.0]), per([0.0, 2.0]), per([0.4, 1.6]));
+    for ((a, c), m) in accel.iter().zip(&curv).zip(&mixed) {
+        assert!((0.2 * a + 0.8 * c - m).abs() <= 1e-5 * m.abs().max(1e-3), "{a} {c} {m}");
+    }
+}
+
+#[test]
+fn the_surrogates_curvature_weight_is_the_inits_unless_set() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (_, bc) = fixture(tmp.path());
+    let dir = pidrive_train::checkpoint::resolve(&bc).unwrap();
+    let text = std::fs::read_to_string(dir.join("config.toml")).unwrap();
+    let trained = text.parse::<toml::Table>().unwrap()["curvature_loss_weight"].as_float().unwrap();
+    assert_eq!(resolve_curvature_weight(0.0, &bc).unwrap(), trained);
+    assert_eq!(resolve_curvature_weight(4.0, &bc).unwrap(), 4.0);
+    // A checkpoint whose config has no such key (an imported or untrained policy) weighs 1.
+    std::fs::write(dir.join("config.toml"), "preset = \"debug\"\n").unwrap();
+    assert_eq!(resolve_curvature_weight(0.0, &bc).unwrap(), 1.0);
 }
 
 #[test]
