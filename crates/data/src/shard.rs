@@ -38,6 +38,20 @@ fn file_err(file: &Path, message: impl std::fmt::Display) -> ShardError {
     ShardError::File { file: file.display().to_string(), message: message.to_string() }
 }
 
+/// Runs one step of Parquet decoding of `file`. The parquet crate panics on some corrupt metadata
+/// (a negative column offset, found by the `shard` fuzz target), so a panic inside it becomes this
+/// file's error instead of taking the process down.
+fn guarded<T>(file: &Path, f: impl FnOnce() -> Result<T, ShardError>) -> Result<T, ShardError> {
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)).unwrap_or_else(|payload| {
+        let what = payload
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| payload.downcast_ref::<String>().cloned())
+            .unwrap_or_else(|| "no message".into());
+        Err(file_err(file, format!("corrupt Parquet: the decoder gave up ({what})")))
+    })
+}
+
 fn list_f64() -> DataType {
     DataType::List(Arc::new(Field::new("item", DataType::Float64, false)))
 }
@@ -328,6 +342,10 @@ pub struct ShardFile {
 
 impl ShardFile {
     pub fn open(path: &Path) -> Result<Self, ShardError> {
+        guarded(path, || Self::open_unguarded(path))
+    }
+
+    fn open_unguarded(path: &Path) -> Result<Self, ShardError> {
         let file = std::fs::File::open(path).map_err(|e| file_err(path, e))?;
         let builder = ParquetRecordBatchReaderBuilder::try_new(file)
             .map_err(|e| file_err(path, format!("not a readable Parquet file (truncated or corrupt?): {e}")))?;
@@ -343,6 +361,10 @@ impl ShardFile {
 
     /// Reads one row group (decoding every row in it).
     pub fn read_group(&self, group: usize) -> Result<Vec<Sample>, ShardError> {
+        guarded(&self.path, || self.read_group_unguarded(group))
+    }
+
+    fn read_group_unguarded(&self, group: usize) -> Result<Vec<Sample>, ShardError> {
         let file = std::fs::File::open(&self.path).map_err(|e| file_err(&self.path, e))?;
         let reader = ParquetRecordBatchReaderBuilder::try_new(file)
             .map_err(|e| file_err(&self.path, e))?
