@@ -36,6 +36,9 @@ if [ -z "$(ls -A "$corpus/shard")" ]; then
     rm -rf "$seeds"
 fi
 
+# Resident memory is capped at 2 GB; single allocations up to 8 GB are let through, because the
+# parquet crate reserves (without touching) what a forged page header claims — 3.6 GB for the input
+# in crates/data/tests/fixtures/huge-dictionary-page.parquet, read with 42 MB resident and an error.
 status=0
 for target in "${TARGETS[@]}"; do
     log=$(mktemp)
@@ -43,7 +46,7 @@ for target in "${TARGETS[@]}"; do
     rc=0
     # The fuzz crate has its own target folder (instrumented builds must not mix with the others).
     CARGO_TARGET_DIR="$CARGO_TARGET_DIR/fuzz" cargo fuzz run --fuzz-dir fuzz --release "$target" \
-        "$corpus/$target" -- -max_total_time="$SECONDS_EACH" -rss_limit_mb=2048 -timeout=10 \
+        "$corpus/$target" -- -max_total_time="$SECONDS_EACH" -rss_limit_mb=2048 -malloc_limit_mb=8192 -timeout=10 \
         -print_final_stats=1 > "$log" 2>&1 || rc=$?
     execs=$(sed -n 's/^stat::number_of_executed_units: *//p' "$log" | tail -1)
     crashes=$(find "fuzz/artifacts/$target" -type f \( -name 'crash-*' -o -name 'oom-*' -o -name 'timeout-*' \) \

@@ -201,7 +201,8 @@ async def half_close(port):
 
 
 async def idle_slots(url, slots):
-    held = [await websockets.connect(url, open_timeout=10) for _ in range(slots)]
+    # Silent: no keepalive pings either (a ping is traffic, and resets the server's idle timer).
+    held = [await websockets.connect(url, open_timeout=10, ping_interval=None) for _ in range(slots)]
     t = time.time()
     while time.time() - t < LIMIT_S:
         try:
