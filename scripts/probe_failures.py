@@ -121,7 +121,7 @@ def cli_cases(binary, tmp):
         d = os.path.join(tmp, name.replace(" ", "-"))
         synth(binary, d)
         edit(d)
-        yield f"data: {name} (`eval`)", run(binary, ["eval", "--data", d, *ev, os.path.join(d, "ev")])
+        yield f"data: {name} (`eval`)", run(binary, [*ev[:1], "--data", d, *ev[1:], os.path.join(d, "ev")])
     yield "`serve --batch-wait-ms 1e300`", run(binary, ["serve", "--random-init", "debug", "--port", "0",
                                                          "--batch-wait-ms", "1e300"], limit=20)
     for fov in ("0", "180", "NaN"):
@@ -226,7 +226,8 @@ def server_cases(binary):
         before = rss_mb(p.pid)
         nils = b"\xdd" + (1 << 22).to_bytes(4, "big") + b"\xc0" * (1 << 22)
         got, secs = asyncio.run(ask(url, nils))
-        yield f"server: 4 Mi msgpack nils (RSS {before:.0f} → {rss_mb(p.pid):.0f} MB)", (got, secs, "")
+        yield "server: 4 Mi msgpack nils (server RSS before → after)", (
+            f"{got[:70]} (RSS {before:.0f} → {rss_mb(p.pid):.0f} MB)", secs, "")
         yield "server: speed 1e20 m/s", (*asyncio.run(ask(url, request(speed=1e20))), "")
         yield "server: speed −50 m/s", (*asyncio.run(ask(url, request(speed=-50.0))), "")
         yield "server: image shape 2³²×2³²×3", (*asyncio.run(ask(url, request(shape=[1 << 32, 1 << 32, 3]))), "")

@@ -370,6 +370,12 @@ fn merge(base: &mut toml::Value, over: toml::Value) {
     }
 }
 
+/// Per-channel flow-loss weights (acceleration, curvature) averaging 1 for a curvature weight
+/// `c` relative to acceleration; `None` for the plain mean (c = 1).
+pub fn channel_weights(c: f64) -> Option<[f32; 2]> {
+    (c != 1.0).then(|| [(2.0 / (1.0 + c)) as f32, (2.0 * c / (1.0 + c)) as f32])
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -404,10 +410,4 @@ mod tests {
         assert!(c.lr_at(50) < 1.0 && c.lr_at(50) > 0.1);
         assert!((c.lr_at(100) - 0.1).abs() < 1e-9);
     }
-}
-
-/// Per-channel flow-loss weights (acceleration, curvature) averaging 1 for a curvature weight
-/// `c` relative to acceleration; `None` for the plain mean (c = 1).
-pub fn channel_weights(c: f64) -> Option<[f32; 2]> {
-    (c != 1.0).then(|| [(2.0 / (1.0 + c)) as f32, (2.0 * c / (1.0 + c)) as f32])
 }
