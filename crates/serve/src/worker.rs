@@ -1,8 +1,9 @@
 //! The inference worker: one OS thread owns the engine (the model's tensors never cross threads)
 //! and drains a bounded queue, batching requests that are waiting together into one model call.
 //!
-//! A panic inside the engine is caught (the client is told only that one happened); a failed batch of several requests is retried one
-//! request at a time, so a request that breaks the model fails alone.
+//! A panic inside the engine is caught (the client is told only that one happened); a failed
+//! batch of several requests is retried one request at a time, so a request that breaks the model
+//! fails alone.
 
 use crate::engine::Engine;
 use crate::protocol::InferRequest;
