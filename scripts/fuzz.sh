@@ -19,7 +19,6 @@ TARGETS=("$@")
 [ ${#TARGETS[@]} -gt 0 ] || TARGETS=(request shard)
 
 command -v cargo-fuzz >/dev/null || cargo install --locked --quiet cargo-fuzz@0.13.2
-export RUSTC_BOOTSTRAP=1
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-target}"
 
 corpus=fuzz/corpus
@@ -45,7 +44,9 @@ for target in "${TARGETS[@]}"; do
     start=$(date +%s)
     rc=0
     # The fuzz crate has its own target folder (instrumented builds must not mix with the others).
-    CARGO_TARGET_DIR="$CARGO_TARGET_DIR/fuzz" cargo fuzz run --fuzz-dir fuzz --release "$target" \
+    # RUSTC_BOOTSTRAP for this build only: some build scripts (anyhow's) rerun when it changes, so
+    # set for the seed builds above it would rebuild the workspace.
+    RUSTC_BOOTSTRAP=1 CARGO_TARGET_DIR="$CARGO_TARGET_DIR/fuzz" cargo fuzz run --fuzz-dir fuzz --release "$target" \
         "$corpus/$target" -- -max_total_time="$SECONDS_EACH" -rss_limit_mb=2048 -malloc_limit_mb=8192 -timeout=10 \
         -print_final_stats=1 > "$log" 2>&1 || rc=$?
     execs=$(sed -n 's/^stat::number_of_executed_units: *//p' "$log" | tail -1)
