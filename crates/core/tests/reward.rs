@@ -100,8 +100,8 @@ fn turn(speed: f64, kappa: f64) -> Vec<Pose2> {
     action_to_traj(&actions, speed, DT_S)
 }
 
-#[test]
-fn a_left_turn_under_turn_right_zeroes_r_cmd() {
+/// The straight road's route and lane, drivable everywhere within 100 m (turns stay on it).
+fn open_ground() -> SceneContext {
     let mut scene = straight_road(vec![]);
     scene.drivable_area = DrivableArea::Polygons {
         polygons: vec![Polygon::new(vec![
@@ -111,6 +111,12 @@ fn a_left_turn_under_turn_right_zeroes_r_cmd() {
             Vec2::new(-100.0, 100.0),
         ])],
     };
+    scene
+}
+
+#[test]
+fn a_left_turn_under_turn_right_zeroes_r_cmd() {
+    let scene = open_ground();
     let right = turn(6.0, -0.1);
     let left = turn(6.0, 0.1);
     let cfg = RewardConfig::default();
@@ -206,15 +212,7 @@ fn nan_in_a_trajectory_is_an_error_not_a_score() {
 
 #[test]
 fn r_cmd_accepts_the_ground_truths_own_manoeuvre_and_nothing_else_off_command() {
-    let mut scene = straight_road(vec![]);
-    scene.drivable_area = DrivableArea::Polygons {
-        polygons: vec![Polygon::new(vec![
-            Vec2::new(-100.0, -100.0),
-            Vec2::new(100.0, -100.0),
-            Vec2::new(100.0, 100.0),
-            Vec2::new(-100.0, 100.0),
-        ])],
-    };
+    let scene = open_ground();
     let cfg = RewardConfig::default();
     // Commanded to turn left, the driver waited behind a stopped car: its path goes straight.
     let waited = straight(3.0);
