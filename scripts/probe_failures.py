@@ -44,7 +44,7 @@ def synth(binary, out):
                     "--width", "32", "--height", "32"], check=True, capture_output=True)
 
 
-def bc(binary, data, out, *sets):
+def bc(data, out, *sets):
     args = ["train", "bc", "--preset", "debug", "--out", out, "--set", f'data="{data}"']
     for s in ("steps=6", "eval_every=2", "save_every=2", "batch_size=2", *sets):
         args += ["--set", s]
@@ -102,17 +102,17 @@ def cli_cases(binary, tmp):
     blocked = os.path.join(tmp, "blocked")
     os.makedirs(blocked)
     open(os.path.join(blocked, "checkpoints"), "w").write("a file where the folder goes")
-    yield "trainer: `--set beta1=nan`", run(binary, bc(binary, data, os.path.join(tmp, "b1"), "beta1=nan"))
-    yield "trainer: `--set weight_decay=nan`", run(binary, bc(binary, data, os.path.join(tmp, "wd"), "weight_decay=nan"))
-    yield "trainer: a file where `checkpoints/` goes", run(binary, bc(binary, data, blocked))
-    yield "trainer: diverging (`lr=1e30`)", run(binary, bc(binary, data, os.path.join(tmp, "lr"), "lr=1e30",
+    yield "trainer: `--set beta1=nan`", run(binary, bc(data, os.path.join(tmp, "b1"), "beta1=nan"))
+    yield "trainer: `--set weight_decay=nan`", run(binary, bc(data, os.path.join(tmp, "wd"), "weight_decay=nan"))
+    yield "trainer: a file where `checkpoints/` goes", run(binary, bc(data, blocked))
+    yield "trainer: diverging (`lr=1e30`)", run(binary, bc(data, os.path.join(tmp, "lr"), "lr=1e30",
                                                            "warmup_steps=1", "grad_clip_norm=1e30"))
     for key in ("grad_clip_norm=0", "beta2=2", "weight_decay=-1"):
-        yield f"config: `{key}`", run(binary, bc(binary, data, os.path.join(tmp, key.split("=")[0]), key))
+        yield f"config: `{key}`", run(binary, bc(data, os.path.join(tmp, key.split("=")[0]), key))
     bad = os.path.join(tmp, "nan-data")
     synth(binary, bad)
     nan_speed(bad)
-    yield "data: NaN speed in the train split (row 5)", run(binary, bc(binary, bad, os.path.join(tmp, "nanrun")))
+    yield "data: NaN speed in the train split (row 5)", run(binary, bc(bad, os.path.join(tmp, "nanrun")))
     ev = ["eval", "--split", "test", "--out"]
     yield "`eval --batch 0`", run(binary, ["eval", "--data", data, "--split", "test", "--model", f"bc={ckpt}",
                                            "--batch", "0", "--out", os.path.join(tmp, "e0")])

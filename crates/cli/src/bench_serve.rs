@@ -164,10 +164,7 @@ fn level_row(
     let lat: Vec<f64> = rows.iter().map(|r| r.0).collect();
     let mut sorted = lat.clone();
     sorted.sort_by(f64::total_cmp);
-    let mean = |v: &mut dyn Iterator<Item = f64>| {
-        let v: Vec<f64> = v.collect();
-        v.iter().sum::<f64>() / v.len() as f64
-    };
+    let mean = |part: fn(&(f64, f64, f64)) -> f64| rows.iter().map(part).sum::<f64>() / rows.len() as f64;
     let count = |c: &std::sync::atomic::AtomicU64| c.load(Ordering::Relaxed);
     serde_json::json!({
         "preset": info.preset,
@@ -177,10 +174,10 @@ fn level_row(
         "frame": format!("{0}x{0}x3 uint8", args.frame),
         "p50_ms": percentile(&sorted, 0.50),
         "p99_ms": percentile(&sorted, 0.99),
-        "mean_ms": mean(&mut lat.iter().copied()),
+        "mean_ms": mean(|r| r.0),
         "throughput_rps": lat.len() as f64 / wall,
-        "mean_infer_ms": mean(&mut rows.iter().map(|r| r.1)),
-        "mean_batch": mean(&mut rows.iter().map(|r| r.2)),
+        "mean_infer_ms": mean(|r| r.1),
+        "mean_batch": mean(|r| r.2),
         "max_batch": args.limits.max_batch,
         "idle_sockets": args.idle,
         "max_clients": args.limits.max_clients,

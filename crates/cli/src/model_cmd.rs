@@ -90,16 +90,15 @@ pub fn run(cmd: ModelCommand) -> Result<()> {
         ModelCommand::Parity { config, weights, inputs, out, device, reference, tolerance } => {
             let dev = device.device().map_err(anyhow::Error::msg)?;
             let start = std::time::Instant::now();
-            pidrive_model::parity::run_to_file(&config, &weights, &inputs, &out, &dev)
+            let (loss, sampled) = pidrive_model::parity::run(&config, &weights, &inputs, &dev)
                 .with_context(|| format!("parity run of {}", weights.display()))?;
             let seconds = start.elapsed().as_secs_f64();
+            pidrive_model::parity::save_outputs(&out, &loss, &sampled)?;
             println!("wrote {}", out.display());
             if let Some(reference) = reference {
-                let ours = pidrive_model::weights::read_safetensors(&out)?;
-                let get = |k: &str| ours.get(k).map(|(_, v)| v.clone()).unwrap_or_default();
                 let label =
                     serde_json::json!({ "fixture": inputs.display().to_string(), "device": device.to_string() });
-                compare(label, &get("loss"), &get("sampled_actions"), &reference, tolerance, seconds)?;
+                compare(label, &host(loss)?, &host(sampled)?, &reference, tolerance, seconds)?;
             }
         }
         ModelCommand::DeviceCheck { preset, seed, device, write, reference, tolerance } => {
@@ -144,22 +143,20 @@ fn device_check(
     let device = spec.device().map_err(anyhow::Error::msg)?;
     let start = std::time::Instant::now();
     let (loss, sampled) = run_seeded(&cfg, seed, &device)?;
-    let loss: Vec<f32> = loss.try_into_vec_as().map_err(|e| anyhow::anyhow!("{e:?}"))?;
-    let sampled: Vec<f32> = sampled.try_into_vec_as().map_err(|e| anyhow::anyhow!("{e:?}"))?;
     let seconds = start.elapsed().as_secs_f64();
     if let Some(out) = write {
-        let (h, d) = (cfg.action_horizon, cfg.action_dim);
-        let mut e = pidrive_model::weights::Export::default();
-        e.put("loss".into(), &Tensor::<3>::from_data(TensorData::new(loss, [2, h, d]), &Device::flex()));
-        e.put("sampled_actions".into(), &Tensor::<3>::from_data(TensorData::new(sampled, [2, h, d]), &Device::flex()));
-        e.save(out)?;
+        pidrive_model::parity::save_outputs(out, &loss, &sampled)?;
         println!("wrote the {preset} seed-{seed} outputs on {spec} to {}", out.display());
         return Ok(());
     }
     let path = reference.expect("clap requires --write or --reference");
     let label = serde_json::json!({ "preset": preset, "seed": seed, "device": spec.to_string() });
-    compare(label, &loss, &sampled, path, tolerance, seconds)?;
-    Ok(())
+    compare(label, &host(loss)?, &host(sampled)?, path, tolerance, seconds)
+}
+
+/// A tensor's values, read back to the host.
+fn host(t: Tensor<3>) -> Result<Vec<f32>> {
+    t.try_into_vec_as().map_err(|e| anyhow::anyhow!("{e:?}"))
 }
 
 /// Prints `label` with the relative errors of `loss` and `sampled` against the outputs in

@@ -76,10 +76,7 @@ pub async fn connect_patiently(url: &str, patience: Duration) -> anyhow::Result<
     loop {
         match Client::connect(url, None).await {
             Ok(c) => return Ok((c, start.elapsed())),
-            Err(e) if start.elapsed() < patience => {
-                let _ = e;
-                tokio::time::sleep(Duration::from_millis(50)).await;
-            }
+            Err(_) if start.elapsed() < patience => tokio::time::sleep(Duration::from_millis(50)).await,
             Err(e) => return Err(e.context(format!("not let in within {:.0} s", patience.as_secs_f64()))),
         }
     }

@@ -82,18 +82,11 @@ pub fn run(
     Ok((loss, sampled))
 }
 
-/// `run`, then writes `loss` and `sampled_actions` to `out`.
-pub fn run_to_file(
-    config: &Path,
-    weights: &Path,
-    inputs: &Path,
-    out: &Path,
-    device: &Device,
-) -> Result<(), ParityError> {
-    let (loss, sampled) = run(config, weights, inputs, device)?;
+/// Writes a run's `loss` and `sampled_actions` to `out` (safetensors).
+pub fn save_outputs(out: &Path, loss: &Tensor<3>, sampled: &Tensor<3>) -> Result<(), ParityError> {
     let mut e = Export::default();
-    e.put("loss".into(), &loss);
-    e.put("sampled_actions".into(), &sampled);
+    e.put("loss".into(), loss);
+    e.put("sampled_actions".into(), sampled);
     Ok(e.save(out)?)
 }
 
