@@ -7,7 +7,7 @@ test split beside constant velocity. With --scenario the scenario label (what a 
 classifier would know from the camera) is added. A deterministic regressor gives the conditional
 mean; a generative policy evaluated on one sample pays for its spread on top (see --trajectories).
 
-    python3 scripts/bc_floor.py DATA_DIR [--scenario] [--scene-labels]
+    python3 scripts/bc_floor.py DATA_DIR [--split val|test] [--scenario] [--scene-labels]
         # --scene-labels adds what a perfect front camera would read: the seven labels of
         # `pidrive train vision` (lane offsets 10-60 m ahead, lead present / distance)
     python3 scripts/bc_floor.py DATA_DIR --trajectories EVAL_DIR... --model bc
@@ -114,7 +114,7 @@ def ade(p, g):
 
 
 def floor(args):
-    train, test = load(args.data, "train"), load(args.data, "test")
+    train, test = load(args.data, "train"), load(args.data, args.split)
     commands = sorted(train.command.unique())
     scenarios = sorted(train.scenario.unique()) if args.scenario else None
     xtr = features(train, commands, scenarios, args.scene_labels)
@@ -130,13 +130,13 @@ def floor(args):
                          constant_velocity=ade(integrate(r.v0_mps, np.zeros(h), np.zeros(h)), gt(r))))
     d = pd.DataFrame(rows)
     label = "state + command" + (" + scenario" if args.scenario else "") + (" + scene labels" if args.scene_labels else "")
-    print(f"ridge on {label}: test ADE mean {d.ridge.mean():.2f} m, median {d.ridge.median():.2f} m; "
+    print(f"ridge on {label}: {args.split} ADE mean {d.ridge.mean():.2f} m, median {d.ridge.median():.2f} m; "
           f"constant velocity {d.constant_velocity.mean():.2f} m ({len(d)} clips)")
     print(d.groupby("scenario")[["ridge", "constant_velocity"]].mean().round(2).to_string())
 
 
 def spread(args):
-    test = load(args.data, "test").set_index("clip_id")
+    test = load(args.data, args.split).set_index("clip_id")
     paths = {}
     for folder in args.trajectories:
         for line in open(f"{folder}/trajectories.jsonl"):
@@ -160,6 +160,7 @@ def spread(args):
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("data")
+    ap.add_argument("--split", default="val", help="the split evaluated (val for development, test for a final report)")
     ap.add_argument("--scenario", action="store_true")
     ap.add_argument("--scene-labels", action="store_true")
     ap.add_argument("--trajectories", nargs="+")

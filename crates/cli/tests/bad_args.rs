@@ -54,6 +54,14 @@ fn out_of_range_arguments_and_config_keys_are_rejected_by_name() {
     }
     rejected(&["train", "grpo", "--init", o, "--set", "clip_eps=1.5", "--out", o], "clip_eps = 1.5");
     rejected(&["train", "dagger", "--init", o, "--set", "beta=2.0", "--out", o], "beta");
+    rejected(&["train", "dagger", "--init", o, "--set", "state_dropout=-0.1", "--out", o], "state_dropout = -0.1");
+    for (set, msg) in [
+        ("state_dropout=1.5", "state_dropout = 1.5"),
+        ("prompt_state_channels=0", "prompt_state_channels = 0"),
+        ("prompt_state_channels=5", "prompt_state_channels = 5"),
+    ] {
+        rejected(&["train", "bc", "--preset", "debug", "--set", &data, "--set", set, "--out", o], msg);
+    }
     // Nothing ran: no output folder was made.
     assert!(!out.exists());
 }

@@ -20,6 +20,22 @@ pub struct ModelNorm {
     pub state: NormStats,
     /// Action channels: acceleration, curvature.
     pub actions: NormStats,
+    /// How many leading `EgoState::FIELDS` channels the prompt holds: 4 (every one, π0.5's
+    /// state) or 1 (the speed alone). The measured acceleration, curvature and yaw rate are the
+    /// expert's own current action, so a policy that reads them can imitate by extrapolating its
+    /// own motion and ignore the camera — the copycat shortcut of behavior cloning (DESIGN.md
+    /// §4). Written only when it is not 4, so older `norm_stats.json` files read and hash as
+    /// they did.
+    #[serde(default = "all_state_channels", skip_serializing_if = "is_all_state_channels")]
+    pub prompt_state_channels: usize,
+}
+
+fn all_state_channels() -> usize {
+    EgoState::FIELDS.len()
+}
+
+fn is_all_state_channels(n: &usize) -> bool {
+    *n == EgoState::FIELDS.len()
 }
 
 impl ModelNorm {
@@ -29,6 +45,7 @@ impl ModelNorm {
         Ok(Self {
             state: NormStats::fit(&EgoState::FIELDS, &states)?,
             actions: NormStats::fit(&["accel_mps2", "curvature_per_m"], &actions)?,
+            prompt_state_channels: all_state_channels(),
         })
     }
 
@@ -61,6 +78,7 @@ impl ModelNorm {
                     ch("curvature_per_m", 0.000269, 0.02615, -0.15, 0.15),
                 ],
             },
+            prompt_state_channels: all_state_channels(),
         }
     }
 
@@ -108,10 +126,17 @@ pub fn prompt_for(sample: &Sample, command: Command, norm: &ModelNorm) -> String
     prompt_for_state(&sample.ego_state, command, norm)
 }
 
-/// The π0.5 text of an ego state and a command.
+/// The π0.5 text of an ego state and a command: the state's first `norm.prompt_state_channels`
+/// channels.
 pub fn prompt_for_state(state: &EgoState, command: Command, norm: &ModelNorm) -> String {
+    prompt_with_channels(state, command, norm, norm.prompt_state_channels)
+}
+
+/// The π0.5 text with the state's first `channels` channels (`channels` in 1..=4; state
+/// dropout in training writes the speed alone).
+pub fn prompt_with_channels(state: &EgoState, command: Command, norm: &ModelNorm, channels: usize) -> String {
     let state = norm.state.quantile_normalise(&state.to_array()).expect("4 channels");
-    prompt_text(command.as_str(), &state)
+    prompt_text(command.as_str(), &state[..channels.clamp(1, state.len())])
 }
 
 /// What the policy sees at t0: the front camera (RGB8, `image_size × image_size`, row-major

@@ -308,3 +308,24 @@ fn the_noise_scale_multiplies_the_draw_and_zero_makes_sampling_deterministic() {
     let err = policy.sample(&obs, a[..h * d + 1].to_vec(), &device).unwrap_err().to_string();
     assert!(err.contains("is not B ×"), "{err}");
 }
+
+#[test]
+fn the_prompt_holds_the_state_channels_its_stats_name_and_old_stats_read_as_all_four() {
+    use pidrive_core::scene::{Command, EgoState};
+    use pidrive_model::policy::{ModelNorm, prompt_for_state, prompt_with_channels};
+    let state = EgoState { speed_mps: 9.0, accel_mps2: -0.7, curvature_per_m: 0.01, yaw_rate_radps: 0.09 };
+    let norm = ModelNorm::nominal();
+    let full = prompt_for_state(&state, Command::FollowLane, &norm);
+    let bins = |text: &str| text.split("State: ").nth(1).unwrap().split(';').next().unwrap().to_string();
+    assert_eq!(bins(&full).split(' ').count(), 4, "{full}");
+    let speed_only = ModelNorm { prompt_state_channels: 1, ..norm.clone() };
+    let short = prompt_for_state(&state, Command::FollowLane, &speed_only);
+    assert_eq!(bins(&short), bins(&full).split(' ').next().unwrap(), "{short} vs {full}");
+    assert_eq!(short, prompt_with_channels(&state, Command::FollowLane, &norm, 1));
+    // All four channels is not written, so stats saved before the key existed read and hash alike.
+    let text = serde_json::to_string(&norm).unwrap();
+    assert!(!text.contains("prompt_state_channels"));
+    assert_eq!(serde_json::from_str::<ModelNorm>(&text).unwrap(), norm);
+    let round = serde_json::to_string(&speed_only).unwrap();
+    assert_eq!(serde_json::from_str::<ModelNorm>(&round).unwrap().prompt_state_channels, 1);
+}

@@ -159,7 +159,8 @@ fn last_prompt_token(prefix_out: Tensor<3>, batch: &HostBatch, device: &Device) 
 }
 
 /// The scene-label loss: a linear `head` on the last prompt token's output regresses the
-/// standardised `scene::scene_labels` (`labels`, `[B·N_LABELS]`), mean squared error. Like
+/// standardised `scene::scene_labels` (`labels`, `[B·N_LABELS]`), mean squared error over the
+/// labels that exist (`scene::masked_mse`). Like
 /// `meta_loss` a π0.5-style perception target for the backbone, but of what only the camera
 /// shows (the lane ahead, the lead), so the backbone must gather it from the image tokens.
 pub fn scene_loss(
@@ -171,8 +172,8 @@ pub fn scene_loss(
 ) -> Tensor<1> {
     let b = batch.batch_size();
     let pred = head.forward(last_prompt_token(prefix_out, batch, device)); // [B, N_LABELS]
-    let target = Tensor::<2>::from_data(TensorData::new(labels.to_vec(), [b, labels.len() / b]), device);
-    (pred - target).square().mean()
+    debug_assert_eq!(labels.len(), b * pred.dims()[1]);
+    crate::scene::masked_mse(pred, labels, device)
 }
 
 /// One replica's share of a step: its losses and gradients, weighted by its share of the batch
@@ -434,7 +435,8 @@ pub fn train(
     let train_data = load_split(&cfg.data, "train", mcfg.vision.image_size, None)?;
     let val_data = load_split(&cfg.data, "val", mcfg.vision.image_size, Some(cfg.eval_batches * cfg.batch_size))?;
     let samples: Vec<_> = train_data.iter().map(|p| p.sample.clone()).collect();
-    let norm = ModelNorm::fit(&samples).context("normalisation stats of the train split")?;
+    let mut norm = ModelNorm::fit(&samples).context("normalisation stats of the train split")?;
+    norm.prompt_state_channels = cfg.prompt_state_channels;
     let scene = scene_targets(cfg, &train_data)?;
     let metrics = run.join("metrics.jsonl");
     let (mut learner, mut model) = Learner::start(cfg, run, resume, scene.is_some(), &device, &metrics)?;
@@ -451,6 +453,7 @@ pub fn train(
     let opts = BatchOptions {
         command_dropout: cfg.command_dropout,
         color_jitter: cfg.color_jitter,
+        state_dropout: cfg.state_dropout,
         ..BatchOptions::plain((cfg.time_beta_alpha, cfg.time_beta_beta))
     };
     let run_ctx = RunContext { cfg, run, metrics: &metrics, norm: &norm, end };

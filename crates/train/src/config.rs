@@ -96,6 +96,19 @@ pub struct TrainConfig {
     /// weighted loss, `eval/loss` the plain mean (comparable across runs).
     #[serde(default = "one")]
     pub curvature_loss_weight: f64,
+    /// How many leading ego-state channels the prompt holds (`ModelNorm::prompt_state_channels`,
+    /// stored with the model so every consumer builds the same prompt): 4, π0.5's whole state,
+    /// or 1, the speed alone (DESIGN.md §4).
+    #[serde(default = "four")]
+    pub prompt_state_channels: usize,
+    /// Fraction of training samples whose prompt holds the speed alone (ChauffeurNet's
+    /// past-motion dropout against the copycat shortcut, DESIGN.md §4); 0 turns it off.
+    #[serde(default)]
+    pub state_dropout: f64,
+}
+
+fn four() -> usize {
+    4
 }
 
 pub(crate) fn cpu() -> String {
@@ -164,6 +177,8 @@ impl TrainConfig {
             ema_decay: 0.0,
             device: cpu(),
             curvature_loss_weight: 1.0,
+            prompt_state_channels: 4,
+            state_dropout: 0.0,
         };
         Ok(match name {
             "debug" => {
@@ -194,6 +209,8 @@ impl TrainConfig {
         self.optimiser_ranges()?;
         check_all(&[
             ("command_dropout", self.command_dropout, Range::UNIT),
+            ("state_dropout", self.state_dropout, Range::UNIT),
+            ("prompt_state_channels", self.prompt_state_channels as f64, Range::closed(1.0, 4.0)),
             ("time_beta_alpha", self.time_beta_alpha, Range::POSITIVE),
             ("time_beta_beta", self.time_beta_beta, Range::POSITIVE),
             ("lora_alpha", self.lora_alpha, Range::POSITIVE),

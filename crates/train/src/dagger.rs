@@ -94,6 +94,9 @@ pub struct DaggerConfig {
     pub beta2: f64,
     pub grad_clip_norm: f64,
     pub command_dropout: f64,
+    /// Fraction of fine-tuning samples whose prompt holds the speed alone (BC's key).
+    #[serde(default)]
+    pub state_dropout: f64,
     /// The flow loss as BC's (`TrainConfig`'s keys of the same names).
     pub flow_draws: usize,
     pub curvature_loss_weight: f64,
@@ -141,6 +144,7 @@ impl Default for DaggerConfig {
             beta2: 0.95,
             grad_clip_norm: 1.0,
             command_dropout: 0.0,
+            state_dropout: 0.0,
             flow_draws: 1,
             curvature_loss_weight: 4.0,
             time_beta_alpha: 1.5,
@@ -194,6 +198,7 @@ impl DaggerConfig {
             ("beta_decay", self.beta_decay, Range::UNIT),
             ("dagger_fraction", self.dagger_fraction, Range::UNIT),
             ("command_dropout", self.command_dropout, Range::UNIT),
+            ("state_dropout", self.state_dropout, Range::UNIT),
             ("ema_decay", self.ema_decay, Range::UNIT_HALF_OPEN),
             ("curvature_loss_weight", self.curvature_loss_weight, Range::POSITIVE),
             ("time_beta_alpha", self.time_beta_alpha, Range::POSITIVE),
@@ -396,6 +401,7 @@ impl Dagger {
         let idx: Vec<usize> = (0..rows.len()).collect();
         let opts = BatchOptions {
             command_dropout: cfg.command_dropout,
+            state_dropout: cfg.state_dropout,
             ..BatchOptions::plain((cfg.time_beta_alpha, cfg.time_beta_beta))
         };
         let tokenizer = BuiltinVocab::new();

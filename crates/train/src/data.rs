@@ -13,7 +13,7 @@ use burn::prelude::*;
 use pidrive_core::sample::Sample;
 use pidrive_core::scene::Command;
 use pidrive_data::SplitReader;
-pub use pidrive_model::policy::{ModelNorm, decode_png, prompt_for, push_chw, resize_rgb};
+pub use pidrive_model::policy::{ModelNorm, decode_png, prompt_with_channels, push_chw, resize_rgb};
 use pidrive_model::prompt::Tokenizer;
 use pidrive_model::{Observation, Pi05Config};
 use rand::seq::SliceRandom;
@@ -161,13 +161,23 @@ pub struct BatchOptions {
     pub drop_all_commands: bool,
     /// Jitter each image's colours (`color_jitter`), drawing from the batch's RNG.
     pub color_jitter: bool,
+    /// Fraction of samples whose prompt holds the speed alone (`TrainConfig::state_dropout`);
+    /// drawn from the batch's RNG only when above 0, so other runs' batches stay as they were.
+    pub state_dropout: f64,
 }
 
 impl BatchOptions {
     /// Batches as they are: no command dropout, no ablation, no augmentation — evaluation's and
     /// post-training's; trainers override the fields they use.
     pub fn plain(time_beta: (f64, f64)) -> Self {
-        Self { command_dropout: 0.0, time_beta, blank_images: false, drop_all_commands: false, color_jitter: false }
+        Self {
+            command_dropout: 0.0,
+            time_beta,
+            blank_images: false,
+            drop_all_commands: false,
+            color_jitter: false,
+            state_dropout: 0.0,
+        }
     }
 }
 
@@ -268,7 +278,10 @@ pub fn assemble(
         }
         let dropped = opts.drop_all_commands || rng.random_bool(opts.command_dropout);
         let command = if dropped { Command::Drive } else { p.sample.command };
-        let t = tokenizer.encode_padded(&prompt_for(&p.sample, command, norm), cfg.max_tokens)?;
+        let speed_only = opts.state_dropout > 0.0 && rng.random_bool(opts.state_dropout);
+        let channels = if speed_only { 1 } else { norm.prompt_state_channels };
+        let prompt = prompt_with_channels(&p.sample.ego_state, command, norm, channels);
+        let t = tokenizer.encode_padded(&prompt, cfg.max_tokens)?;
         tokens.push(t.ids);
         token_mask.push(t.mask);
         commands.push(command);

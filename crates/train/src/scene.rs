@@ -35,22 +35,38 @@ const LEAD_LATERAL_M: f64 = 2.0;
 /// Farther leads (and none) read as this distance.
 pub const LEAD_RANGE_M: f64 = 80.0;
 
+/// The lane labels are defined only while the ego drives along the lane: its heading within
+/// this angle of the lane's (rad, 15°) …
+const LANE_ALIGNED_RAD: f64 = 0.26;
+/// … and its centre within this distance of the lane's centre line (m; recovery clips start
+/// up to ≈ 1.4 m off it, a lane change half-way is ≈ 1.8 m).
+const LANE_NEAR_M: f64 = 2.5;
+
 /// What the camera sees and the state does not: the lane centre's lateral offset (m, left
 /// positive) at 10, 20, 30, 40 and 60 m of arc ahead of the point nearest the ego, whether an
 /// agent is in the lane ahead at t0 (0/1), the nearest one's distance along the lane (capped
 /// at `LEAD_RANGE_M`), and how hard it is braking over the first second (m/s², 0 when it is not
 /// or there is none: in the synthetic world a braking car's lit brake lamps show it). The lane
 /// is `lane_reference`, else the route; `None` when neither has two points.
+///
+/// The five lane offsets are NaN — no label, left out of every loss and statistic — where the
+/// ego is not driving along that lane (`LANE_ALIGNED_RAD`, `LANE_NEAR_M`): half-way through a
+/// junction turn the lane reference is the lane the turn left, 30° and more off the ego's
+/// heading, its offsets ahead are metres where a bend's are decimetres, and those 6.5% of the
+/// whole-episode clips held 87% of the labels' variance (DESIGN.md §4).
 pub fn scene_labels(sample: &Sample) -> Option<[f32; N_LABELS]> {
     let scene = &sample.scene;
     let lane = scene.lane_reference.as_ref().filter(|l| l.points.len() >= 2).unwrap_or(&scene.route);
     if lane.points.len() < 2 {
         return None;
     }
-    let s0 = lane.project(Vec2::new(0.0, 0.0)).s_m;
+    let foot = lane.project(Vec2::new(0.0, 0.0));
+    let s0 = foot.s_m;
+    let heading = lane.point_at(s0).1;
+    let along = pidrive_core::geometry::wrap_angle(heading).abs() <= LANE_ALIGNED_RAD && foot.d_m.abs() <= LANE_NEAR_M;
     let mut out = [0.0f32; N_LABELS];
     for (o, ahead) in out.iter_mut().zip([10.0, 20.0, 30.0, 40.0, 60.0]) {
-        *o = lane.point_at(s0 + ahead).0.y as f32;
+        *o = if along { lane.point_at(s0 + ahead).0.y as f32 } else { f32::NAN };
     }
     let lead = scene
         .agents
@@ -81,19 +97,37 @@ pub struct SceneStats {
 }
 
 impl SceneStats {
+    /// Mean and standard deviation of each label over the samples that have it (NaN: none).
     pub fn fit(labels: &[[f32; N_LABELS]]) -> Result<Self> {
         anyhow::ensure!(labels.len() >= 2, "scene statistics need at least two labelled samples");
-        let n = labels.len() as f64;
-        let mean: Vec<f64> = (0..N_LABELS).map(|j| labels.iter().map(|l| l[j] as f64).sum::<f64>() / n).collect();
-        let std = (0..N_LABELS)
-            .map(|j| (labels.iter().map(|l| (l[j] as f64 - mean[j]).powi(2)).sum::<f64>() / n).sqrt().max(1e-3))
-            .collect();
+        let column = |j: usize| labels.iter().map(|l| l[j] as f64).filter(|v| v.is_finite()).collect::<Vec<_>>();
+        let (mut mean, mut std) = (Vec::with_capacity(N_LABELS), Vec::with_capacity(N_LABELS));
+        for j in 0..N_LABELS {
+            let v = column(j);
+            anyhow::ensure!(v.len() >= 2, "scene label {} is missing on all but {} samples", SCENE_LABELS[j], v.len());
+            let m = v.iter().sum::<f64>() / v.len() as f64;
+            mean.push(m);
+            std.push((v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / v.len() as f64).sqrt().max(1e-3));
+        }
         Ok(Self { names: SCENE_LABELS.iter().map(|s| s.to_string()).collect(), mean, std })
     }
 
+    /// Standardised labels; a missing one stays NaN.
     pub fn standardise(&self, l: &[f32; N_LABELS]) -> [f32; N_LABELS] {
         std::array::from_fn(|j| ((l[j] as f64 - self.mean[j]) / self.std[j]) as f32)
     }
+}
+
+/// Mean squared error of `pred` (`[B, N]`) against the standardised `labels` (`[B·N]`, row-major)
+/// over the labels that exist (a NaN label is left out); 0 when none does.
+pub fn masked_mse(pred: Tensor<2>, labels: &[f32], device: &Device) -> Tensor<1> {
+    let [b, n] = pred.dims();
+    let mask: Vec<f32> = labels.iter().map(|v| v.is_finite() as u8 as f32).collect();
+    let count = mask.iter().sum::<f32>().max(1.0);
+    let target: Vec<f32> = labels.iter().map(|v| if v.is_finite() { *v } else { 0.0 }).collect();
+    let target = Tensor::<2>::from_data(TensorData::new(target, [b, n]), device);
+    let mask = Tensor::<2>::from_data(TensorData::new(mask, [b, n]), device);
+    ((pred - target).square() * mask).sum().div_scalar(count)
 }
 
 /// A fresh linear head `[d_in] → [N_LABELS]` (seeded; its parameter ids are its own).

@@ -24,7 +24,7 @@ use crate::data::{LoadedSample, batch_indices, load_split, push_chw};
 use crate::init::initial_model;
 use crate::optim::{clip_grad_norm, optimizer_with};
 use crate::runlog::{TrainSummary, append_jsonl, truncate_metrics};
-use crate::scene::{N_LABELS, SCENE_LABELS, SceneStats, load_head, save_head, scene_head, scene_labels};
+use crate::scene::{N_LABELS, SCENE_LABELS, SceneStats, load_head, masked_mse, save_head, scene_head, scene_labels};
 use anyhow::{Context, Result};
 use burn::module::Module;
 use burn::optim::GradientsParams;
@@ -225,10 +225,18 @@ fn evaluate(
         pred.extend(out.into_data().try_to_vec::<f32>().expect("f32 predictions"));
         truth.extend(label_rows(labels, chunk));
     }
-    let mse = pred.iter().zip(&truth).map(|(a, b)| ((a - b) as f64).powi(2)).sum::<f64>() / pred.len() as f64;
+    // Over the labels that exist (a NaN label is none).
+    let pairs = || pred.iter().zip(&truth).filter(|(_, t)| t.is_finite());
+    let mse = pairs().map(|(a, b)| ((a - b) as f64).powi(2)).sum::<f64>() / pairs().count().max(1) as f64;
     let r2 = std::array::from_fn(|j| {
-        let col = |v: &[f32]| v.iter().skip(j).step_by(N_LABELS).map(|&x| x as f64).collect::<Vec<_>>();
-        let (p, t) = (col(&pred), col(&truth));
+        let (p, t): (Vec<f64>, Vec<f64>) = pred
+            .iter()
+            .zip(&truth)
+            .skip(j)
+            .step_by(N_LABELS)
+            .filter(|(_, t)| t.is_finite())
+            .map(|(&a, &b)| (a as f64, b as f64))
+            .unzip();
         let m = t.iter().sum::<f64>() / t.len() as f64;
         let ss_tot: f64 = t.iter().map(|x| (x - m).powi(2)).sum();
         let ss_res: f64 = p.iter().zip(&t).map(|(a, b)| (a - b).powi(2)).sum();
@@ -294,9 +302,8 @@ pub fn train(
     for step in state.step..end {
         let t = Instant::now();
         let idx = batch_indices(train_data.len(), cfg.batch_size, cfg.seed, step);
-        let y = Tensor::<2>::from_data(TensorData::new(label_rows(&labels, &idx), [idx.len(), N_LABELS]), &device);
         let (pred, share) = p.forward(images(&train_data, &idx, size, &device));
-        let mse = (pred - y).square().mean();
+        let mse = masked_mse(pred, &label_rows(&labels, &idx), &device);
         let share_value = share.clone().into_scalar::<f32>() as f64;
         let loss = mse.clone() + share.mul_scalar(cfg.center_weight);
         let loss_value = mse.into_scalar::<f32>() as f64;

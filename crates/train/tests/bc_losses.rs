@@ -240,3 +240,35 @@ fn the_curvature_weight_reweights_the_flow_loss_channels_and_keeps_its_scale() {
         assert_ne!(p, t, "{draws} draws: the weights change the loss");
     }
 }
+
+#[test]
+fn state_dropout_writes_the_speed_alone_and_leaves_other_batches_as_they_were() {
+    let tmp = tempfile::tempdir().unwrap();
+    common::dataset(tmp.path());
+    let device = Device::flex();
+    let model = model(&device);
+    let prepared = load_split(tmp.path(), "train", model.cfg.vision.image_size, None).unwrap();
+    let samples: Vec<_> = prepared.iter().map(|p| p.sample.clone()).collect();
+    let norm = ModelNorm::fit(&samples).unwrap();
+    let vocab = BuiltinVocab::new();
+    let make = |norm: &ModelNorm, state_dropout| {
+        let o = BatchOptions { state_dropout, ..BatchOptions::plain((1.5, 1.0)) };
+        assemble(&prepared, &[0, 1, 2, 3], &model.cfg, norm, &vocab, &o, &mut step_rng(0, 9, 0)).unwrap()
+    };
+    // State-bin tokens per prompt (the bins are consecutive ids from `state_bin_base`).
+    let is_bin = |id: u32| (BuiltinVocab::FIRST_BIN..BuiltinVocab::SIZE as u32).contains(&id);
+    let bins =
+        |b: &HostBatch| -> Vec<usize> { b.tokens.iter().map(|t| t.iter().filter(|&&id| is_bin(id)).count()).collect() };
+    let (plain, off, all) = (make(&norm, 0.0), make(&norm, 0.0), make(&norm, 1.0));
+    assert_eq!(bins(&plain), vec![4; 4], "π0.5's prompt holds the four state channels");
+    assert_eq!(bins(&all), vec![1; 4], "dropout 1 leaves the speed alone in every prompt");
+    // Dropout 0 draws nothing: the noise, times and tokens are those of a run without the key.
+    assert_eq!((&plain.tokens, &plain.noise, &plain.time), (&off.tokens, &off.noise, &off.time));
+    // The speed bin is the first bin of the full prompt.
+    let first_bin = |b: &HostBatch, i: usize| b.tokens[i].iter().copied().find(|&id| is_bin(id));
+    assert!((0..4).all(|i| first_bin(&plain, i) == first_bin(&all, i)));
+    // A model trained on the speed alone stores it with its stats, and every prompt follows.
+    let speed_only = ModelNorm { prompt_state_channels: 1, ..norm.clone() };
+    assert_eq!(bins(&make(&speed_only, 0.0)), vec![1; 4]);
+    assert_eq!(make(&speed_only, 0.0).actions, plain.actions);
+}

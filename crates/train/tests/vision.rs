@@ -52,6 +52,39 @@ fn scene_labels_read_the_lane_ahead_and_the_lead() {
 }
 
 #[test]
+fn lane_labels_exist_only_while_the_ego_drives_along_the_lane_and_losses_skip_the_missing() {
+    use pidrive_train::scene::{N_LABELS, SceneStats, masked_mse};
+    let cfg = SynthConfig { camera: Camera::new(32, 32, 70.0), ..Default::default() };
+    let mut sample = synthesize(5, "s", "train", &cfg).unwrap().0;
+    let line = |heading: f64, offset: f64| {
+        let (c, s) = (heading.cos(), heading.sin());
+        Polyline::new((0..60).map(|i| Vec2::new((i as f64 - 20.0) * c, (i as f64 - 20.0) * s + offset)).collect())
+    };
+    sample.scene.agents = vec![agent(25.0, 0.4)];
+    // Along the lane, 1 m off its centre (a recovery clip): labelled.
+    sample.scene.lane_reference = Some(line(0.0, 1.0));
+    let along = scene_labels(&sample).unwrap();
+    assert!(along[..5].iter().all(|y| (y - 1.0).abs() < 1e-6), "{along:?}");
+    // Half-way through a turn (the lane the turn left, 40° off the heading), and 3 m beside the
+    // lane: no lane labels, the lead's still there.
+    for lane in [line(40f64.to_radians(), 0.0), line(0.0, 3.0)] {
+        sample.scene.lane_reference = Some(lane);
+        let l = scene_labels(&sample).unwrap();
+        assert!(l[..5].iter().all(|y| y.is_nan()) && l[5..].iter().all(|v| v.is_finite()), "{l:?}");
+    }
+    // Statistics and the loss leave the missing labels out.
+    let mut labels = vec![[1.0f32; N_LABELS], [3.0; N_LABELS], [f32::NAN; N_LABELS]];
+    labels[2][5] = 5.0;
+    let stats = SceneStats::fit(&labels).unwrap();
+    assert_eq!((stats.mean[0], stats.std[0]), (2.0, 1.0));
+    assert_eq!(stats.mean[5], 3.0);
+    let device = Device::flex();
+    let pred = Tensor::<2>::from_data(TensorData::new(vec![0.0f32; 4], [2, 2]), &device);
+    let loss = masked_mse(pred, &[1.0, f32::NAN, 3.0, f32::NAN], &device).into_scalar::<f32>();
+    assert_eq!(loss, 5.0, "(1² + 3²) / 2 labels");
+}
+
+#[test]
 fn a_bad_config_is_an_error_not_a_panic() {
     let dir = tempfile::tempdir().unwrap();
     let file = dir.path().join("v.toml");
