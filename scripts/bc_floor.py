@@ -61,7 +61,8 @@ def point_at(pts, s):
 
 
 def scene_labels(scene_json):
-    """The labels of crates/train/src/vision.rs `scene_labels`."""
+    """The labels of crates/train/src/scene.rs `scene_labels`, lane offsets kept everywhere (the ridge needs
+    every value; the Rust labels leave them out where the ego is not driving along the lane)."""
     j = json.loads(scene_json)
     lane = j.get("lane_reference") or j["route"]
     pts = np.array([[q["x"], q["y"]] for q in lane["points"]])
