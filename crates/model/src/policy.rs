@@ -30,7 +30,8 @@ pub struct ModelNorm {
     pub prompt_state_channels: usize,
 }
 
-fn all_state_channels() -> usize {
+/// Every `EgoState::FIELDS` channel: π0.5's whole state, the default of `prompt_state_channels`.
+pub fn all_state_channels() -> usize {
     EgoState::FIELDS.len()
 }
 

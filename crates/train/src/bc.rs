@@ -170,9 +170,7 @@ pub fn scene_loss(
     labels: &[f32],
     device: &Device,
 ) -> Tensor<1> {
-    let b = batch.batch_size();
     let pred = head.forward(last_prompt_token(prefix_out, batch, device)); // [B, N_LABELS]
-    debug_assert_eq!(labels.len(), b * pred.dims()[1]);
     crate::scene::masked_mse(pred, labels, device)
 }
 

@@ -99,16 +99,12 @@ pub struct TrainConfig {
     /// How many leading ego-state channels the prompt holds (`ModelNorm::prompt_state_channels`,
     /// stored with the model so every consumer builds the same prompt): 4, π0.5's whole state,
     /// or 1, the speed alone (DESIGN.md §4).
-    #[serde(default = "four")]
+    #[serde(default = "pidrive_model::policy::all_state_channels")]
     pub prompt_state_channels: usize,
     /// Fraction of training samples whose prompt holds the speed alone (ChauffeurNet's
     /// past-motion dropout against the copycat shortcut, DESIGN.md §4); 0 turns it off.
     #[serde(default)]
     pub state_dropout: f64,
-}
-
-fn four() -> usize {
-    4
 }
 
 pub(crate) fn cpu() -> String {
@@ -177,7 +173,7 @@ impl TrainConfig {
             ema_decay: 0.0,
             device: cpu(),
             curvature_loss_weight: 1.0,
-            prompt_state_channels: 4,
+            prompt_state_channels: pidrive_model::policy::all_state_channels(),
             state_dropout: 0.0,
         };
         Ok(match name {

@@ -7,7 +7,7 @@
 use anyhow::Result;
 use burn::module::Module;
 use burn::prelude::*;
-use pidrive_core::geometry::Vec2;
+use pidrive_core::geometry::{Vec2, wrap_angle};
 use pidrive_core::sample::Sample;
 use pidrive_model::Weights;
 use pidrive_model::nn::Linear;
@@ -62,8 +62,7 @@ pub fn scene_labels(sample: &Sample) -> Option<[f32; N_LABELS]> {
     }
     let foot = lane.project(Vec2::new(0.0, 0.0));
     let s0 = foot.s_m;
-    let heading = lane.point_at(s0).1;
-    let along = pidrive_core::geometry::wrap_angle(heading).abs() <= LANE_ALIGNED_RAD && foot.d_m.abs() <= LANE_NEAR_M;
+    let along = wrap_angle(foot.heading).abs() <= LANE_ALIGNED_RAD && foot.d_m.abs() <= LANE_NEAR_M;
     let mut out = [0.0f32; N_LABELS];
     for (o, ahead) in out.iter_mut().zip([10.0, 20.0, 30.0, 40.0, 60.0]) {
         *o = if along { lane.point_at(s0 + ahead).0.y as f32 } else { f32::NAN };

@@ -226,8 +226,12 @@ fn evaluate(
         truth.extend(label_rows(labels, chunk));
     }
     // Over the labels that exist (a NaN label is none).
-    let pairs = || pred.iter().zip(&truth).filter(|(_, t)| t.is_finite());
-    let mse = pairs().map(|(a, b)| ((a - b) as f64).powi(2)).sum::<f64>() / pairs().count().max(1) as f64;
+    let (sum, count) = pred
+        .iter()
+        .zip(&truth)
+        .filter(|(_, t)| t.is_finite())
+        .fold((0.0, 0usize), |(s, n), (a, b)| (s + ((a - b) as f64).powi(2), n + 1));
+    let mse = sum / count.max(1) as f64;
     let r2 = std::array::from_fn(|j| {
         let (p, t): (Vec<f64>, Vec<f64>) = pred
             .iter()

@@ -10,13 +10,21 @@ use burn::prelude::*;
 use pidrive_model::prompt::BuiltinVocab;
 use pidrive_model::{Pi05, Weights};
 use pidrive_train::bc::{all_draws, batch_loss};
-use pidrive_train::data::{BatchOptions, HostBatch, ModelNorm, assemble, load_split, meta_words, step_rng};
+use pidrive_train::data::{
+    BatchOptions, HostBatch, LoadedSample, ModelNorm, assemble, load_split, meta_words, step_rng,
+};
 use rand::SeedableRng;
 
-fn batch(model: &Pi05, data: &std::path::Path) -> HostBatch {
+/// A split of `data` loaded at the model's image size, and its normalisation stats.
+fn prepared(model: &Pi05, data: &std::path::Path) -> (Vec<LoadedSample>, ModelNorm) {
     let prepared = load_split(data, "train", model.cfg.vision.image_size, None).unwrap();
     let samples: Vec<_> = prepared.iter().map(|p| p.sample.clone()).collect();
     let norm = ModelNorm::fit(&samples).unwrap();
+    (prepared, norm)
+}
+
+fn batch(model: &Pi05, data: &std::path::Path) -> HostBatch {
+    let (prepared, norm) = prepared(model, data);
     let opts = BatchOptions::plain((1.5, 1.0));
     assemble(&prepared, &[0, 1, 2], &model.cfg, &norm, &BuiltinVocab::new(), &opts, &mut step_rng(0, 9, 0)).unwrap()
 }
@@ -192,11 +200,8 @@ fn color_jitter_changes_only_the_colours_and_is_identity_at_unit_factors() {
 
     let tmp = tempfile::tempdir().unwrap();
     common::dataset(tmp.path());
-    let device = Device::flex();
-    let model = model(&device);
-    let prepared = load_split(tmp.path(), "train", model.cfg.vision.image_size, None).unwrap();
-    let samples: Vec<_> = prepared.iter().map(|p| p.sample.clone()).collect();
-    let norm = ModelNorm::fit(&samples).unwrap();
+    let model = model(&Device::flex());
+    let (prepared, norm) = prepared(&model, tmp.path());
     let opts = |color_jitter| BatchOptions { color_jitter, ..BatchOptions::plain((1.5, 1.0)) };
     let make = |o: &BatchOptions| {
         assemble(&prepared, &[0, 1], &model.cfg, &norm, &BuiltinVocab::new(), o, &mut step_rng(0, 9, 0)).unwrap()
@@ -245,17 +250,14 @@ fn the_curvature_weight_reweights_the_flow_loss_channels_and_keeps_its_scale() {
 fn state_dropout_writes_the_speed_alone_and_leaves_other_batches_as_they_were() {
     let tmp = tempfile::tempdir().unwrap();
     common::dataset(tmp.path());
-    let device = Device::flex();
-    let model = model(&device);
-    let prepared = load_split(tmp.path(), "train", model.cfg.vision.image_size, None).unwrap();
-    let samples: Vec<_> = prepared.iter().map(|p| p.sample.clone()).collect();
-    let norm = ModelNorm::fit(&samples).unwrap();
+    let model = model(&Device::flex());
+    let (prepared, norm) = prepared(&model, tmp.path());
     let vocab = BuiltinVocab::new();
     let make = |norm: &ModelNorm, state_dropout| {
         let o = BatchOptions { state_dropout, ..BatchOptions::plain((1.5, 1.0)) };
         assemble(&prepared, &[0, 1, 2, 3], &model.cfg, norm, &vocab, &o, &mut step_rng(0, 9, 0)).unwrap()
     };
-    // State-bin tokens per prompt (the bins are consecutive ids from `state_bin_base`).
+    // State-bin tokens per prompt (the bins are the ids from `FIRST_BIN` on).
     let is_bin = |id: u32| (BuiltinVocab::FIRST_BIN..BuiltinVocab::SIZE as u32).contains(&id);
     let bins =
         |b: &HostBatch| -> Vec<usize> { b.tokens.iter().map(|t| t.iter().filter(|&&id| is_bin(id)).count()).collect() };
