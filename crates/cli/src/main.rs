@@ -135,6 +135,11 @@ struct SynthArgs {
     /// speed), labelled with its recovery.
     #[arg(long, default_value_t = 0.25)]
     recovery_fraction: f64,
+    /// Of the clips whose t0 comes while the ego closes on a leader, the fraction cut as late
+    /// brakes: the expert does not see the leader until t0, and its braking from there is the
+    /// label (besides `--recovery-fraction`).
+    #[arg(long, default_value_t = 0.5)]
+    late_brake_fraction: f64,
 }
 
 #[derive(Subcommand)]
@@ -259,11 +264,13 @@ fn synth_cmd(a: &SynthArgs) -> Result<()> {
         .and_then(|_| check_count("--height", a.height as usize, 8, 2048))
         .and_then(|_| Range::closed(10.0, 150.0).check("--fov", a.fov))
         .and_then(|_| check_count("--clips-per-episode", a.clips_per_episode, 1, 64))
-        .and_then(|_| Range::UNIT.check("--recovery-fraction", a.recovery_fraction));
+        .and_then(|_| Range::UNIT.check("--recovery-fraction", a.recovery_fraction))
+        .and_then(|_| Range::UNIT.check("--late-brake-fraction", a.late_brake_fraction));
     checked.map_err(anyhow::Error::msg)?;
     let episode = pidrive_sim::EpisodeConfig {
         clips_per_episode: a.clips_per_episode,
         recovery_fraction: a.recovery_fraction,
+        recovery: pidrive_sim::RecoveryConfig { late_brake_fraction: a.late_brake_fraction, ..Default::default() },
         ..Default::default()
     };
     let cfg = pidrive_sim::SynthConfig {

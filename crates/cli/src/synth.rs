@@ -126,6 +126,8 @@ pub struct SynthStats {
     pub clips_per_episode: usize,
     pub recovery_clips: usize,
     pub recovery_fallbacks: usize,
+    /// Recovery clips whose drift was a late brake (the leader unseen until t0).
+    pub late_brake_clips: usize,
     pub recovery_offset_m: Option<Summary>,
     /// Where in the episode the clips' t0s lie (s).
     pub t0_s: Option<Summary>,
@@ -162,6 +164,7 @@ pub fn stats(clips: &[(Sample, ClipStats)]) -> SynthStats {
             offsets.push(cs.route_offset_m.abs());
         }
         s.recovery_fallbacks += cs.recovery_fallback as usize;
+        s.late_brake_clips += cs.late_brake as usize;
         if cs.min_route_radius_m.is_finite() {
             if cs.scenario.starts_with("junction") {
                 turn_r.push(cs.min_route_radius_m);
@@ -210,8 +213,8 @@ pub fn print_stats(s: &SynthStats) {
         s.stored_off_road
     );
     println!(
-        "{} clips per episode; {} recovery clips ({} fell back to the nominal state)",
-        s.clips_per_episode, s.recovery_clips, s.recovery_fallbacks
+        "{} clips per episode; {} recovery clips ({} of them late brakes; {} fell back to the nominal state)",
+        s.clips_per_episode, s.recovery_clips, s.late_brake_clips, s.recovery_fallbacks
     );
     println!("\n| command | clips | share | GT executes it |\n|---|---:|---:|---:|");
     for (c, n) in &s.commands {

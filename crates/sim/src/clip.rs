@@ -81,6 +81,16 @@ pub struct RecoveryConfig {
     pub max_curvature_bias_per_m: f64,
     /// The desired speed's relative error over the drift (either sign).
     pub max_speed_error: f64,
+    /// Of all clips whose drift would start (`lead_*_s` before t0) behind a leader the ego is
+    /// closing on (within `episode::LATE_BRAKE_GAP_M`), the fraction cut as late brakes: the
+    /// expert does not see the leader until t0 (keeping its line and speed), so that t0 finds
+    /// it nearer and faster than it would ever drive, and the label is its braking from there.
+    /// Drawn besides `recovery_fraction` (a clip drawn for both is a late brake where it can
+    /// be). Without them no clip has a lead close ahead while the ego is not yet braking, and a
+    /// policy learns to continue the state's acceleration rather than to brake for what the
+    /// camera shows (DESIGN.md §10).
+    #[serde(default)]
+    pub late_brake_fraction: f64,
 }
 
 impl Default for RecoveryConfig {
@@ -91,6 +101,7 @@ impl Default for RecoveryConfig {
             max_offset_m: 1.2,
             max_curvature_bias_per_m: 0.008,
             max_speed_error: 0.3,
+            late_brake_fraction: 0.5,
         }
     }
 }
@@ -126,6 +137,9 @@ pub struct ClipStats {
     /// A recovery clip whose perturbation collided or left the road at both sizes: cut from the
     /// nominal drive instead.
     pub recovery_fallback: bool,
+    /// The recovery clip's drift was a late brake (`RecoveryConfig::late_brake_fraction`).
+    #[serde(default)]
+    pub late_brake: bool,
     /// The ego's lateral offset from the route at t0 (m; left positive).
     pub route_offset_m: f64,
 }
@@ -213,6 +227,7 @@ pub fn synthesize(seed: u64, clip_id: &str, split: &str, cfg: &SynthConfig) -> R
             t0_s: t0_index as f64 * DT_S,
             recovery: false,
             recovery_fallback: false,
+            late_brake: false,
             route_offset_m,
         };
         return Ok((sample, stats));

@@ -10,7 +10,9 @@
 //! camera at each nominal t0 and branching a copy of the world at each recovery clip's start:
 //! there the expert's intent (`expert::Intent`: a lateral offset ramped in, a curvature bias, a
 //! scaled desired speed) drives the ego off its line until t0, then the intent is dropped and
-//! the expert's own recovery is the future. A branch that collides or leaves the road is
+//! the expert's own recovery is the future. A late brake is such a branch in which the expert
+//! does not see the leader it is closing on until t0, so that its braking from nearer and
+//! faster than it ever drives is the label. A branch that collides or leaves the road is
 //! retried at half the perturbation, then the clip falls back to the nominal state (counted).
 
 use crate::clip::{
@@ -38,20 +40,55 @@ struct Slot {
 struct Perturbation {
     lead_steps: usize,
     intent: Intent,
+    /// A recovery drift (`EpisodeConfig::recovery_fraction`'s draw) …
+    lateral: bool,
+    /// … or a late brake, where the branch point has a leader the ego closes on
+    /// (`RecoveryConfig::late_brake_fraction`'s draw; it takes precedence).
+    late_brake: bool,
+    /// Of the drift's `lead_steps`, how many the late brake does not see its leader.
+    blind_steps: usize,
 }
 
+/// A late brake is drawn only where the ego closes on its leader by more than this …
+const LATE_BRAKE_CLOSING_MPS: f64 = 1.0;
+/// … within this bumper gap (m): IDM's braking for a stopped car starts about here at 15 m/s.
+pub const LATE_BRAKE_GAP_M: f64 = 70.0;
+
 impl Perturbation {
+    /// The retry after a collision or leaving the road: half the offset, bias and speed error;
+    /// a late brake sees its leader again half-way through the drift.
     fn halved(self) -> Self {
         let i = self.intent;
         Self {
-            lead_steps: self.lead_steps,
             intent: Intent {
                 offset_m: i.offset_m / 2.0,
                 curvature_bias_per_m: i.curvature_bias_per_m / 2.0,
                 speed_scale: 1.0 + (i.speed_scale - 1.0) / 2.0,
+                ..i
             },
+            blind_steps: self.blind_steps / 2,
+            ..self
         }
     }
+
+    /// What the drift is at its branch point: a late brake (on the expert's own line and speed,
+    /// the leader unseen) where one was drawn and the ego `closing` on a leader, else the
+    /// recovery drift, else none (the clip is a nominal one).
+    fn at_branch(self, closing: bool) -> Option<Self> {
+        if self.late_brake && closing {
+            let intent = Intent { ignore_leader: true, ..Intent::default() };
+            Some(Self { intent, blind_steps: self.lead_steps, ..self })
+        } else {
+            self.lateral.then_some(Self { late_brake: false, ..self })
+        }
+    }
+}
+
+/// Whether the ego is closing on a leader near enough for a late brake to matter.
+fn closing_on_leader(world: &World) -> bool {
+    world
+        .ego_leader(1.7)
+        .is_some_and(|(gap, v_lead)| gap < LATE_BRAKE_GAP_M && world.ego.speed_mps - v_lead > LATE_BRAKE_CLOSING_MPS)
 }
 
 /// Simulates one episode and cuts `clip_ids.len()` clips from it (ids in t0 order).
@@ -98,6 +135,7 @@ pub fn synthesize_episode(
                 t0_s: c.t0_index as f64 * DT_S,
                 recovery: c.recovery,
                 recovery_fallback: c.fallback,
+                late_brake: c.late_brake,
                 route_offset_m: c.route_offset_m,
             };
             out.push((sample, stats));
@@ -165,9 +203,12 @@ fn draw_slots(sub_seed: u64, usable: usize, n: usize, cfg: &EpisodeConfig) -> Op
         .map(|j| {
             let (a, b) = (lo + span * j / n, (lo + span * (j + 1) / n).max(lo + span * j / n + 1));
             let t0_index = rng.random_range(a..b.min(hi + 1).max(a + 1));
-            let perturbation = rng
-                .random_bool(cfg.recovery_fraction.clamp(0.0, 1.0))
-                .then(|| draw_perturbation(&mut rng, &cfg.recovery));
+            let lateral = rng.random_bool(cfg.recovery_fraction.clamp(0.0, 1.0));
+            // Drawn only when asked for, so that data without late brakes keeps its draws.
+            let late_fraction = cfg.recovery.late_brake_fraction.clamp(0.0, 1.0);
+            let late_brake = late_fraction > 0.0 && rng.random_bool(late_fraction);
+            let perturbation =
+                (lateral || late_brake).then(|| draw_perturbation(&mut rng, &cfg.recovery, lateral, late_brake));
             Slot { t0_index, perturbation }
         })
         .collect();
@@ -183,7 +224,7 @@ fn draw_slots(sub_seed: u64, usable: usize, n: usize, cfg: &EpisodeConfig) -> Op
     Some(slots)
 }
 
-fn draw_perturbation(rng: &mut ChaCha8Rng, r: &RecoveryConfig) -> Perturbation {
+fn draw_perturbation(rng: &mut ChaCha8Rng, r: &RecoveryConfig, lateral: bool, late_brake: bool) -> Perturbation {
     let sign = |rng: &mut ChaCha8Rng| if rng.random_bool(0.5) { 1.0 } else { -1.0 };
     let lead_s = rng.random_range(r.lead_min_s..=r.lead_max_s.max(r.lead_min_s));
     let offset = sign(rng) * rng.random_range(r.max_offset_m / 3.0..=r.max_offset_m.max(1e-9));
@@ -191,7 +232,10 @@ fn draw_perturbation(rng: &mut ChaCha8Rng, r: &RecoveryConfig) -> Perturbation {
     let speed = 1.0 + rng.random_range(-r.max_speed_error..=r.max_speed_error);
     Perturbation {
         lead_steps: (lead_s / DT_S).round().max(1.0) as usize,
-        intent: Intent { offset_m: offset, curvature_bias_per_m: bias, speed_scale: speed },
+        intent: Intent { offset_m: offset, curvature_bias_per_m: bias, speed_scale: speed, ignore_leader: false },
+        lateral,
+        late_brake,
+        blind_steps: 0,
     }
 }
 
@@ -203,6 +247,7 @@ struct Cut {
     image: RgbImage,
     command: Command,
     recovery: bool,
+    late_brake: bool,
     fallback: bool,
     route_offset_m: f64,
 }
@@ -224,8 +269,10 @@ fn cut_clips(sc: &Scenario, sub_seed: u64, slots: &[Slot], cfg: &SynthConfig) ->
         for (j, slot) in slots.iter().enumerate() {
             match slot.perturbation {
                 Some(p) if k + p.lead_steps == slot.t0_index && !fallback[j] => {
-                    cuts[j] = branch(sc, &world, &expert, &rec, slot.t0_index, p, cfg);
-                    fallback[j] = cuts[j].is_none();
+                    if let Some(p) = p.at_branch(closing_on_leader(&world)) {
+                        cuts[j] = branch(sc, &world, &expert, &rec, slot.t0_index, p, cfg);
+                        fallback[j] = cuts[j].is_none();
+                    }
                 }
                 _ => {}
             }
@@ -239,6 +286,7 @@ fn cut_clips(sc: &Scenario, sub_seed: u64, slots: &[Slot], cfg: &SynthConfig) ->
                     image,
                     command,
                     recovery,
+                    late_brake: false,
                     fallback: fallback[j],
                     route_offset_m,
                 });
@@ -292,7 +340,8 @@ fn try_branch(
         if k <= t0_index {
             // Ramped in over the first half of the drift, then held.
             let ramp = (2.0 * (k - start) as f64 / p.lead_steps as f64).min(1.0);
-            expert.intent = Intent { offset_m: p.intent.offset_m * ramp, ..p.intent };
+            let ignore_leader = p.intent.ignore_leader && k - start <= p.blind_steps;
+            expert.intent = Intent { offset_m: p.intent.offset_m * ramp, ignore_leader, ..p.intent };
         } else {
             expert.intent = Intent::default();
         }
@@ -303,7 +352,7 @@ fn try_branch(
         }
     }
     let (image, command, route_offset_m) = at_t0.expect("t0 inside the branch");
-    Ok(Cut { rec, t0_index, image, command, recovery: true, fallback: false, route_offset_m })
+    Ok(Cut { rec, t0_index, image, command, recovery: true, late_brake: p.late_brake, fallback: false, route_offset_m })
 }
 
 /// The expert's label of a state another driver brought the world into (DAgger, DESIGN.md §5.4):

@@ -66,18 +66,21 @@ pub struct Expert {
 }
 
 /// What the expert is asked to do besides driving well: hold an extra lateral offset from the
-/// route, steer with a curvature bias, drive at a scaled desired speed. Used to drive the ego
-/// into a perturbed state before t0, from which the unperturbed expert's recovery is the label.
+/// route, steer with a curvature bias, drive at a scaled desired speed, not see its leader (a
+/// distracted driver, who brakes late). Used to drive the ego into a perturbed state before t0,
+/// from which the unperturbed expert's recovery is the label.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Intent {
     pub offset_m: f64,
     pub curvature_bias_per_m: f64,
     pub speed_scale: f64,
+    #[serde(default)]
+    pub ignore_leader: bool,
 }
 
 impl Default for Intent {
     fn default() -> Self {
-        Self { offset_m: 0.0, curvature_bias_per_m: 0.0, speed_scale: 1.0 }
+        Self { offset_m: 0.0, curvature_bias_per_m: 0.0, speed_scale: 1.0, ignore_leader: false }
     }
 }
 
@@ -155,7 +158,7 @@ impl Expert {
             max_accel_mps2: st.max_accel_mps2,
             comfortable_decel_mps2: st.comfortable_decel_mps2,
         };
-        let leader = world.ego_leader(1.7);
+        let leader = if self.intent.ignore_leader { None } else { world.ego_leader(1.7) };
         let mut a_cmd = idm.accel(v, leader).min(self.curve_limited_accel(world, proj.s_m, v));
         a_cmd += st.accel_noise_mps2 * Normal::new(0.0, 1.0).unwrap().sample(&mut self.rng);
         a_cmd = a_cmd.clamp(-7.0, st.max_accel_mps2);

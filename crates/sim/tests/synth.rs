@@ -183,7 +183,9 @@ fn the_expert_label_of_a_perturbed_state_steers_back_to_the_lane() {
     let mut checked = 0;
     for seed in 0..12u64 {
         for (s, st) in pidrive_sim::synthesize_episode(300 + seed, &ids(6), "train", &c).unwrap() {
-            if !st.recovery || st.route_offset_m.abs() < 0.4 || s.command != Command::FollowLane {
+            // Offsets under 0.5 m are within the driver's own slowly varying lateral bias (std up
+            // to 0.18 m), which the expert keeps; late brakes keep their line.
+            if !st.recovery || st.late_brake || st.route_offset_m.abs() < 0.5 || s.command != Command::FollowLane {
                 continue;
             }
             // The route in the t0 frame: the ego starts off it and ends the horizon back on it.
@@ -203,4 +205,53 @@ fn the_expert_label_of_a_perturbed_state_steers_back_to_the_lane() {
         }
     }
     assert!(checked >= 10, "only {checked} perturbed follow-lane clips");
+}
+
+#[test]
+fn a_late_brake_finds_the_lead_close_before_braking_and_its_label_brakes() {
+    // A "surprise": the ego is moving and not yet braking at t0 while its label brakes harder
+    // than 1 m/s² over the next 2 s: the state a policy that brakes late drives into.
+    let surprise = |s: &pidrive_core::sample::Sample| {
+        let brake_2s = s.actions[..20].iter().map(|a| a[0]).sum::<f64>() / 20.0;
+        s.v0_mps > 3.0 && s.ego_state.accel_mps2 > -0.3 && brake_2s < -1.0
+    };
+    let count = |late_brake_fraction: f64| {
+        let mut c = episode_cfg(Some(ScenarioKind::StoppedVehicle), 8, 0.25);
+        c.episode.recovery.late_brake_fraction = late_brake_fraction;
+        let (mut late, mut surprises) = (0, 0);
+        for seed in 0..10u64 {
+            for (s, st) in pidrive_sim::synthesize_episode(500 + seed, &ids(8), "train", &c).unwrap() {
+                let (_, _, collision) = ttc(&s.future, &s.scene, 1.0);
+                assert!(!collision, "{} collides", s.clip_id);
+                if st.late_brake {
+                    assert!(st.recovery && !st.recovery_fallback, "{}", s.clip_id);
+                    // A late brake keeps its line: no lateral perturbation.
+                    assert!(st.route_offset_m.abs() < 0.6, "{}: {:.2} m off the route", s.clip_id, st.route_offset_m);
+                    late += 1;
+                }
+                surprises += surprise(&s) as usize;
+            }
+        }
+        (late, surprises)
+    };
+    let (late, with) = count(1.0);
+    let (none, without) = count(0.0);
+    eprintln!("{late} late brakes; surprises: {with} with them, {without} without (of 80 clips)");
+    assert_eq!(none, 0);
+    assert!(late >= 20, "only {late} late-brake clips in 10 stopped-vehicle episodes");
+    assert!(with >= 15 && with >= 3 * without.max(1), "surprises: {with} with late brakes, {without} without");
+}
+
+#[test]
+fn a_configuration_without_the_late_brake_key_reads_as_none() {
+    // Manifests written before late brakes existed describe data that had none.
+    let mut json = serde_json::to_value(pidrive_sim::RecoveryConfig::default()).unwrap();
+    json.as_object_mut().unwrap().remove("late_brake_fraction");
+    let old: pidrive_sim::RecoveryConfig = serde_json::from_value(json).unwrap();
+    assert_eq!(old.late_brake_fraction, 0.0);
+    let mut c = episode_cfg(Some(ScenarioKind::LeadBrakes), 6, 1.0);
+    c.episode.recovery = old;
+    let clips = pidrive_sim::synthesize_episode(77, &ids(6), "train", &c).unwrap();
+    assert!(clips.iter().any(|(_, st)| st.recovery));
+    assert!(clips.iter().all(|(_, st)| !st.late_brake));
 }
