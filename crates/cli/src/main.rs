@@ -137,8 +137,8 @@ struct SynthArgs {
     recovery_fraction: f64,
     /// Of the clips whose t0 comes while the ego closes on a leader, the fraction cut as late
     /// brakes: the expert does not see the leader until t0, and its braking from there is the
-    /// label (besides `--recovery-fraction`).
-    #[arg(long, default_value_t = 0.5)]
+    /// label (besides `--recovery-fraction`; off by default, docs/results/braking-2026-12-18.md).
+    #[arg(long, default_value_t = 0.0)]
     late_brake_fraction: f64,
 }
 

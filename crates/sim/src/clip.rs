@@ -88,7 +88,9 @@ pub struct RecoveryConfig {
     /// Drawn besides `recovery_fraction` (a clip drawn for both is a late brake where it can
     /// be). Without them no clip has a lead close ahead while the ego is not yet braking, and a
     /// policy learns to continue the state's acceleration rather than to brake for what the
-    /// camera shows (DESIGN.md §10).
+    /// camera shows (DESIGN.md §10). Off by default: one frame cannot tell the stopped lead of a
+    /// late brake from a followed one at the same gap, and BC trained with them did not brake
+    /// (docs/results/braking-2026-12-18.md).
     #[serde(default)]
     pub late_brake_fraction: f64,
 }
@@ -101,7 +103,7 @@ impl Default for RecoveryConfig {
             max_offset_m: 1.2,
             max_curvature_bias_per_m: 0.008,
             max_speed_error: 0.3,
-            late_brake_fraction: 0.5,
+            late_brake_fraction: 0.0,
         }
     }
 }

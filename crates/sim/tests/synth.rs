@@ -183,9 +183,8 @@ fn the_expert_label_of_a_perturbed_state_steers_back_to_the_lane() {
     let mut checked = 0;
     for seed in 0..12u64 {
         for (s, st) in pidrive_sim::synthesize_episode(300 + seed, &ids(6), "train", &c).unwrap() {
-            // Offsets under 0.5 m are within the driver's own slowly varying lateral bias (std up
-            // to 0.18 m), which the expert keeps; late brakes keep their line.
-            if !st.recovery || st.late_brake || st.route_offset_m.abs() < 0.5 || s.command != Command::FollowLane {
+            // Late brakes keep their line.
+            if !st.recovery || st.late_brake || st.route_offset_m.abs() < 0.4 || s.command != Command::FollowLane {
                 continue;
             }
             // The route in the t0 frame: the ego starts off it and ends the horizon back on it.
