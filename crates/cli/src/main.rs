@@ -128,7 +128,7 @@ struct SynthArgs {
     #[arg(long)]
     stats: bool,
     /// Clips cut from one scenario episode, at t0s spread over its whole timeline (1: one clip
-    /// per scenario at 3.5 s, the data of world version 2).
+    /// per scenario at 3.5 s, as world version 2 cut them).
     #[arg(long, default_value_t = 8)]
     clips_per_episode: usize,
     /// Fraction of clips whose state at t0 the expert was made to drift into (offset, heading,

@@ -45,7 +45,7 @@ impl Default for SynthConfig {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeConfig {
     /// Clips per scenario episode. 1 keeps the single clip at `ScenarioConfig::t0_s`
-    /// (`synthesize`, the data of `WORLD_VERSION` 2).
+    /// (`synthesize`, the data of `WORLD_VERSION` 2 but for the lane changes' commands).
     pub clips_per_episode: usize,
     /// The range the t0s are drawn from (s after the scenario's start; the first needs the
     /// 1.5 s history behind it). The default covers the closed-loop benchmark's drive.

@@ -12,9 +12,10 @@ pub mod scenario;
 pub mod world;
 
 /// What the world draws and how it behaves, as a number: bumped whenever the same seed stops
-/// giving the same clips (2: brake lights, lead braking mostly before t0). Shards record it in
+/// giving the same clips (2: brake lights, lead braking mostly before t0; 3: lane changes are
+/// commanded from 20 m before they start, not 60 m). Shards record it in
 /// their manifest (`generator.world_version`), and `pidrive demo` regenerates data of another.
-pub const WORLD_VERSION: u32 = 2;
+pub const WORLD_VERSION: u32 = 3;
 
 pub use clip::{ClipStats, EpisodeConfig, RecoveryConfig, SynthConfig, SynthError, mix_seed, synthesize};
 pub use episode::synthesize_episode;

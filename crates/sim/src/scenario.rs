@@ -1,9 +1,10 @@
 //! Procedural scenarios: a road layout around one manoeuvre, the ego's route with its planned
 //! manoeuvres, and traffic. Everything is drawn from one seed.
 //!
-//! The navigation command is the route planner's intent (DESIGN.md §2): a junction turn on the route
-//! within `COMMAND_RANGE_M` is `turn left/right`, a planned lane change `change lane left/right`,
-//! everything else — bends included — `follow lane`.
+//! The navigation command is the route planner's intent (DESIGN.md §2, §10): a junction turn on the route
+//! within `COMMAND_RANGE_M` is `turn left/right`, a planned lane change within
+//! `LANE_CHANGE_COMMAND_M` `change lane left/right`, everything else — bends included — `follow
+//! lane`.
 
 use crate::expert::DriverStyle;
 use crate::path::{Path, bezier_connector};
@@ -18,8 +19,15 @@ use serde::{Deserialize, Serialize};
 use std::f64::consts::FRAC_PI_2;
 use std::sync::Arc;
 
-/// A planned manoeuvre starting within this route distance is what the command says.
+/// A planned junction turn starting within this route distance is what the command says (the
+/// junction itself is in view: its poles and the road's end tell when to turn).
 pub const COMMAND_RANGE_M: f64 = 60.0;
+/// A planned lane change is commanded from this route distance before it starts: nothing in view
+/// marks where the route changes lanes, so the command's onset is what tells when (the expert's
+/// pure pursuit, looking 4.5 + 0.6·v m ahead, starts steering about then). With 60 m the change
+/// began anywhere in the next 0–5 s of a clip commanding it, and BC learned the average over
+/// that timing: no change at all (DESIGN.md §10).
+pub const LANE_CHANGE_COMMAND_M: f64 = 20.0;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -86,6 +94,13 @@ pub struct Manoeuvre {
     pub at_junction: bool,
 }
 
+impl Manoeuvre {
+    /// How far before its start the planner commands it.
+    pub fn command_range_m(&self) -> f64 {
+        if self.at_junction { COMMAND_RANGE_M } else { LANE_CHANGE_COMMAND_M }
+    }
+}
+
 /// Everything needed to run a scenario.
 #[derive(Clone, Debug)]
 pub struct Scenario {
@@ -110,7 +125,7 @@ impl Scenario {
     pub fn command_at(&self, s_m: f64) -> Command {
         self.manoeuvres
             .iter()
-            .find(|m| m.end_m > s_m && m.start_m - s_m < COMMAND_RANGE_M)
+            .find(|m| m.end_m > s_m && m.start_m - s_m < m.command_range_m())
             .map_or(Command::FollowLane, |m| m.command)
     }
 

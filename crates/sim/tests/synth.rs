@@ -254,3 +254,30 @@ fn a_configuration_without_the_late_brake_key_reads_as_none() {
     assert!(clips.iter().any(|(_, st)| st.recovery));
     assert!(clips.iter().all(|(_, st)| !st.late_brake));
 }
+
+#[test]
+fn a_lane_change_is_commanded_when_it_begins() {
+    // Nothing in view marks where the route changes lanes, so the command's onset must: in every
+    // clip commanding the change before it is half done, the expert has moved over by 3.5 s.
+    let mut checked = 0;
+    for (kind, side) in [(ScenarioKind::LaneChangeLeft, 1.0), (ScenarioKind::LaneChangeRight, -1.0)] {
+        let c = episode_cfg(Some(kind), 8, 0.0);
+        for seed in 0..8u64 {
+            for (s, _) in pidrive_sim::synthesize_episode(700 + seed, &ids(8), "train", &c).unwrap() {
+                if !matches!(s.command, Command::ChangeLaneLeft | Command::ChangeLaneRight) {
+                    continue;
+                }
+                let lane = s.scene.lane_reference.as_ref().expect("a lane reference");
+                let d = |p: pidrive_core::geometry::Vec2| side * lane.project(p).d_m;
+                let now = d(pidrive_core::geometry::Vec2::new(0.0, 0.0));
+                if now > 1.5 {
+                    continue;
+                }
+                let later = d(s.future[34].position());
+                assert!(later - now > 0.75, "{}: {now:.2} → {later:.2} m toward the target lane in 3.5 s", s.clip_id);
+                checked += 1;
+            }
+        }
+    }
+    assert!(checked >= 10, "only {checked} commanded clips");
+}

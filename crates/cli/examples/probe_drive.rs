@@ -1,71 +1,116 @@
-//! How a policy brakes in closed loop: drives it on the validation routes of the lead kinds
-//! (braking and stopped leads) and prints, every 0.5 s, the gap to the leader, the ego's speed,
-//! the mean acceleration of the policy's chunk over its first second and that of the expert's
-//! label of the same state (`pidrive_sim::episode::label_state`). Tells a policy that does not
-//! see the lead from one that sees it and does not act on it.
+//! How a policy drives in closed loop beside the expert: drives it on the validation routes of
+//! some kinds (`lead`: braking and stopped leads, the default; `lane`: lane changes; `turn`:
+//! junction turns; `bend`; `all`) and prints, every 0.5 s, the gap to the leader, the ego's
+//! speed and offset from the route, the command, and the mean acceleration and curvature of the
+//! policy's chunk over its first second beside those of the expert's label of the same state
+//! (`pidrive_sim::episode::label_state`). Tells a policy that does not see the lead (or the
+//! manoeuvre) from one that sees it and does not act on it.
 //!
-//!     cargo run --release -p pidrive --example probe_braking -- CHECKPOINT [ROUTES] [SPLIT]
-//!     cargo run --release -p pidrive --example probe_braking -- CHECKPOINT clips DATA [SPLIT]
+//!     cargo run --release -p pidrive --example probe_drive -- CHECKPOINT [ROUTES] [SPLIT] [KINDS]
+//!     cargo run --release -p pidrive --example probe_drive -- CHECKPOINT clips DATA [SPLIT]
 //!
-//! The second form reads the data set's "surprises" (the ego moving and not yet braking at t0,
-//! its label braking harder than 1 m/s² over 2 s: what late brakes add) and prints the label's
-//! mean acceleration over 2 s beside the policy's with its own camera and with a black frame;
-//! then the look-alikes: clips at 6–14 m/s, not braking, with a lead 12–30 m ahead, their
+//! The second form reads the data set's braking "surprises" (the ego moving and not yet braking
+//! at t0, its label braking harder than 1 m/s² over 2 s: what late brakes add) and prints the
+//! label's mean acceleration over 2 s beside the policy's with its own camera and with a black
+//! frame; then the look-alikes: clips at 6–14 m/s, not braking, with a lead 12–30 m ahead, their
 //! labels grouped by whether that lead stands or drives (what one frame cannot tell apart).
 
 use pidrive_eval::closed_loop::{DriveConfig, Driver, RouteSplit, benchmark_routes, drive_recorded};
 use pidrive_sim::scenario::ScenarioKind;
 use std::collections::BTreeMap;
 
+const USAGE: &str =
+    "usage: probe_drive CHECKPOINT [ROUTES] [SPLIT] [lead|lane|turn|bend|all] | CHECKPOINT clips DATA [SPLIT]";
+
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
-    anyhow::ensure!(
-        args.len() >= 2,
-        "usage: probe_braking CHECKPOINT [ROUTES] [SPLIT] | CHECKPOINT clips DATA [SPLIT]"
-    );
+    anyhow::ensure!(args.len() >= 2, "{USAGE}");
     if args.get(2).map(String::as_str) == Some("clips") {
-        anyhow::ensure!(args.len() >= 4, "usage: probe_braking CHECKPOINT clips DATA [SPLIT]");
+        anyhow::ensure!(args.len() >= 4, "{USAGE}");
         return clips(&args[1], &args[3], args.get(4).map_or("train", String::as_str));
     }
     let routes_n: usize = args.get(2).map_or(Ok(54), |s| s.parse())?;
     let split: RouteSplit = args.get(3).map_or("val", String::as_str).parse().map_err(anyhow::Error::msg)?;
+    let kinds = kinds(args.get(4).map_or("lead", String::as_str))?;
+    drive(&args[1], routes_n, split, &kinds)
+}
+
+/// The kinds a name stands for.
+fn kinds(name: &str) -> anyhow::Result<Vec<ScenarioKind>> {
+    use ScenarioKind::*;
+    Ok(match name {
+        "lead" => vec![LeadBrakes, StoppedVehicle],
+        "lane" => vec![LaneChangeLeft, LaneChangeRight],
+        "turn" => vec![JunctionLeft, JunctionRight],
+        "bend" => vec![Bend],
+        "all" => ScenarioKind::ALL.to_vec(),
+        _ => anyhow::bail!("{USAGE}"),
+    })
+}
+
+/// Mean (acceleration, curvature) over a chunk's first second.
+fn first_second(chunk: &[[f64; 2]]) -> [f64; 2] {
+    let n = 10.0;
+    [chunk[..10].iter().map(|a| a[0]).sum::<f64>() / n, chunk[..10].iter().map(|a| a[1]).sum::<f64>() / n]
+}
+
+/// What the probe records of one visited state.
+struct Seen {
+    gap_m: f64,
+    speed_mps: f64,
+    route_offset_m: f64,
+    expert: [f64; 2],
+}
+
+fn drive(checkpoint: &str, routes_n: usize, split: RouteSplit, kinds: &[ScenarioKind]) -> anyhow::Result<()> {
     let device = burn::prelude::Device::flex();
-    let mut policy = pidrive_model::policy::load_policy(std::path::Path::new(&args[1]), &device)?;
+    let mut policy = pidrive_model::policy::load_policy(std::path::Path::new(checkpoint), &device)?;
     policy.noise_scale = 0.0;
     let cfg = DriveConfig { routes: routes_n, split, duration_s: 10.0, ..Default::default() };
-    let routes: Vec<_> = benchmark_routes(&cfg)
-        .into_iter()
-        .filter(|r| matches!(r.kind, ScenarioKind::StoppedVehicle | ScenarioKind::LeadBrakes))
-        .collect();
+    let routes: Vec<_> = benchmark_routes(&cfg).into_iter().filter(|r| kinds.contains(&r.kind)).collect();
     let synth = pidrive_train::dagger::label_config(policy.model.cfg.vision.image_size);
-    // (route, tick) → (gap m, speed m/s, expert's mean acceleration over 1 s).
-    let mut seen: BTreeMap<(usize, usize), (f64, f64, f64)> = BTreeMap::new();
+    let mut seen: BTreeMap<(usize, usize), Seen> = BTreeMap::new();
     let mut observe = |v: pidrive_eval::closed_loop::Visit| -> anyhow::Result<()> {
         if !v.tick.is_multiple_of(5) || v.poses.len() < 16 {
             return Ok(());
         }
-        let gap = v.world.ego_leader(1.7).map_or(f64::INFINITY, |(g, _)| g);
         let label = pidrive_train::dagger::label_visit(&v, "probe", &synth)?;
-        let a_exp = label.map_or(f64::NAN, |s| s.actions[..10].iter().map(|a| a[0]).sum::<f64>() / 10.0);
         let pos = routes.iter().position(|r| r.index == v.route.index).unwrap();
-        seen.insert((pos, v.tick), (gap, v.world.ego.speed_mps, a_exp));
+        let row = Seen {
+            gap_m: v.world.ego_leader(1.7).map_or(f64::INFINITY, |(g, _)| g),
+            speed_mps: v.world.ego.speed_mps,
+            route_offset_m: v.world.ego_on_route().d_m,
+            expert: label.map_or([f64::NAN; 2], |s| first_second(&s.actions)),
+        };
+        seen.insert((pos, v.tick), row);
         Ok(())
     };
-    let mut chosen: BTreeMap<(usize, usize), f64> = BTreeMap::new();
+    let mut chosen: BTreeMap<(usize, usize), ([f64; 2], String)> = BTreeMap::new();
     let mut decide = |d: pidrive_eval::closed_loop::Decision| -> anyhow::Result<()> {
-        chosen.insert((d.route_pos, d.tick), d.chunk[..10].iter().map(|a| a[0]).sum::<f64>() / 10.0);
+        chosen.insert((d.route_pos, d.tick), (first_second(d.chunk), d.command.as_str().to_string()));
         Ok(())
     };
     let (results, _) = drive_recorded(&Driver::Policy(&policy), &routes, &cfg, &device, &mut observe, &mut decide)?;
-    println!("route\tkind\ttick\tgap_m\tv_mps\ta_policy\ta_expert");
-    for ((pos, tick), (gap, v, a_exp)) in &seen {
-        let a_pol = chosen.get(&(*pos, *tick)).copied().unwrap_or(f64::NAN);
-        println!("{}\t{:?}\t{tick}\t{gap:.1}\t{v:.2}\t{a_pol:+.2}\t{a_exp:+.2}", routes[*pos].index, routes[*pos].kind);
+    println!("route\tkind\ttick\tgap_m\tv_mps\td_route_m\tcommand\ta_policy\ta_expert\tk_policy\tk_expert");
+    for ((pos, tick), s) in &seen {
+        let (p, command) = chosen.get(&(*pos, *tick)).cloned().unwrap_or(([f64::NAN; 2], "-".into()));
+        println!(
+            "{}\t{:?}\t{tick}\t{:.1}\t{:.2}\t{:+.2}\t{command}\t{:+.2}\t{:+.2}\t{:+.4}\t{:+.4}",
+            routes[*pos].index,
+            routes[*pos].kind,
+            s.gap_m,
+            s.speed_mps,
+            s.route_offset_m,
+            p[0],
+            s.expert[0],
+            p[1],
+            s.expert[1]
+        );
     }
     for (r, res) in routes.iter().zip(&results) {
         println!(
-            "# route {} {:?}: score {:.3}, collision {}",
-            r.index, r.kind, res.driving_score, res.collision_vehicle
+            "# route {} {:?}: score {:.3}, collision {}, route deviation {}, completion {:.2}",
+            r.index, r.kind, res.driving_score, res.collision_vehicle, res.route_deviation, res.route_completion
         );
     }
     Ok(())
