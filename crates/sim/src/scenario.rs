@@ -1,8 +1,8 @@
 //! Procedural scenarios: a road layout around one manoeuvre, the ego's route with its planned
 //! manoeuvres, and traffic. Everything is drawn from one seed.
 //!
-//! The navigation command is the route planner's intent (DESIGN.md §2, §10): a junction turn on the route
-//! within `COMMAND_RANGE_M` is `turn left/right`, a planned lane change within
+//! The navigation command is the route planner's intent (DESIGN.md §2, §10): a junction turn on
+//! the route within `COMMAND_RANGE_M` is `turn left/right`, a planned lane change within
 //! `LANE_CHANGE_COMMAND_M` `change lane left/right`, everything else — bends included — `follow
 //! lane`.
 
@@ -25,8 +25,8 @@ pub const COMMAND_RANGE_M: f64 = 60.0;
 /// A planned lane change is commanded from this route distance before it starts: nothing in view
 /// marks where the route changes lanes, so the command's onset is what tells when (the expert's
 /// pure pursuit, looking 4.5 + 0.6·v m ahead, starts steering about then). With 60 m the change
-/// began anywhere in the next 0–5 s of a clip commanding it, and BC learned the average over
-/// that timing: no change at all (DESIGN.md §10).
+/// began anywhere in the next 0–5 s of a clip commanding it: its timing was not observable
+/// (DESIGN.md §10).
 pub const LANE_CHANGE_COMMAND_M: f64 = 20.0;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
