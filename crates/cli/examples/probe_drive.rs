@@ -8,6 +8,11 @@
 //!
 //!     cargo run --release -p pidrive --example probe_drive -- CHECKPOINT [ROUTES] [SPLIT] [KINDS]
 //!     cargo run --release -p pidrive --example probe_drive -- CHECKPOINT clips DATA [SPLIT]
+//!     cargo run --release -p pidrive --example probe_drive -- CHECKPOINT commands DATA [SPLIT]
+//!
+//! The third form takes the data set's lane-change clips and prints how far the policy's plan
+//! has moved across the lane reference by 4 s under each command (same frame and state), beside
+//! the label's: whether the command moves the plan at all.
 //!
 //! The second form reads the data set's braking "surprises" (the ego moving and not yet braking
 //! at t0, its label braking harder than 1 m/s² over 2 s: what late brakes add) and prints the
@@ -25,9 +30,17 @@ const USAGE: &str =
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
     anyhow::ensure!(args.len() >= 2, "{USAGE}");
-    if args.get(2).map(String::as_str) == Some("clips") {
-        anyhow::ensure!(args.len() >= 4, "{USAGE}");
-        return clips(&args[1], &args[3], args.get(4).map_or("train", String::as_str));
+    match args.get(2).map(String::as_str) {
+        Some("clips") | Some("commands") => {
+            anyhow::ensure!(args.len() >= 4, "{USAGE}");
+            let split = args.get(4).map_or("train", String::as_str);
+            return if args[2] == "clips" {
+                clips(&args[1], &args[3], split)
+            } else {
+                commands(&args[1], &args[3], split)
+            };
+        }
+        _ => {}
     }
     let routes_n: usize = args.get(2).map_or(Ok(54), |s| s.parse())?;
     let split: RouteSplit = args.get(3).map_or("val", String::as_str).parse().map_err(anyhow::Error::msg)?;
@@ -204,6 +217,76 @@ fn look_alikes(reader: &pidrive_data::SplitReader) -> anyhow::Result<()> {
             "# look-alikes, lead {name}: {n} clips, mean label {:+.2} m/s² over 2 s, {braking} braking harder than 1 m/s²",
             sum / n.max(1) as f64
         );
+    }
+    Ok(())
+}
+
+/// The lane-change clips' mean move across the lane reference by 4 s of the policy's plan under
+/// each command, the label's beside it (m, left positive; the lane reference is the lane the
+/// change leaves, so a road's own curve does not count).
+fn commands(checkpoint: &str, data: &str, split: &str) -> anyhow::Result<()> {
+    use pidrive_core::scene::Command;
+    use pidrive_model::policy::{PolicyInput, decode_png, observation, resize_rgb};
+    let device = burn::prelude::Device::flex();
+    let mut policy = pidrive_model::policy::load_policy(std::path::Path::new(checkpoint), &device)?;
+    policy.noise_scale = 0.0;
+    let size = policy.model.cfg.vision.image_size;
+    let reader = pidrive_data::SplitReader::open(std::path::Path::new(data), split)?;
+    let commands = [Command::ChangeLaneLeft, Command::FollowLane, Command::ChangeLaneRight];
+    let across = |lane: &pidrive_core::geometry::Polyline, p: pidrive_core::geometry::Vec2| {
+        lane.project(p).d_m - lane.project(pidrive_core::geometry::Vec2::new(0.0, 0.0)).d_m
+    };
+    // [side][all clips, onsets only][told left, follow, right, label]
+    let mut sums = [[[0.0f64; 4]; 2]; 2];
+    let mut counts = [[0usize; 2]; 2];
+    for sample in reader.iter() {
+        let s = sample?;
+        let side = match s.command {
+            Command::ChangeLaneLeft => 0,
+            Command::ChangeLaneRight => 1,
+            _ => continue,
+        };
+        let Some(lane) = s.scene.lane_reference.clone() else { continue };
+        // The onset: the ego still on the lane it leaves, heading along it.
+        let foot = lane.project(pidrive_core::geometry::Vec2::new(0.0, 0.0));
+        let onset = foot.d_m.abs() < 0.3 && pidrive_core::geometry::wrap_angle(foot.heading).abs() < 0.02;
+        let (w, h, rgb) = decode_png(&s.image_png)?;
+        let rgb = resize_rgb(w, h, &rgb, size);
+        let inputs: Vec<PolicyInput> =
+            commands.iter().map(|&command| PolicyInput { rgb: &rgb, state: s.ego_state, command }).collect();
+        let obs = observation(&inputs, &policy.model, &policy.norm, &device)?;
+        let noise = vec![0.0f32; commands.len() * policy.model.cfg.action_horizon * policy.model.cfg.action_dim];
+        let chunks = policy.sample(&obs, noise, &device)?;
+        for (k, chunk) in chunks.iter().enumerate() {
+            let plan = pidrive_core::kinematics::action_to_traj(chunk, s.v0_mps, pidrive_core::kinematics::DT_S);
+            let moved = across(&lane, plan[39].position());
+            sums[side][0][k] += moved;
+            if onset {
+                sums[side][1][k] += moved;
+            }
+        }
+        let label = across(&lane, s.future[39].position());
+        sums[side][0][3] += label;
+        counts[side][0] += 1;
+        if onset {
+            sums[side][1][3] += label;
+            counts[side][1] += 1;
+        }
+    }
+    println!("mean move across the lane reference by 4 s (m, left positive), by the clip's own command:");
+    for (side, name) in ["change lane left", "change lane right"].iter().enumerate() {
+        for (which, what) in ["all", "at the onset"].iter().enumerate() {
+            let n = counts[side][which];
+            let m = |x: f64| x / n.max(1) as f64;
+            let v = sums[side][which];
+            println!(
+                "  {name}, {what} ({n} clips): policy told left {:+.2}, follow {:+.2}, right {:+.2}; label {:+.2}",
+                m(v[0]),
+                m(v[1]),
+                m(v[2]),
+                m(v[3])
+            );
+        }
     }
     Ok(())
 }
