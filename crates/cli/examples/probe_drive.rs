@@ -21,6 +21,7 @@
 //! labels grouped by whether that lead stands or drives (what one frame cannot tell apart).
 
 use pidrive_eval::closed_loop::{DriveConfig, Driver, RouteSplit, benchmark_routes, drive_recorded};
+use pidrive_model::policy::Policy;
 use pidrive_sim::scenario::ScenarioKind;
 use std::collections::BTreeMap;
 
@@ -48,6 +49,30 @@ fn main() -> anyhow::Result<()> {
     drive(&args[1], routes_n, split, &kinds)
 }
 
+/// The checkpoint's policy, sampling deterministically (noise scale 0, as the benchmark drives).
+fn deterministic_policy(checkpoint: &str, device: &burn::prelude::Device) -> anyhow::Result<Policy> {
+    let mut policy = pidrive_model::policy::load_policy(std::path::Path::new(checkpoint), device)?;
+    policy.noise_scale = 0.0;
+    Ok(policy)
+}
+
+/// A sample's camera frame at the model's `size`.
+fn frame(s: &pidrive_core::sample::Sample, size: usize) -> anyhow::Result<Vec<u8>> {
+    let (w, h, rgb) = pidrive_model::policy::decode_png(&s.image_png)?;
+    Ok(pidrive_model::policy::resize_rgb(w, h, &rgb, size))
+}
+
+/// The policy's deterministic chunk for each input, in physical units.
+fn plan(
+    policy: &Policy,
+    inputs: &[pidrive_model::policy::PolicyInput],
+    device: &burn::prelude::Device,
+) -> anyhow::Result<Vec<Vec<[f64; 2]>>> {
+    let obs = pidrive_model::policy::observation(inputs, &policy.model, &policy.norm, device)?;
+    let cfg = &policy.model.cfg;
+    policy.sample(&obs, vec![0.0f32; inputs.len() * cfg.action_horizon * cfg.action_dim], device)
+}
+
 /// The kinds a name stands for.
 fn kinds(name: &str) -> anyhow::Result<Vec<ScenarioKind>> {
     use ScenarioKind::*;
@@ -63,8 +88,13 @@ fn kinds(name: &str) -> anyhow::Result<Vec<ScenarioKind>> {
 
 /// Mean (acceleration, curvature) over a chunk's first second.
 fn first_second(chunk: &[[f64; 2]]) -> [f64; 2] {
-    let n = 10.0;
-    [chunk[..10].iter().map(|a| a[0]).sum::<f64>() / n, chunk[..10].iter().map(|a| a[1]).sum::<f64>() / n]
+    prefix_mean(chunk, 10)
+}
+
+/// Mean (acceleration, curvature) over a chunk's first `steps` steps.
+fn prefix_mean(chunk: &[[f64; 2]], steps: usize) -> [f64; 2] {
+    let n = steps as f64;
+    [0, 1].map(|c| chunk[..steps].iter().map(|a| a[c]).sum::<f64>() / n)
 }
 
 /// What the probe records of one visited state.
@@ -77,8 +107,7 @@ struct Seen {
 
 fn drive(checkpoint: &str, routes_n: usize, split: RouteSplit, kinds: &[ScenarioKind]) -> anyhow::Result<()> {
     let device = burn::prelude::Device::flex();
-    let mut policy = pidrive_model::policy::load_policy(std::path::Path::new(checkpoint), &device)?;
-    policy.noise_scale = 0.0;
+    let policy = deterministic_policy(checkpoint, &device)?;
     let cfg = DriveConfig { routes: routes_n, split, duration_s: 10.0, ..Default::default() };
     let routes: Vec<_> = benchmark_routes(&cfg).into_iter().filter(|r| kinds.contains(&r.kind)).collect();
     let synth = pidrive_train::dagger::label_config(policy.model.cfg.vision.image_size);
@@ -131,14 +160,13 @@ fn drive(checkpoint: &str, routes_n: usize, split: RouteSplit, kinds: &[Scenario
 
 /// Mean acceleration over the first 2 s of a chunk.
 fn brake_2s(chunk: &[[f64; 2]]) -> f64 {
-    chunk[..20].iter().map(|a| a[0]).sum::<f64>() / 20.0
+    prefix_mean(chunk, 20)[0]
 }
 
 fn clips(checkpoint: &str, data: &str, split: &str) -> anyhow::Result<()> {
-    use pidrive_model::policy::{PolicyInput, decode_png, observation, resize_rgb};
+    use pidrive_model::policy::PolicyInput;
     let device = burn::prelude::Device::flex();
-    let mut policy = pidrive_model::policy::load_policy(std::path::Path::new(checkpoint), &device)?;
-    policy.noise_scale = 0.0;
+    let policy = deterministic_policy(checkpoint, &device)?;
     let size = policy.model.cfg.vision.image_size;
     let reader = pidrive_data::SplitReader::open(std::path::Path::new(data), split)?;
     let mut n = 0;
@@ -150,14 +178,11 @@ fn clips(checkpoint: &str, data: &str, split: &str) -> anyhow::Result<()> {
         if !(s.v0_mps > 3.0 && s.ego_state.accel_mps2 > -0.3 && label < -1.0) {
             continue;
         }
-        let (w, h, rgb) = decode_png(&s.image_png)?;
-        let rgb = resize_rgb(w, h, &rgb, size);
+        let rgb = frame(&s, size)?;
         let black = vec![0u8; rgb.len()];
         let inputs: Vec<PolicyInput> =
             [&rgb, &black].iter().map(|img| PolicyInput { rgb: img, state: s.ego_state, command: s.command }).collect();
-        let obs = observation(&inputs, &policy.model, &policy.norm, &device)?;
-        let noise = vec![0.0f32; 2 * policy.model.cfg.action_horizon * policy.model.cfg.action_dim];
-        let chunks = policy.sample(&obs, noise, &device)?;
+        let chunks = plan(&policy, &inputs, &device)?;
         let row = [label, brake_2s(&chunks[0]), brake_2s(&chunks[1])];
         println!(
             "{}\t{:.2}\t{:+.2}\t{:+.2}\t{:+.2}\t{:+.2}",
@@ -226,16 +251,12 @@ fn look_alikes(reader: &pidrive_data::SplitReader) -> anyhow::Result<()> {
 /// change leaves, so a road's own curve does not count).
 fn commands(checkpoint: &str, data: &str, split: &str) -> anyhow::Result<()> {
     use pidrive_core::scene::Command;
-    use pidrive_model::policy::{PolicyInput, decode_png, observation, resize_rgb};
+    use pidrive_model::policy::PolicyInput;
     let device = burn::prelude::Device::flex();
-    let mut policy = pidrive_model::policy::load_policy(std::path::Path::new(checkpoint), &device)?;
-    policy.noise_scale = 0.0;
+    let policy = deterministic_policy(checkpoint, &device)?;
     let size = policy.model.cfg.vision.image_size;
     let reader = pidrive_data::SplitReader::open(std::path::Path::new(data), split)?;
     let commands = [Command::ChangeLaneLeft, Command::FollowLane, Command::ChangeLaneRight];
-    let across = |lane: &pidrive_core::geometry::Polyline, p: pidrive_core::geometry::Vec2| {
-        lane.project(p).d_m - lane.project(pidrive_core::geometry::Vec2::new(0.0, 0.0)).d_m
-    };
     // [side][all clips, onsets only][told left, follow, right, label]
     let mut sums = [[[0.0f64; 4]; 2]; 2];
     let mut counts = [[0usize; 2]; 2];
@@ -250,22 +271,20 @@ fn commands(checkpoint: &str, data: &str, split: &str) -> anyhow::Result<()> {
         // The onset: the ego still on the lane it leaves, heading along it.
         let foot = lane.project(pidrive_core::geometry::Vec2::new(0.0, 0.0));
         let onset = foot.d_m.abs() < 0.3 && pidrive_core::geometry::wrap_angle(foot.heading).abs() < 0.02;
-        let (w, h, rgb) = decode_png(&s.image_png)?;
-        let rgb = resize_rgb(w, h, &rgb, size);
+        // How far a path has moved across the lane by 4 s.
+        let across = |p: pidrive_core::geometry::Vec2| lane.project(p).d_m - foot.d_m;
+        let rgb = frame(&s, size)?;
         let inputs: Vec<PolicyInput> =
             commands.iter().map(|&command| PolicyInput { rgb: &rgb, state: s.ego_state, command }).collect();
-        let obs = observation(&inputs, &policy.model, &policy.norm, &device)?;
-        let noise = vec![0.0f32; commands.len() * policy.model.cfg.action_horizon * policy.model.cfg.action_dim];
-        let chunks = policy.sample(&obs, noise, &device)?;
-        for (k, chunk) in chunks.iter().enumerate() {
-            let plan = pidrive_core::kinematics::action_to_traj(chunk, s.v0_mps, pidrive_core::kinematics::DT_S);
-            let moved = across(&lane, plan[39].position());
+        for (k, chunk) in plan(&policy, &inputs, &device)?.iter().enumerate() {
+            let path = pidrive_core::kinematics::action_to_traj(chunk, s.v0_mps, pidrive_core::kinematics::DT_S);
+            let moved = across(path[39].position());
             sums[side][0][k] += moved;
             if onset {
                 sums[side][1][k] += moved;
             }
         }
-        let label = across(&lane, s.future[39].position());
+        let label = across(s.future[39].position());
         sums[side][0][3] += label;
         counts[side][0] += 1;
         if onset {
