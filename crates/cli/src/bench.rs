@@ -72,7 +72,7 @@ fn rows(obs: &Observation, r: std::ops::Range<usize>) -> Observation {
 }
 
 /// The training step's gradients on `k` data-parallel replicas, as `bc::step_grads` computes
-/// them: shards of the batch, one forked replica per thread, each loss weighted by its shard's
+/// them: shards of the batch, one forked replica each (`parallel::run_replicas`), each loss weighted by its shard's
 /// share, the gradient sets summed onto `device`.
 fn replica_grads(
     model: &Pi05,
@@ -81,30 +81,26 @@ fn replica_grads(
     noise: &Tensor<3>,
     k: usize,
     device: &Device,
+    on_pool: bool,
 ) -> Result<GradientsParams> {
     let n = obs.batch_size();
-    let sets = std::thread::scope(|s| {
-        let handles: Vec<_> = pidrive_train::data::shards(n, k)
-            .into_iter()
-            .map(|r| {
-                let replica = model.clone().fork(device);
-                let (o, a, e) = (
-                    rows(obs, r.clone()),
-                    actions.clone().narrow(0, r.start, r.len()),
-                    noise.clone().narrow(0, r.start, r.len()),
-                );
-                let weight = r.len() as f64 / n as f64;
-                s.spawn(move || {
-                    let loss = replica.compute_loss(&o, a, e, &vec![0.5; r.len()]).mean().mul_scalar(weight);
-                    GradientsParams::from_grads(loss.backward(), &replica)
-                })
-            })
-            .collect();
-        handles
-            .into_iter()
-            .map(|h| h.join().map_err(|_| anyhow::anyhow!("a replica panicked")))
-            .collect::<Result<Vec<_>>>()
-    })?;
+    let jobs: Vec<_> = pidrive_train::data::shards(n, k)
+        .into_iter()
+        .map(|r| {
+            let replica = model.clone().fork(device);
+            let (o, a, e) = (
+                rows(obs, r.clone()),
+                actions.clone().narrow(0, r.start, r.len()),
+                noise.clone().narrow(0, r.start, r.len()),
+            );
+            let weight = r.len() as f64 / n as f64;
+            move || {
+                let loss = replica.compute_loss(&o, a, e, &vec![0.5; r.len()]).mean().mul_scalar(weight);
+                Ok(GradientsParams::from_grads(loss.backward(), &replica))
+            }
+        })
+        .collect();
+    let sets = pidrive_train::parallel::run_replicas(jobs, on_pool)?;
     Ok(pidrive_train::optim::sum_grads(model, sets, device))
 }
 
@@ -181,7 +177,15 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
                         let loss = model.compute_loss(&obs, actions, noise, &vec![0.5; batch]).mean();
                         GradientsParams::from_grads(loss.backward(), &model)
                     } else {
-                        replica_grads(&model, &obs, &actions, &noise, replicas, &device)?
+                        replica_grads(
+                            &model,
+                            &obs,
+                            &actions,
+                            &noise,
+                            replicas,
+                            &device,
+                            matches!(spec, pidrive_model::DeviceSpec::Cpu),
+                        )?
                     };
                     model = optim.step(1e-4, model, grads);
                     let _: Vec<f32> = model.action_out_proj.weight.val().try_into_vec_as()?;

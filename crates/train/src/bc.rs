@@ -10,6 +10,7 @@ use crate::data::{
 use crate::ema::Ema;
 use crate::init::initial_model;
 use crate::optim::{clip_grad_norm, optimizer, sum_grads, take_grads};
+use crate::parallel::run_replicas;
 use crate::runlog::{TrainSummary, append_jsonl, truncate_metrics};
 use crate::scene::N_LABELS;
 use anyhow::{Context, Result};
@@ -247,6 +248,7 @@ pub struct Replicas {
     /// The inner (non-autodiff) devices of an all-reduce, and the communication server that
     /// lives as long as the run.
     collective: Option<(Vec<Device>, burn::tensor::distributed::DistributedContext)>,
+    on_cpu: bool,
 }
 
 impl Replicas {
@@ -261,12 +263,19 @@ impl Replicas {
                 DistributedContext::init(inner.clone(), DistributedConfig { all_reduce_op: ReduceOperation::Sum });
             (inner.clone(), ctx)
         });
-        Ok(Self { devices: inner.into_iter().map(Device::autodiff).collect(), collective })
+        let on_cpu = specs.iter().all(|d| matches!(d, pidrive_model::DeviceSpec::Cpu));
+        Ok(Self { devices: inner.into_iter().map(Device::autodiff).collect(), collective, on_cpu })
     }
 
     /// Whether gradients meet by burn's all-reduce (else by copies summed on the first device).
     pub fn all_reduce(&self) -> bool {
         self.collective.is_some()
+    }
+
+    /// Whether the replicas run as tasks of the host kernels' pool (`parallel::run_replicas`):
+    /// every device is the CPU.
+    pub fn on_host_pool(&self) -> bool {
+        self.on_cpu
     }
 }
 
@@ -301,7 +310,8 @@ fn all_reduce_grads<M: Module>(module: &M, grads: GradientsParams, devices: &[De
 }
 
 /// One step's gradients over `cfg.data_parallel` replicas: the batch cut into shards, each
-/// replica (`fork`ed onto its device, `Replicas`) run in its own thread, the gradients summed
+/// replica (`fork`ed onto its device, `Replicas`) run as a task of the host kernels' pool on
+/// the CPU and in a thread of its own on a GPU (`parallel::run_replicas`), the gradients summed
 /// for `replicas.devices[0]`, the owner of the weights. One replica is the plain single-device
 /// step.
 pub fn step_grads(
@@ -322,44 +332,39 @@ pub fn step_grads(
     }
     let label_dim = labels.map_or(0, |l| l.len() / n.max(1));
     let collective = replicas.collective.as_ref().map(|(inner, _)| inner.as_slice());
-    let outs: Vec<ShardGrads> = std::thread::scope(|s| {
-        let handles: Vec<_> = parts
-            .iter()
-            // Replica k on the config's k-th device (`device = "cuda:0,cuda:1"`); with one device
-            // listed (burn has one CPU device) every replica shares it.
-            .zip(devices.iter().cycle())
-            .map(|(r, dev)| {
-                let replica = model.clone().fork(dev);
-                let replica_head = head.map(|h| h.clone().fork(dev));
-                let shard = batch.rows(r.clone());
-                let shard_labels = labels.map(|l| l[r.start * label_dim..r.end * label_dim].to_vec());
-                let weight = r.len() as f64 / n as f64;
-                s.spawn(move || {
-                    let mut out = shard_grads(
-                        &replica,
-                        replica_head.as_ref(),
-                        &shard,
-                        shard_labels.as_deref(),
-                        weight,
-                        cfg,
-                        step,
-                        dev,
-                    )?;
-                    if let Some(inner) = collective {
-                        out.model = all_reduce_grads(&replica, out.model, inner);
-                        if let (Some(h), Some(g)) = (replica_head.as_ref(), out.head.take()) {
-                            out.head = Some(all_reduce_grads(h, g, inner));
-                        }
+    // Replica k on the config's k-th device (`device = "cuda:0,cuda:1"`); with one device
+    // listed (burn has one CPU device) every replica shares it.
+    let jobs: Vec<_> = parts
+        .iter()
+        .zip(devices.iter().cycle())
+        .map(|(r, dev)| {
+            let replica = model.clone().fork(dev);
+            let replica_head = head.map(|h| h.clone().fork(dev));
+            let shard = batch.rows(r.clone());
+            let shard_labels = labels.map(|l| l[r.start * label_dim..r.end * label_dim].to_vec());
+            let weight = r.len() as f64 / n as f64;
+            move || {
+                let mut out = shard_grads(
+                    &replica,
+                    replica_head.as_ref(),
+                    &shard,
+                    shard_labels.as_deref(),
+                    weight,
+                    cfg,
+                    step,
+                    dev,
+                )?;
+                if let Some(inner) = collective {
+                    out.model = all_reduce_grads(&replica, out.model, inner);
+                    if let (Some(h), Some(g)) = (replica_head.as_ref(), out.head.take()) {
+                        out.head = Some(all_reduce_grads(h, g, inner));
                     }
-                    Ok(out)
-                })
-            })
-            .collect();
-        handles
-            .into_iter()
-            .map(|h| h.join().map_err(|_| anyhow::anyhow!("a data-parallel replica panicked"))?)
-            .collect::<Result<Vec<ShardGrads>>>()
-    })?;
+                }
+                Ok(out)
+            }
+        })
+        .collect();
+    let outs: Vec<ShardGrads> = run_replicas(jobs, replicas.on_host_pool())?;
     let sum = |f: fn(&ShardGrads) -> Option<f64>| outs.iter().map(f).sum::<Option<f64>>();
     let (flow, meta, scene) = (outs.iter().map(|o| o.flow).sum(), sum(|o| o.meta), sum(|o| o.scene));
     if collective.is_some() {

@@ -17,6 +17,7 @@ pub mod grpo_closed;
 pub mod init;
 pub mod judge;
 pub mod optim;
+pub mod parallel;
 pub mod progress;
 pub mod rollout;
 pub mod runlog;
