@@ -73,9 +73,12 @@ pub struct TrainConfig {
     #[serde(default)]
     pub color_jitter: bool,
     /// Data-parallel replicas (`bc::train`): each step's batch is cut into this many shards, each
-    /// replica runs forward and backward on its own in its own thread, and their gradients are
-    /// summed onto the main model before one optimiser step — the same update as the whole
-    /// batch on one device. On CPU every replica shares burn's one Flex device.
+    /// replica runs forward and backward on its own (`parallel::run_replicas`), and their
+    /// gradients are summed onto the main model before one optimiser step — the same update as
+    /// the whole batch on one device. On CPU every replica shares burn's one Flex device. The
+    /// `tiny` and `small` presets take 2, the faster on a two-core CPU (1.73× / 1.41× LeRobot's
+    /// training step against 1.35× / 1.10× with one, benches/results/2026-12-18b-model.md);
+    /// `debug` and `pi05` (one GPU) take 1; a config without the key reads as 1.
     #[serde(default = "one_usize")]
     pub data_parallel: usize,
     /// Exponential moving average of the trained weights (`ema::Ema`, openpi's `ema_decay`):
@@ -169,7 +172,7 @@ impl TrainConfig {
             vision_lr_scale: 1.0,
             scene_loss_weight: 0.0,
             color_jitter: false,
-            data_parallel: 1,
+            data_parallel: 2,
             ema_decay: 0.0,
             device: cpu(),
             curvature_loss_weight: 1.0,
@@ -177,13 +180,26 @@ impl TrainConfig {
             state_dropout: 0.0,
         };
         Ok(match name {
-            "debug" => {
-                Self { steps: 4, batch_size: 2, warmup_steps: 1, eval_every: 2, eval_batches: 1, save_every: 2, ..base }
-            }
+            "debug" => Self {
+                steps: 4,
+                batch_size: 2,
+                warmup_steps: 1,
+                eval_every: 2,
+                eval_batches: 1,
+                save_every: 2,
+                data_parallel: 1,
+                ..base
+            },
             // The paper's recipe at full size: LoRA on the backbone from pi05_base.
-            "pi05" => {
-                Self { finetune: "lora".into(), lr: 2.5e-5, warmup_steps: 1000, steps: 15_000, batch_size: 32, ..base }
-            }
+            "pi05" => Self {
+                finetune: "lora".into(),
+                lr: 2.5e-5,
+                warmup_steps: 1000,
+                steps: 15_000,
+                batch_size: 32,
+                data_parallel: 1,
+                ..base
+            },
             _ => base,
         })
     }
@@ -230,7 +246,9 @@ impl TrainConfig {
             return bad("data_parallel must be between 1 and batch_size");
         }
         if self.data_parallel > 1 && self.flow_draws > 1 {
-            return bad("data_parallel > 1 needs flow_draws = 1");
+            return bad(
+                "data_parallel > 1 needs flow_draws = 1 (set data_parallel = 1 to draw several flow times per sample)",
+            );
         }
         let devices = self.devices()?;
         if devices.len() > 1 && devices.len() != self.data_parallel {

@@ -117,6 +117,7 @@ pub struct DaggerConfig {
     /// Validation routes per evaluation (the benchmark's validation seeds, `val_route_seed`).
     pub val_routes: usize,
     pub val_route_seed: u64,
+    /// BC's key of the same name; 2 by default, as BC's `tiny` preset.
     pub data_parallel: usize,
     #[serde(default = "crate::config::cpu")]
     pub device: String,
@@ -156,7 +157,7 @@ impl Default for DaggerConfig {
             noise_scale: 0.0,
             val_routes: 27,
             val_route_seed: 0,
-            data_parallel: 1,
+            data_parallel: 2,
             device: crate::config::cpu(),
         }
     }

@@ -1,4 +1,4 @@
-//! Where data-parallel replicas run (docs/DESIGN.md §3, "host kernels").
+//! Where data-parallel replicas run (docs/DESIGN.md §4, "Data parallel").
 //!
 //! On the CPU every replica shares burn's one Flex device and the host kernels' rayon pool
 //! (`pidrive_model::host_matmul`, `host_attention`): their products and attention heads are
@@ -6,10 +6,11 @@
 //! runs burn's single-threaded element-wise ops, and its own thread competes with them for the
 //! cores. Run as tasks of the same pool instead, the replicas keep every worker busy: a worker
 //! whose replica is in an element-wise op takes over the other replica's product blocks
-//! (work stealing). Measured on two cores, `pidrive bench model --replicas 2`, batch 8:
-//! tiny 113–131 → 103–106 ms a step, small 453–455 → 403–407 ms
-//! (benches/results/2026-12-18b-model.md). GPU replicas keep threads of their own: each
-//! blocks on its device, which a pool worker must not.
+//! (work stealing). Measured on two cores, `pidrive bench model --replicas 2`, batch 8, threads
+//! against pool tasks in alternating runs: tiny 113–131 → 103–108 ms a step, small 453–455 →
+//! 403–411 ms (the bench file's row, benches/results/2026-12-18b-model.md: 100.1 / 393.0 ms).
+//! GPU replicas keep threads of their own: each blocks on its device, which a pool worker must
+//! not.
 
 use anyhow::{Result, anyhow};
 use std::panic::{AssertUnwindSafe, catch_unwind};
