@@ -9,6 +9,12 @@
 //!     cargo run --release -p pidrive --example probe_drive -- CHECKPOINT [ROUTES] [SPLIT] [KINDS]
 //!     cargo run --release -p pidrive --example probe_drive -- CHECKPOINT clips DATA [SPLIT]
 //!     cargo run --release -p pidrive --example probe_drive -- CHECKPOINT commands DATA [SPLIT]
+//!     cargo run --release -p pidrive --example probe_drive -- CHECKPOINT accel DATA [SPLIT]
+//!
+//! The fourth form asks whether the policy brakes from the camera or from its own measured
+//! deceleration (the copycat shortcut, DESIGN.md §4): on the clips whose ego is already braking
+//! harder than 1 m/s² at t0, it prints the label's mean acceleration over 2 s beside the
+//! policy's with the true state and with the state's acceleration set to 0 (same frame).
 //!
 //! The third form takes the data set's lane-change clips and prints how far the policy's plan
 //! has moved across the lane reference by 4 s under each command (same frame and state), beside
@@ -25,20 +31,20 @@ use pidrive_model::policy::Policy;
 use pidrive_sim::scenario::ScenarioKind;
 use std::collections::BTreeMap;
 
-const USAGE: &str =
-    "usage: probe_drive CHECKPOINT [ROUTES] [SPLIT] [lead|lane|turn|bend|all] | CHECKPOINT clips DATA [SPLIT]";
+const USAGE: &str = "usage: probe_drive CHECKPOINT [ROUTES] [SPLIT] [lead|lane|turn|bend|all] | CHECKPOINT \
+                     (clips|commands|accel) DATA [SPLIT]";
 
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
     anyhow::ensure!(args.len() >= 2, "{USAGE}");
     match args.get(2).map(String::as_str) {
-        Some("clips") | Some("commands") => {
+        Some("clips") | Some("commands") | Some("accel") => {
             anyhow::ensure!(args.len() >= 4, "{USAGE}");
             let split = args.get(4).map_or("train", String::as_str);
-            return if args[2] == "clips" {
-                clips(&args[1], &args[3], split)
-            } else {
-                commands(&args[1], &args[3], split)
+            return match args[2].as_str() {
+                "clips" => clips(&args[1], &args[3], split),
+                "commands" => commands(&args[1], &args[3], split),
+                _ => accel(&args[1], &args[3], split),
             };
         }
         _ => {}
@@ -307,5 +313,47 @@ fn commands(checkpoint: &str, data: &str, split: &str) -> anyhow::Result<()> {
             );
         }
     }
+    Ok(())
+}
+
+/// Clips whose ego brakes harder than 1 m/s² at t0: the label's mean acceleration over 2 s, the
+/// policy's with the true state, and with the state's measured acceleration set to 0.
+fn accel(checkpoint: &str, data: &str, split: &str) -> anyhow::Result<()> {
+    use pidrive_model::policy::PolicyInput;
+    let device = burn::prelude::Device::flex();
+    let policy = deterministic_policy(checkpoint, &device)?;
+    let size = policy.model.cfg.vision.image_size;
+    let reader = pidrive_data::SplitReader::open(std::path::Path::new(data), split)?;
+    let (mut n, mut sums) = (0usize, [0.0f64; 3]);
+    println!("clip\tv_mps\ta_t0\tlabel\tpolicy\tpolicy_a0");
+    for sample in reader.iter() {
+        let s = sample?;
+        if !(s.v0_mps > 3.0 && s.ego_state.accel_mps2 < -1.0) {
+            continue;
+        }
+        let rgb = frame(&s, size)?;
+        let coasting = pidrive_core::scene::EgoState { accel_mps2: 0.0, ..s.ego_state };
+        let inputs: Vec<PolicyInput> = [s.ego_state, coasting]
+            .into_iter()
+            .map(|state| PolicyInput { rgb: &rgb, state, command: s.command })
+            .collect();
+        let chunks = plan(&policy, &inputs, &device)?;
+        let row = [brake_2s(&s.actions), brake_2s(&chunks[0]), brake_2s(&chunks[1])];
+        println!(
+            "{}\t{:.2}\t{:+.2}\t{:+.2}\t{:+.2}\t{:+.2}",
+            s.clip_id, s.v0_mps, s.ego_state.accel_mps2, row[0], row[1], row[2]
+        );
+        for k in 0..3 {
+            sums[k] += row[k];
+        }
+        n += 1;
+    }
+    let m = |x: f64| x / n.max(1) as f64;
+    println!(
+        "# {n} braking clips in {split}: mean label {:+.2}, policy {:+.2}, policy with the acceleration set to 0 {:+.2} m/s²",
+        m(sums[0]),
+        m(sums[1]),
+        m(sums[2])
+    );
     Ok(())
 }

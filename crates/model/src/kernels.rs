@@ -12,6 +12,7 @@
 
 use burn::prelude::*;
 use burn::tensor::{DType, activation};
+use rayon::prelude::*;
 
 /// `exp(x)` for f32, branch-free (Cephes `expf`: x = n·ln2 + r, |r| ≤ ln2/2, a degree-6
 /// polynomial in r, 2ⁿ from the exponent bits); relative error ≲ 2e-7 over the finite range,
@@ -371,6 +372,9 @@ pub fn gelu_tanh<const D: usize>(x: Tensor<D>) -> Tensor<D> {
 /// the inference device, burn's ops elsewhere.
 pub fn rms_modulate(x: Tensor<3>, eps: f64, scale: &Tensor<3>, shift: Option<&Tensor<3>>) -> Tensor<3> {
     if !takes_host_path(&x) || !takes_host_path(scale) || shift.is_some_and(|s| !takes_host_path(s)) {
+        if let Some(y) = ad::rms_modulate(&x, eps, scale, shift) {
+            return y;
+        }
         let var = x.clone().square().mean_dim(2);
         let normed = x * (var + eps).sqrt().recip() * (scale.clone() + 1.0);
         return match shift {
@@ -390,6 +394,9 @@ pub fn rms_modulate(x: Tensor<3>, eps: f64, scale: &Tensor<3>, shift: Option<&Te
 /// One pass on the inference device, burn's ops elsewhere.
 pub fn rope(x: Tensor<4>, cos: &Tensor<4>, sin: &Tensor<4>) -> Tensor<4> {
     if !takes_host_path(&x) || !takes_host_path(cos) || !takes_host_path(sin) {
+        if let Some(y) = ad::rope(&x, cos, sin) {
+            return y;
+        }
         let halves = x.clone().chunk(2, 3);
         let rotated = Tensor::cat(vec![halves[1].clone().neg(), halves[0].clone()], 3);
         return x * cos.clone() + rotated * sin.clone();
@@ -468,6 +475,118 @@ fn gelu_backward_body<M: MulAdd>(grad: &mut [f32], x: &[f32]) {
 multiversion!(softmax_backward, softmax_backward_avx2, softmax_backward_body, (grad: &mut [f32], y: &[f32], n: usize));
 multiversion!(gelu_backward, gelu_backward_avx2, gelu_backward_body, (grad: &mut [f32], x: &[f32]));
 
+/// RMSNorm-with-modulation's backward over rows of `d` of one batch entry (`g`, `x`, `dx` its
+/// rows; `scale` its `d` entries): with r = rsqrt(mean(x²) + eps) and u = g·(1 + scale),
+/// dx = r·u − x·r³·Σ(u·x)/d; `ds` accumulates Σ g·x·r and `dh` Σ g over the rows.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)] // the rows, their scale and the three gradients
+fn rms_modulate_grad_body<M: MulAdd>(
+    g: &[f32],
+    x: &[f32],
+    scale: &[f32],
+    d: usize,
+    eps: f32,
+    dx: &mut [f32],
+    ds: &mut [f32],
+    dh: &mut [f32],
+) {
+    for ((gr, xr), dxr) in g.chunks_exact(d).zip(x.chunks_exact(d)).zip(dx.chunks_exact_mut(d)) {
+        let (mut sq, mut dot) = ([0.0f32; LANES], [0.0f32; LANES]);
+        let (mut xc, mut gc, mut sc) = (xr.chunks_exact(LANES), gr.chunks_exact(LANES), scale.chunks_exact(LANES));
+        for ((x8, g8), s8) in (&mut xc).zip(&mut gc).zip(&mut sc) {
+            for i in 0..LANES {
+                sq[i] += x8[i] * x8[i];
+                dot[i] += g8[i] * (s8[i] + 1.0) * x8[i];
+            }
+        }
+        let tail = xc.remainder().iter().zip(gc.remainder()).zip(sc.remainder());
+        let (mut sq_tail, mut dot_tail) = (0.0f32, 0.0f32);
+        for ((x, g), s) in tail {
+            sq_tail += x * x;
+            dot_tail += g * (s + 1.0) * x;
+        }
+        // The forward's r, summed in its order.
+        let r = 1.0 / ((sq_tail + sq.iter().sum::<f32>()) / d as f32 + eps).sqrt();
+        let k = r * r * r * (dot.iter().sum::<f32>() + dot_tail) / d as f32;
+        for j in 0..d {
+            dh[j] += gr[j];
+            ds[j] += gr[j] * xr[j] * r;
+            dxr[j] = r * gr[j] * (scale[j] + 1.0) - xr[j] * k;
+        }
+    }
+}
+
+/// RoPE's backward in place on the incoming gradient (the transpose of [`rope_body`]'s
+/// rotation): lo ← g_lo·cos_lo + g_hi·sin_hi, hi ← g_hi·cos_hi − g_lo·sin_lo.
+#[inline(always)]
+fn rope_backward_body<M: MulAdd>(buf: &mut [f32], cos: &[f32], sin: &[f32], n: usize, s: usize, dh: usize) {
+    let half = dh / 2;
+    let mut tmp = vec![0f32; dh];
+    for (bi, chunk) in buf.chunks_exact_mut(n * s * dh).enumerate() {
+        let (c, sn) = (&cos[bi * s * dh..(bi + 1) * s * dh], &sin[bi * s * dh..(bi + 1) * s * dh]);
+        for head in chunk.chunks_exact_mut(s * dh) {
+            for ((row, cr), sr) in head.chunks_exact_mut(dh).zip(c.chunks_exact(dh)).zip(sn.chunks_exact(dh)) {
+                tmp.copy_from_slice(row);
+                let (lo, hi) = row.split_at_mut(half);
+                let (tlo, thi) = tmp.split_at(half);
+                let (clo, chi) = cr.split_at(half);
+                let (slo, shi) = sr.split_at(half);
+                for i in 0..half {
+                    lo[i] = tlo[i] * clo[i] + thi[i] * shi[i];
+                    hi[i] = thi[i] * chi[i] - tlo[i] * slo[i];
+                }
+            }
+        }
+    }
+}
+
+multiversion!(rms_modulate_grad_rows, rms_modulate_grad_avx2, rms_modulate_grad_body, (g: &[f32], x: &[f32], scale: &[f32], d: usize, eps: f32, dx: &mut [f32], ds: &mut [f32], dh: &mut [f32]));
+multiversion!(rope_backward_rows, rope_backward_avx2, rope_backward_body, (buf: &mut [f32], cos: &[f32], sin: &[f32], n: usize, s: usize, dh: usize));
+
+/// [`rms_modulate_body`] over `batch` entries of `x` (`[B·S·d]`), one rayon task per entry.
+fn rms_modulate_par(buf: &mut [f32], d: usize, eps: f32, scale: &[f32], shift: Option<&[f32]>, batch: usize) {
+    let per = buf.len() / batch;
+    let shared = scale.len() == d;
+    buf.par_chunks_mut(per).enumerate().for_each(|(b, chunk)| {
+        let at = if shared { 0 } else { b * d };
+        rms_modulate_rows(chunk, d, eps, &scale[at..at + d], shift.map(|h| &h[at..at + d]), 1)
+    });
+}
+
+/// The gradients of `x·rsqrt(mean(x²) + eps)·(1 + scale) + shift` for an incoming `g`: `dx`
+/// (`[B·S·d]`), and `dscale`, `dshift` of `scale`'s size (`[B·d]`, or `[d]` summed over every
+/// entry when shared). One rayon task per batch entry; a shared scale's sums add the entries'
+/// in order.
+fn rms_modulate_grads(g: &[f32], x: &[f32], scale: &[f32], d: usize, eps: f32, batch: usize) -> [Vec<f32>; 3] {
+    let per = x.len() / batch;
+    let shared = scale.len() == d;
+    let mut dx = vec![0.0f32; x.len()];
+    let mut parts = vec![0.0f32; batch * 2 * d];
+    dx.par_chunks_mut(per).zip(parts.par_chunks_mut(2 * d)).enumerate().for_each(|(b, (dxb, part))| {
+        let at = if shared { 0 } else { b * d };
+        let (ds, dh) = part.split_at_mut(d);
+        let rows = b * per..(b + 1) * per;
+        rms_modulate_grad_rows(&g[rows.clone()], &x[rows], &scale[at..at + d], d, eps, dxb, ds, dh);
+    });
+    let (mut ds, mut dh) = (Vec::with_capacity(scale.len()), Vec::with_capacity(scale.len()));
+    if shared {
+        ds.resize(d, 0.0);
+        dh.resize(d, 0.0);
+        for part in parts.chunks_exact(2 * d) {
+            for j in 0..d {
+                ds[j] += part[j];
+                dh[j] += part[d + j];
+            }
+        }
+    } else {
+        for part in parts.chunks_exact(2 * d) {
+            ds.extend_from_slice(&part[..d]);
+            dh.extend_from_slice(&part[d..]);
+        }
+    }
+    [dx, ds, dh]
+}
+
 /// The same kernels on an autodiff device over Flex, as custom autodiff operations: one fused
 /// forward pass and one fused backward pass (burn decomposes softmax into five tracked ops and
 /// recomputes `exp` for GELU's backward). Anything else — another backend, gradient
@@ -476,6 +595,7 @@ pub mod ad {
     use super::*;
     use burn_autodiff::Autodiff;
     use burn_autodiff::checkpoint::base::Checkpointer;
+    use burn_autodiff::checkpoint::strategy::NoCheckpointing;
     use burn_autodiff::grads::Gradients;
     use burn_autodiff::ops::{Backward, Ops, OpsKind, unary};
     use burn_flex::{Flex, FlexTensor};
@@ -544,11 +664,7 @@ pub mod ad {
         let n = *t.primitive().layout().shape().last().expect("rank ≥ 1");
         let input = contiguous(t.primitive().clone());
         let y = on_buffer(input.clone(), |b| forward(b, n));
-        let out = match (FusedUnary { grad })
-            .prepare::<burn_autodiff::checkpoint::strategy::NoCheckpointing>([node])
-            .compute_bound()
-            .stateful()
-        {
+        let out = match (FusedUnary { grad }).prepare::<NoCheckpointing>([node]).compute_bound().stateful() {
             OpsKind::Tracked(prep) => prep.finish(Saved(if keep_output { y.clone() } else { input }), y),
             OpsKind::UnTracked(prep) => prep.finish(y),
         };
@@ -563,6 +679,138 @@ pub mod ad {
     /// tanh-GELU with a fused backward (it needs the input).
     pub fn gelu_tanh<const D: usize>(x: &Tensor<D>) -> Option<Tensor<D>> {
         fused(x, |b, _| gelu_tanh_in_place(b), |g, x, _| gelu_backward(g, x), false)
+    }
+
+    /// What RMSNorm-with-modulation's backward reads: the input `[B, S, d]` and the scale
+    /// (`[B, 1, d]`, or `[1, 1, d]` shared), both contiguous.
+    #[derive(Clone)]
+    pub struct RmsSaved {
+        x: FlexTensor,
+        scale: FlexTensor,
+        eps: f32,
+    }
+
+    impl core::fmt::Debug for RmsSaved {
+        fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+            write!(f, "RmsSaved({:?}, scale {:?})", self.x.layout().shape(), self.scale.layout().shape())
+        }
+    }
+
+    /// The backward of [`rms_modulate`] with `N` parents: x, scale and (N = 3) shift.
+    #[derive(Debug)]
+    struct RmsModulateBackward;
+
+    impl<const N: usize> Backward<Flex, N> for RmsModulateBackward {
+        type State = RmsSaved;
+        fn backward(self, ops: Ops<RmsSaved, N>, grads: &mut Gradients, _: &mut Checkpointer) {
+            let RmsSaved { x, scale, eps } = ops.state;
+            let g = contiguous(grads.consume::<Flex>(&ops.node));
+            let (x_shape, scale_shape) = (x.layout().shape().to_vec(), scale.layout().shape().to_vec());
+            let (batch, d) = (x_shape[0], x_shape[2]);
+            let [dx, ds, dh] =
+                rms_modulate_grads(g.storage::<f32>(), x.storage::<f32>(), scale.storage::<f32>(), d, eps, batch);
+            let tensor = |v: Vec<f32>, shape: &[usize]| FlexTensor::from_data(TensorData::new(v, shape.to_vec()));
+            for (parent, (grad, shape)) in
+                ops.parents.iter().zip([(dx, &x_shape), (ds, &scale_shape), (dh, &scale_shape)])
+            {
+                if let Some(node) = parent {
+                    grads.register::<Flex>(node.id, tensor(grad, shape));
+                }
+            }
+        }
+    }
+
+    /// Gemma's RMSNorm with its modulation (`kernels::rms_modulate`) as one tracked op: one
+    /// pass forward, one backward for x, scale and shift together (burn's decomposition is
+    /// nine tracked element-wise ops), one rayon task per batch entry. `None` where the custom
+    /// op does not apply (another device, a shift shaped unlike the scale).
+    pub fn rms_modulate(x: &Tensor<3>, eps: f64, scale: &Tensor<3>, shift: Option<&Tensor<3>>) -> Option<Tensor<3>> {
+        let [b, _, d] = x.dims();
+        let [sb, one, sd] = scale.dims();
+        if !eligible(x) || !eligible(scale) || shift.is_some_and(|h| !eligible(h) || h.dims() != scale.dims()) {
+            return None;
+        }
+        if one != 1 || sd != d || (sb != b && sb != 1) {
+            return None;
+        }
+        let prim = |t: &Tensor<3>| t.clone().try_into_primitive::<Ad>().ok();
+        let (xa, sa) = (prim(x)?, prim(scale)?);
+        let ha = match shift {
+            Some(h) => Some(prim(h)?),
+            None => None,
+        };
+        let (input, sc) = (contiguous(xa.primitive().clone()), contiguous(sa.primitive().clone()));
+        let sh = ha.as_ref().map(|h| contiguous(h.primitive().clone()));
+        let eps = eps as f32;
+        let y = on_buffer(input.clone(), |buf| {
+            rms_modulate_par(buf, d, eps, sc.storage::<f32>(), sh.as_ref().map(|h| h.storage::<f32>()), b)
+        });
+        let saved = RmsSaved { x: input, scale: sc, eps };
+        let out = match ha {
+            Some(ha) => match RmsModulateBackward
+                .prepare::<NoCheckpointing>([xa.node(), sa.node(), ha.node()])
+                .compute_bound()
+                .stateful()
+            {
+                OpsKind::Tracked(prep) => prep.finish(saved, y),
+                OpsKind::UnTracked(prep) => prep.finish(y),
+            },
+            None => {
+                match RmsModulateBackward.prepare::<NoCheckpointing>([xa.node(), sa.node()]).compute_bound().stateful()
+                {
+                    OpsKind::Tracked(prep) => prep.finish(saved, y),
+                    OpsKind::UnTracked(prep) => prep.finish(y),
+                }
+            }
+        };
+        Some(Tensor::from_primitive::<Ad>(out))
+    }
+
+    /// What RoPE's backward reads: the tables and the sizes.
+    #[derive(Clone)]
+    pub struct RopeSaved {
+        cos: std::sync::Arc<Vec<f32>>,
+        sin: std::sync::Arc<Vec<f32>>,
+        n: usize,
+        s: usize,
+        dh: usize,
+    }
+
+    impl core::fmt::Debug for RopeSaved {
+        fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+            write!(f, "RopeSaved(n {}, s {}, dh {})", self.n, self.s, self.dh)
+        }
+    }
+
+    #[derive(Debug)]
+    struct RopeBackward;
+
+    impl Backward<Flex, 1> for RopeBackward {
+        type State = RopeSaved;
+        fn backward(self, ops: Ops<RopeSaved, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
+            let RopeSaved { cos, sin, n, s, dh } = ops.state;
+            unary::<Flex, _>(ops.parents, ops.node, grads, |g| {
+                on_buffer(contiguous(g), |gb| rope_backward_rows(gb, &cos, &sin, n, s, dh))
+            });
+        }
+    }
+
+    /// RoPE (`kernels::rope`) as one tracked op on `x`; the tables are constants (`None` when
+    /// either needs a gradient, or on another device).
+    pub fn rope(x: &Tensor<4>, cos: &Tensor<4>, sin: &Tensor<4>) -> Option<Tensor<4>> {
+        if !eligible(x) || cos.is_require_grad() || sin.is_require_grad() {
+            return None;
+        }
+        let [_, n, s, dh] = x.dims();
+        let t = x.clone().try_into_primitive::<Ad>().ok()?;
+        let table = |v: &Tensor<4>| v.to_data().try_to_vec::<f32>().ok().map(std::sync::Arc::new);
+        let (c, sn) = (table(cos)?, table(sin)?);
+        let y = on_buffer(contiguous(t.primitive().clone()), |b| rope_rows(b, &c, &sn, n, s, dh));
+        let out = match RopeBackward.prepare::<NoCheckpointing>([t.node()]).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => prep.finish(RopeSaved { cos: c, sin: sn, n, s, dh }, y),
+            OpsKind::UnTracked(prep) => prep.finish(y),
+        };
+        Some(Tensor::from_primitive::<Ad>(out))
     }
 }
 
@@ -643,6 +891,83 @@ mod tests {
             let ((ya, ga), (yb, gb)) = (run(ours), run(reference));
             assert!(close(&ya, &yb), "{name}: values differ");
             assert!(close(&ga, &gb), "{name}: gradients differ");
+        }
+    }
+
+    /// The fused RMSNorm-with-modulation and RoPE give burn's values and gradients on the
+    /// autodiff device — x, scale and shift for the adaptive norm, x and the shared weight for
+    /// the plain one (through the reshape a `[d]` parameter takes), x for RoPE on a strided view.
+    #[test]
+    fn fused_norm_and_rope_match_burns_values_and_gradients() {
+        let device = Device::flex().autodiff();
+        device.seed(12);
+        let plain = device.clone().without_autodiff();
+        let dist = burn::tensor::Distribution::Normal(0.0, 2.0);
+        let close = |a: &[f32], b: &[f32]| {
+            a.len() == b.len() && a.iter().zip(b).all(|(x, y)| (x - y).abs() <= 1e-5 + 1e-4 * y.abs())
+        };
+        let x0 = Tensor::<3>::random([3, 5, 19], dist, &plain);
+        let w = Tensor::<3>::random([3, 5, 19], dist, &plain).autodiff();
+        let (s0, h0) = (Tensor::<3>::random([3, 1, 19], dist, &plain), Tensor::<3>::random([3, 1, 19], dist, &plain));
+        let reference = |x: Tensor<3>, sc: &Tensor<3>, sh: Option<&Tensor<3>>| {
+            let normed = x.clone() * (x.clone().square().mean_dim(2) + 1e-6).sqrt().recip() * (sc.clone() + 1.0);
+            match sh {
+                Some(h) => normed + h.clone(),
+                None => normed,
+            }
+        };
+        // Adaptive: scale and shift per batch entry, all three tracked.
+        let run = |fused: bool| {
+            let (x, sc, sh) = (
+                x0.clone().autodiff().require_grad(),
+                s0.clone().autodiff().require_grad(),
+                h0.clone().autodiff().require_grad(),
+            );
+            let y = if fused {
+                ad::rms_modulate(&x, 1e-6, &sc, Some(&sh)).expect("the custom op runs")
+            } else {
+                reference(x.clone(), &sc, Some(&sh))
+            };
+            let grads = (y.clone() * w.clone()).sum().backward();
+            let g = |t: &Tensor<3>| values(t.grad(&grads).expect("a gradient"));
+            [values(y.inner()), g(&x), g(&sc), g(&sh)]
+        };
+        for (name, (a, b)) in ["values", "dx", "dscale", "dshift"].iter().zip(run(true).iter().zip(&run(false))) {
+            assert!(close(a, b), "adaptive norm: {name} differ");
+        }
+        // Plain: one `[d]` weight shared by every row, as `RmsNorm::plain` holds it.
+        let w0 = Tensor::<1>::random([19], dist, &plain);
+        let run = |fused: bool| {
+            let (x, wt) = (x0.clone().autodiff().require_grad(), w0.clone().autodiff().require_grad());
+            let sc = wt.clone().reshape([1, 1, 19]);
+            assert!(ad::rms_modulate(&x, 1e-6, &sc, None).is_some(), "the custom op did not run");
+            let y = if fused { rms_modulate(x.clone(), 1e-6, &sc, None) } else { reference(x.clone(), &sc, None) };
+            let grads = (y.clone() * w.clone()).sum().backward();
+            [values(y.inner()), values(x.grad(&grads).unwrap()), values(wt.grad(&grads).unwrap())]
+        };
+        for (name, (a, b)) in ["values", "dx", "dweight"].iter().zip(run(true).iter().zip(&run(false))) {
+            assert!(close(a, b), "plain norm: {name} differ");
+        }
+        // RoPE on the heads-first view the layers pass.
+        let q0 = Tensor::<4>::random([2, 5, 3, 8], dist, &plain);
+        let wq = Tensor::<4>::random([2, 3, 5, 8], dist, &plain).autodiff();
+        let pos = vec![vec![0i64, 1, 2, 3, 4], vec![3, 4, 5, 6, 7]];
+        let (cos, sin) = crate::nn::rope_tables(&pos, 8, &device);
+        let run = |fused: bool| {
+            let q = q0.clone().autodiff().require_grad();
+            let view = q.clone().swap_dims(1, 2);
+            let y = if fused {
+                ad::rope(&view, &cos, &sin).expect("the custom op runs")
+            } else {
+                let halves = view.clone().chunk(2, 3);
+                let rotated = Tensor::cat(vec![halves[1].clone().neg(), halves[0].clone()], 3);
+                view.clone() * cos.clone() + rotated * sin.clone()
+            };
+            let grads = (y.clone() * wq.clone()).sum().backward();
+            [values(y.inner()), values(q.grad(&grads).unwrap())]
+        };
+        for (name, (a, b)) in ["values", "dx"].iter().zip(run(true).iter().zip(&run(false))) {
+            assert!(close(a, b), "rope: {name} differ");
         }
     }
 
