@@ -5,9 +5,9 @@
 //! inference and 13% of a training step), and every elementwise op of a decomposed GELU
 //! allocates a tensor of its own. On a tensor without autodiff whose buffer it owns, Flex hands
 //! the buffer out and takes it back without a copy (`into_data` / `from_data`), so these kernels
-//! cost one pass over the data. On an autodiff device over Flex (training, GRPO, DPO) softmax
-//! and GELU run as custom autodiff operations with fused backward passes (`ad`); RMSNorm and
-//! RoPE there, and everything on any other backend, are burn's differentiable ops. Matrix
+//! cost one pass over the data. On an autodiff device over Flex (training, GRPO, DPO) softmax,
+//! GELU, RMSNorm with its modulation and RoPE run as custom autodiff operations with fused
+//! backward passes (`ad`); everything on any other backend is burn's differentiable ops. Matrix
 //! products and attention of the inference device are `host_matmul`'s.
 
 use burn::prelude::*;
