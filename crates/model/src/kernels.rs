@@ -390,6 +390,26 @@ pub fn rms_modulate(x: Tensor<3>, eps: f64, scale: &Tensor<3>, shift: Option<&Te
     with_buffer(x, |buf| rms_modulate_rows(buf, d, eps as f32, sc, sh, b))
 }
 
+/// SigLIP's LayerNorm over the last dimension: `(x − mean)·rsqrt(var + eps)·weight + bias`.
+/// One pass on the inference device, a custom autodiff op on `Autodiff<Flex>`, burn's ops
+/// elsewhere.
+pub fn layer_norm<const D: usize>(x: Tensor<D>, weight: &Tensor<1>, bias: &Tensor<1>, eps: f64) -> Tensor<D> {
+    if takes_host_path(&x) && takes_host_path(weight) && takes_host_path(bias) {
+        let d = x.dims()[D - 1];
+        let (w, b) = (weight.to_data(), bias.to_data());
+        let (wv, bv) = (w.as_slice::<f32>().expect("f32 weight"), b.as_slice::<f32>().expect("f32 bias"));
+        return with_buffer(x, |buf| layer_norm_par(buf, d, eps as f32, wv, bv));
+    }
+    if let Some(y) = ad::layer_norm(&x, weight, bias, eps) {
+        return y;
+    }
+    let mean = x.clone().mean_dim(D - 1);
+    let centred = x - mean;
+    let var = centred.clone().square().mean_dim(D - 1);
+    let normed = centred * (var + eps).sqrt().recip();
+    normed * crate::nn::expand_last::<D>(weight.clone()) + crate::nn::expand_last::<D>(bias.clone())
+}
+
 /// Rotary embedding `x·cos + rotate_half(x)·sin`, `x` `[B, N, S, Dh]`, tables `[B, 1, S, Dh]`.
 /// One pass on the inference device, burn's ops elsewhere.
 pub fn rope(x: Tensor<4>, cos: &Tensor<4>, sin: &Tensor<4>) -> Tensor<4> {
@@ -542,6 +562,105 @@ fn rope_backward_body<M: MulAdd>(buf: &mut [f32], cos: &[f32], sin: &[f32], n: u
 
 multiversion!(rms_modulate_grad_rows, rms_modulate_grad_avx2, rms_modulate_grad_body, (g: &[f32], x: &[f32], scale: &[f32], d: usize, eps: f32, dx: &mut [f32], ds: &mut [f32], dh: &mut [f32]));
 multiversion!(rope_backward_rows, rope_backward_avx2, rope_backward_body, (buf: &mut [f32], cos: &[f32], sin: &[f32], n: usize, s: usize, dh: usize));
+
+/// The sum of a row, in `LANES` partial sums (the order every LayerNorm pass uses).
+#[inline(always)]
+fn lane_sum(row: &[f32], f: impl Fn(f32) -> f32) -> f32 {
+    let mut acc = [0.0f32; LANES];
+    let mut chunks = row.chunks_exact(LANES);
+    for c in &mut chunks {
+        for (a, &v) in acc.iter_mut().zip(c) {
+            *a += f(v);
+        }
+    }
+    chunks.remainder().iter().map(|&v| f(v)).sum::<f32>() + acc.iter().sum::<f32>()
+}
+
+/// A LayerNorm row's mean and 1/σ: `rsqrt(var + eps)` of the centred row.
+#[inline(always)]
+fn row_moments(row: &[f32], eps: f32) -> (f32, f32) {
+    let d = row.len() as f32;
+    let mean = lane_sum(row, |v| v) / d;
+    let var = lane_sum(row, |v| (v - mean) * (v - mean)) / d;
+    (mean, 1.0 / (var + eps).sqrt())
+}
+
+/// SigLIP's LayerNorm per row of `d`, in place: `(x − mean)·rsqrt(var + eps)·w + b`.
+#[inline(always)]
+fn layer_norm_body<M: MulAdd>(buf: &mut [f32], d: usize, eps: f32, w: &[f32], b: &[f32]) {
+    for row in buf.chunks_exact_mut(d) {
+        let (mean, r) = row_moments(row, eps);
+        for ((v, wj), bj) in row.iter_mut().zip(w).zip(b) {
+            *v = (*v - mean) * r * wj + bj;
+        }
+    }
+}
+
+/// LayerNorm's backward over rows of `d`: with x̂ = (x − mean)·r and u = g·w,
+/// dx = r·(u − mean(u) − x̂·mean(u·x̂)); `dw` accumulates Σ g·x̂ and `db` Σ g over the rows.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)] // the rows, the weight and the three gradients
+fn layer_norm_grad_body<M: MulAdd>(
+    g: &[f32],
+    x: &[f32],
+    w: &[f32],
+    d: usize,
+    eps: f32,
+    dx: &mut [f32],
+    dw: &mut [f32],
+    db: &mut [f32],
+) {
+    let mut xhat = vec![0.0f32; d];
+    for ((gr, xr), dxr) in g.chunks_exact(d).zip(x.chunks_exact(d)).zip(dx.chunks_exact_mut(d)) {
+        let (mean, r) = row_moments(xr, eps);
+        let (mut su, mut sux) = (0.0f32, 0.0f32);
+        for j in 0..d {
+            xhat[j] = (xr[j] - mean) * r;
+            let u = gr[j] * w[j];
+            su += u;
+            sux += u * xhat[j];
+            dw[j] += gr[j] * xhat[j];
+            db[j] += gr[j];
+        }
+        let (mu, mux) = (su / d as f32, sux / d as f32);
+        for j in 0..d {
+            dxr[j] = r * (gr[j] * w[j] - mu - xhat[j] * mux);
+        }
+    }
+}
+
+multiversion!(layer_norm_rows, layer_norm_avx2, layer_norm_body, (buf: &mut [f32], d: usize, eps: f32, w: &[f32], b: &[f32]));
+multiversion!(layer_norm_grad_rows, layer_norm_grad_avx2, layer_norm_grad_body, (g: &[f32], x: &[f32], w: &[f32], d: usize, eps: f32, dx: &mut [f32], dw: &mut [f32], db: &mut [f32]));
+
+/// Rows per task of the LayerNorm passes: a fixed cut, so that the weight's gradient sums in
+/// the same order whatever the thread count.
+const NORM_BLOCK_ROWS: usize = 64;
+
+/// [`layer_norm_body`] over every row of `buf`, one rayon task per block of rows.
+fn layer_norm_par(buf: &mut [f32], d: usize, eps: f32, w: &[f32], b: &[f32]) {
+    buf.par_chunks_mut(NORM_BLOCK_ROWS * d).for_each(|block| layer_norm_rows(block, d, eps, w, b));
+}
+
+/// LayerNorm's gradients for an incoming `g`: `dx` and the weight's and bias's (`[d]` each,
+/// the blocks' partial sums added in order).
+fn layer_norm_grads(g: &[f32], x: &[f32], w: &[f32], d: usize, eps: f32) -> [Vec<f32>; 3] {
+    let block = NORM_BLOCK_ROWS * d;
+    let mut dx = vec![0.0f32; x.len()];
+    let mut parts = vec![0.0f32; x.len().div_ceil(block) * 2 * d];
+    dx.par_chunks_mut(block).zip(parts.par_chunks_mut(2 * d)).enumerate().for_each(|(k, (dxb, part))| {
+        let rows = k * block..(k * block + dxb.len());
+        let (dw, db) = part.split_at_mut(d);
+        layer_norm_grad_rows(&g[rows.clone()], &x[rows], w, d, eps, dxb, dw, db);
+    });
+    let (mut dw, mut db) = (vec![0.0f32; d], vec![0.0f32; d]);
+    for part in parts.chunks_exact(2 * d) {
+        for j in 0..d {
+            dw[j] += part[j];
+            db[j] += part[d + j];
+        }
+    }
+    [dx, dw, db]
+}
 
 /// [`rms_modulate_body`] over `batch` entries of `x` (`[B·S·d]`), one rayon task per entry.
 fn rms_modulate_par(buf: &mut [f32], d: usize, eps: f32, scale: &[f32], shift: Option<&[f32]>, batch: usize) {
@@ -766,6 +885,61 @@ pub mod ad {
         Some(Tensor::from_primitive::<Ad>(out))
     }
 
+    /// What LayerNorm's backward reads: the input and the weight, both contiguous.
+    #[derive(Clone)]
+    pub struct NormSaved {
+        x: FlexTensor,
+        weight: FlexTensor,
+        eps: f32,
+    }
+
+    impl core::fmt::Debug for NormSaved {
+        fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+            write!(f, "NormSaved({:?})", self.x.layout().shape())
+        }
+    }
+
+    /// The backward of [`layer_norm`]: parents x, weight, bias.
+    #[derive(Debug)]
+    struct LayerNormBackward;
+
+    impl Backward<Flex, 3> for LayerNormBackward {
+        type State = NormSaved;
+        fn backward(self, ops: Ops<NormSaved, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
+            let NormSaved { x, weight, eps } = ops.state;
+            let g = contiguous(grads.consume::<Flex>(&ops.node));
+            let shape = x.layout().shape().to_vec();
+            let d = *shape.last().expect("rank ≥ 1");
+            let [dx, dw, db] = layer_norm_grads(g.storage::<f32>(), x.storage::<f32>(), weight.storage::<f32>(), d, eps);
+            let tensor = |v: Vec<f32>, shape: Vec<usize>| FlexTensor::from_data(TensorData::new(v, shape));
+            for (parent, (grad, shape)) in ops.parents.iter().zip([(dx, shape), (dw, vec![d]), (db, vec![d])]) {
+                if let Some(node) = parent {
+                    grads.register::<Flex>(node.id, tensor(grad, shape));
+                }
+            }
+        }
+    }
+
+    /// LayerNorm (`kernels::layer_norm`) as one tracked op of x, weight and bias: one pass
+    /// forward, one backward (burn's decomposition is eight tracked ops).
+    pub fn layer_norm<const D: usize>(x: &Tensor<D>, weight: &Tensor<1>, bias: &Tensor<1>, eps: f64) -> Option<Tensor<D>> {
+        let d = x.dims()[D - 1];
+        if !eligible(x) || !eligible(weight) || !eligible(bias) || weight.dims() != [d] || bias.dims() != [d] {
+            return None;
+        }
+        let xa = x.clone().try_into_primitive::<Ad>().ok()?;
+        let (wa, ba) = (weight.clone().try_into_primitive::<Ad>().ok()?, bias.clone().try_into_primitive::<Ad>().ok()?);
+        let (input, w, b) =
+            (contiguous(xa.primitive().clone()), contiguous(wa.primitive().clone()), contiguous(ba.primitive().clone()));
+        let eps = eps as f32;
+        let y = on_buffer(input.clone(), |buf| layer_norm_par(buf, d, eps, w.storage::<f32>(), b.storage::<f32>()));
+        let out = match LayerNormBackward.prepare::<NoCheckpointing>([xa.node(), wa.node(), ba.node()]).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => prep.finish(NormSaved { x: input, weight: w, eps }, y),
+            OpsKind::UnTracked(prep) => prep.finish(y),
+        };
+        Some(Tensor::from_primitive::<Ad>(out))
+    }
+
     /// What RoPE's backward reads: the tables and the sizes.
     #[derive(Clone)]
     pub struct RopeSaved {
@@ -968,6 +1142,49 @@ mod tests {
         };
         for (name, (a, b)) in ["values", "dx"].iter().zip(run(true).iter().zip(&run(false))) {
             assert!(close(a, b), "rope: {name} differ");
+        }
+    }
+
+    /// LayerNorm: the host pass (inference) and the custom autodiff op give burn's decomposed
+    /// values and the gradients of x, weight and bias, over more rows than one task's block.
+    #[test]
+    fn layer_norm_matches_burns_values_and_gradients() {
+        let device = Device::flex().autodiff();
+        device.seed(13);
+        let plain = device.clone().without_autodiff();
+        let dist = burn::tensor::Distribution::Normal(0.5, 2.0);
+        let close = |a: &[f32], b: &[f32]| {
+            a.len() == b.len() && a.iter().zip(b).all(|(x, y)| (x - y).abs() <= 1e-5 + 1e-4 * y.abs())
+        };
+        let (x0, w0, b0) = (
+            Tensor::<3>::random([3, 50, 21], dist, &plain),
+            Tensor::<1>::random([21], dist, &plain),
+            Tensor::<1>::random([21], dist, &plain),
+        );
+        let reference = |x: Tensor<3>, w: &Tensor<1>, b: &Tensor<1>| {
+            let centred = x.clone() - x.mean_dim(2);
+            let normed = centred.clone() * (centred.square().mean_dim(2) + 1e-6).sqrt().recip();
+            normed * crate::nn::expand_last::<3>(w.clone()) + crate::nn::expand_last::<3>(b.clone())
+        };
+        let host = values(layer_norm(x0.clone(), &w0, &b0, 1e-6));
+        assert!(close(&host, &values(reference(x0.clone(), &w0, &b0))), "host LayerNorm differs");
+        let g0 = Tensor::<3>::random([3, 50, 21], dist, &plain).autodiff();
+        let run = |fused: bool| {
+            let (x, w, b) = (
+                x0.clone().autodiff().require_grad(),
+                w0.clone().autodiff().require_grad(),
+                b0.clone().autodiff().require_grad(),
+            );
+            let y = if fused {
+                ad::layer_norm(&x, &w, &b, 1e-6).expect("the custom op runs")
+            } else {
+                reference(x.clone(), &w, &b)
+            };
+            let grads = (y.clone() * g0.clone()).sum().backward();
+            [values(y.inner()), values(x.grad(&grads).unwrap()), values(w.grad(&grads).unwrap()), values(b.grad(&grads).unwrap())]
+        };
+        for (name, (a, b)) in ["values", "dx", "dweight", "dbias"].iter().zip(run(true).iter().zip(&run(false))) {
+            assert!(close(a, b), "LayerNorm: {name} differ");
         }
     }
 

@@ -98,12 +98,9 @@ impl LayerNorm {
         })
     }
 
+    /// `(x − mean)·rsqrt(var + eps)·weight + bias` over the last dimension (`kernels::layer_norm`).
     pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
-        let mean = x.clone().mean_dim(D - 1);
-        let centred = x - mean;
-        let var = centred.clone().square().mean_dim(D - 1);
-        let normed = centred * (var + self.eps).sqrt().recip();
-        normed * expand_last::<D>(self.weight.val()) + expand_last::<D>(self.bias.val())
+        crate::kernels::layer_norm(x, &self.weight.val(), &self.bias.val(), self.eps)
     }
 
     pub fn export(&self, key: &str, out: &mut Export) {
