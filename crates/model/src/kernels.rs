@@ -1,12 +1,12 @@
-//! Host kernels on the CPU: masked softmax, softmax, tanh-GELU, RMSNorm with its modulation and
-//! RoPE written as loops the compiler vectorises, run in place on a tensor's buffer.
+//! Host kernels on the CPU: masked softmax, softmax, tanh-GELU, RMSNorm with its modulation,
+//! LayerNorm and RoPE written as loops the compiler vectorises, run in place on a tensor's buffer.
 //!
 //! burn-flex computes `exp` one element at a time through libm (`__expf_fma` was 18% of `tiny`
 //! inference and 13% of a training step), and every elementwise op of a decomposed GELU
 //! allocates a tensor of its own. On a tensor without autodiff whose buffer it owns, Flex hands
 //! the buffer out and takes it back without a copy (`into_data` / `from_data`), so these kernels
 //! cost one pass over the data. On an autodiff device over Flex (training, GRPO, DPO) softmax,
-//! GELU, RMSNorm with its modulation and RoPE run as custom autodiff operations with fused
+//! GELU, RMSNorm with its modulation, LayerNorm and RoPE run as custom autodiff operations with fused
 //! backward passes (`ad`); everything on any other backend is burn's differentiable ops. Matrix
 //! products and attention of the inference device are `host_matmul`'s.
 
