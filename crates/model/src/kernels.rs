@@ -285,10 +285,12 @@ macro_rules! multiversion {
     ($name:ident, $avx:ident, $body:ident, ($($arg:ident: $ty:ty),*)) => {
         #[cfg(target_arch = "x86_64")]
         #[target_feature(enable = "avx2,fma")]
+        #[allow(clippy::too_many_arguments)] // the body's own arguments
         fn $avx($($arg: $ty),*) {
             $body::<Fused>($($arg),*)
         }
 
+        #[allow(clippy::too_many_arguments)] // the body's own arguments
         fn $name($($arg: $ty),*) {
             #[cfg(target_arch = "x86_64")]
             if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
@@ -407,7 +409,12 @@ pub fn layer_norm<const D: usize>(x: Tensor<D>, weight: &Tensor<1>, bias: &Tenso
     let centred = x - mean;
     let var = centred.clone().square().mean_dim(D - 1);
     let normed = centred * (var + eps).sqrt().recip();
-    normed * crate::nn::expand_last::<D>(weight.clone()) + crate::nn::expand_last::<D>(bias.clone())
+    let last = |v: &Tensor<1>| {
+        let mut shape = [1usize; D];
+        shape[D - 1] = v.dims()[0];
+        v.clone().reshape(shape)
+    };
+    normed * last(weight) + last(bias)
 }
 
 /// Rotary embedding `x·cos + rotate_half(x)·sin`, `x` `[B, N, S, Dh]`, tables `[B, 1, S, Dh]`.
@@ -910,7 +917,8 @@ pub mod ad {
             let g = contiguous(grads.consume::<Flex>(&ops.node));
             let shape = x.layout().shape().to_vec();
             let d = *shape.last().expect("rank ≥ 1");
-            let [dx, dw, db] = layer_norm_grads(g.storage::<f32>(), x.storage::<f32>(), weight.storage::<f32>(), d, eps);
+            let [dx, dw, db] =
+                layer_norm_grads(g.storage::<f32>(), x.storage::<f32>(), weight.storage::<f32>(), d, eps);
             let tensor = |v: Vec<f32>, shape: Vec<usize>| FlexTensor::from_data(TensorData::new(v, shape));
             for (parent, (grad, shape)) in ops.parents.iter().zip([(dx, shape), (dw, vec![d]), (db, vec![d])]) {
                 if let Some(node) = parent {
@@ -922,18 +930,30 @@ pub mod ad {
 
     /// LayerNorm (`kernels::layer_norm`) as one tracked op of x, weight and bias: one pass
     /// forward, one backward (burn's decomposition is eight tracked ops).
-    pub fn layer_norm<const D: usize>(x: &Tensor<D>, weight: &Tensor<1>, bias: &Tensor<1>, eps: f64) -> Option<Tensor<D>> {
+    pub fn layer_norm<const D: usize>(
+        x: &Tensor<D>,
+        weight: &Tensor<1>,
+        bias: &Tensor<1>,
+        eps: f64,
+    ) -> Option<Tensor<D>> {
         let d = x.dims()[D - 1];
         if !eligible(x) || !eligible(weight) || !eligible(bias) || weight.dims() != [d] || bias.dims() != [d] {
             return None;
         }
         let xa = x.clone().try_into_primitive::<Ad>().ok()?;
         let (wa, ba) = (weight.clone().try_into_primitive::<Ad>().ok()?, bias.clone().try_into_primitive::<Ad>().ok()?);
-        let (input, w, b) =
-            (contiguous(xa.primitive().clone()), contiguous(wa.primitive().clone()), contiguous(ba.primitive().clone()));
+        let (input, w, b) = (
+            contiguous(xa.primitive().clone()),
+            contiguous(wa.primitive().clone()),
+            contiguous(ba.primitive().clone()),
+        );
         let eps = eps as f32;
         let y = on_buffer(input.clone(), |buf| layer_norm_par(buf, d, eps, w.storage::<f32>(), b.storage::<f32>()));
-        let out = match LayerNormBackward.prepare::<NoCheckpointing>([xa.node(), wa.node(), ba.node()]).compute_bound().stateful() {
+        let out = match LayerNormBackward
+            .prepare::<NoCheckpointing>([xa.node(), wa.node(), ba.node()])
+            .compute_bound()
+            .stateful()
+        {
             OpsKind::Tracked(prep) => prep.finish(NormSaved { x: input, weight: w, eps }, y),
             OpsKind::UnTracked(prep) => prep.finish(y),
         };
@@ -1181,7 +1201,12 @@ mod tests {
                 reference(x.clone(), &w, &b)
             };
             let grads = (y.clone() * g0.clone()).sum().backward();
-            [values(y.inner()), values(x.grad(&grads).unwrap()), values(w.grad(&grads).unwrap()), values(b.grad(&grads).unwrap())]
+            [
+                values(y.inner()),
+                values(x.grad(&grads).unwrap()),
+                values(w.grad(&grads).unwrap()),
+                values(b.grad(&grads).unwrap()),
+            ]
         };
         for (name, (a, b)) in ["values", "dx", "dweight", "dbias"].iter().zip(run(true).iter().zip(&run(false))) {
             assert!(close(a, b), "LayerNorm: {name} differ");
