@@ -396,7 +396,7 @@ pub fn rms_modulate(x: Tensor<3>, eps: f64, scale: &Tensor<3>, shift: Option<&Te
 /// One pass on the inference device, a custom autodiff op on `Autodiff<Flex>`, burn's ops
 /// elsewhere.
 pub fn layer_norm<const D: usize>(x: Tensor<D>, weight: &Tensor<1>, bias: &Tensor<1>, eps: f64) -> Tensor<D> {
-    if takes_host_path(&x) && takes_host_path(weight) && takes_host_path(bias) {
+    if takes_host_path(&x) && takes_host_path(weight) && takes_host_path(bias) && x.dims()[D - 1] > 0 {
         let d = x.dims()[D - 1];
         let (w, b) = (weight.to_data(), bias.to_data());
         let (wv, bv) = (w.as_slice::<f32>().expect("f32 weight"), b.as_slice::<f32>().expect("f32 bias"));
@@ -856,7 +856,7 @@ pub mod ad {
         if !eligible(x) || !eligible(scale) || shift.is_some_and(|h| !eligible(h) || h.dims() != scale.dims()) {
             return None;
         }
-        if one != 1 || sd != d || (sb != b && sb != 1) {
+        if one != 1 || sd != d || (sb != b && sb != 1) || x.shape().num_elements() == 0 {
             return None;
         }
         let prim = |t: &Tensor<3>| t.clone().try_into_primitive::<Ad>().ok();
@@ -937,7 +937,8 @@ pub mod ad {
         eps: f64,
     ) -> Option<Tensor<D>> {
         let d = x.dims()[D - 1];
-        if !eligible(x) || !eligible(weight) || !eligible(bias) || weight.dims() != [d] || bias.dims() != [d] {
+        if !eligible(x) || !eligible(weight) || !eligible(bias) || weight.dims() != [d] || bias.dims() != [d] || d == 0
+        {
             return None;
         }
         let xa = x.clone().try_into_primitive::<Ad>().ok()?;
@@ -992,7 +993,7 @@ pub mod ad {
     /// RoPE (`kernels::rope`) as one tracked op on `x`; the tables are constants (`None` when
     /// either needs a gradient, or on another device).
     pub fn rope(x: &Tensor<4>, cos: &Tensor<4>, sin: &Tensor<4>) -> Option<Tensor<4>> {
-        if !eligible(x) || cos.is_require_grad() || sin.is_require_grad() {
+        if !eligible(x) || cos.is_require_grad() || sin.is_require_grad() || x.shape().num_elements() == 0 {
             return None;
         }
         let [_, n, s, dh] = x.dims();
