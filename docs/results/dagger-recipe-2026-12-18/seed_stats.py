@@ -1,3 +1,11 @@
+"""The DAgger recipe comparison's statistics from a `pidrive drive` per_route.csv.
+
+Drivers named bc, demo_s0..2 and strong_s0..2. Prints each recipe's mean paired difference to BC,
+with a 95% bootstrap that resamples seeds and routes together, the same on the routes a run's
+`best/` was not chosen on (18 and up), the stronger recipe against the demo's, and the means by kind
+and the infractions.
+Usage: python3 seed_stats.py per_route.csv
+"""
 import csv, random, statistics, sys, collections
 rows = list(csv.DictReader(open(sys.argv[1])))
 score = {(r['driver'], int(r['route'])): float(r['driving_score']) for r in rows}
@@ -6,7 +14,7 @@ routes = sorted({int(r['route']) for r in rows})
 def recipe(prefix):
     return sorted({d for d, _ in score if d.startswith(prefix)})
 rng = random.Random(0)
-def boot(seeds, base='bc', n=4000):
+def boot(seeds, base='bc', n=4000, routes=routes):
     # paired difference to the base driver, resampling seeds and routes
     stats = []
     for _ in range(n):
@@ -21,6 +29,10 @@ for prefix in ('demo_s', 'strong_s'):
     m = statistics.mean(score[(s, r)] - score[('bc', r)] for s in seeds for r in routes)
     lo, hi = boot(seeds)
     print(f'{prefix} {seeds}: mean paired difference to BC {m:+.3f} [{lo:+.3f}, {hi:+.3f}] (seeds and routes resampled)')
+    unseen = [r for r in routes if r >= 18]
+    m = statistics.mean(score[(s, r)] - score[('bc', r)] for s in seeds for r in unseen)
+    lo, hi = boot(seeds, routes=unseen)
+    print(f'{prefix} on the {len(unseen)} routes best/ was not chosen on: {m:+.3f} [{lo:+.3f}, {hi:+.3f}]')
 # strong vs demo, seed-paired by index
 sd, ss = recipe('demo_s'), recipe('strong_s')
 diffs = []
