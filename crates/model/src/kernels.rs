@@ -543,32 +543,19 @@ fn rms_modulate_grad_body<M: MulAdd>(
     }
 }
 
-/// RoPE's backward in place on the incoming gradient (the transpose of [`rope_body`]'s
-/// rotation): lo ← g_lo·cos_lo + g_hi·sin_hi, hi ← g_hi·cos_hi − g_lo·sin_lo.
-#[inline(always)]
-fn rope_backward_body<M: MulAdd>(buf: &mut [f32], cos: &[f32], sin: &[f32], n: usize, s: usize, dh: usize) {
+/// The sin table whose rotation in [`rope_body`] is the transpose of `sin`'s — RoPE's backward:
+/// per row of `dh`, lo ← −sin_hi and hi ← −sin_lo, so that the forward pass on the incoming
+/// gradient gives lo ← g_lo·cos_lo + g_hi·sin_hi and hi ← g_hi·cos_hi − g_lo·sin_lo.
+fn transposed_rotation(sin: &[f32], dh: usize) -> Vec<f32> {
     let half = dh / 2;
-    let mut tmp = vec![0f32; dh];
-    for (bi, chunk) in buf.chunks_exact_mut(n * s * dh).enumerate() {
-        let (c, sn) = (&cos[bi * s * dh..(bi + 1) * s * dh], &sin[bi * s * dh..(bi + 1) * s * dh]);
-        for head in chunk.chunks_exact_mut(s * dh) {
-            for ((row, cr), sr) in head.chunks_exact_mut(dh).zip(c.chunks_exact(dh)).zip(sn.chunks_exact(dh)) {
-                tmp.copy_from_slice(row);
-                let (lo, hi) = row.split_at_mut(half);
-                let (tlo, thi) = tmp.split_at(half);
-                let (clo, chi) = cr.split_at(half);
-                let (slo, shi) = sr.split_at(half);
-                for i in 0..half {
-                    lo[i] = tlo[i] * clo[i] + thi[i] * shi[i];
-                    hi[i] = thi[i] * chi[i] - tlo[i] * slo[i];
-                }
-            }
-        }
+    let mut out = Vec::with_capacity(sin.len());
+    for row in sin.chunks_exact(dh) {
+        out.extend(row[half..].iter().chain(&row[..half]).map(|v| -v));
     }
+    out
 }
 
 multiversion!(rms_modulate_grad_rows, rms_modulate_grad_avx2, rms_modulate_grad_body, (g: &[f32], x: &[f32], scale: &[f32], d: usize, eps: f32, dx: &mut [f32], ds: &mut [f32], dh: &mut [f32]));
-multiversion!(rope_backward_rows, rope_backward_avx2, rope_backward_body, (buf: &mut [f32], cos: &[f32], sin: &[f32], n: usize, s: usize, dh: usize));
 
 /// The sum of a row, in `LANES` partial sums (the order every LayerNorm pass uses).
 #[inline(always)]
@@ -643,6 +630,19 @@ multiversion!(layer_norm_grad_rows, layer_norm_grad_avx2, layer_norm_grad_body, 
 /// the same order whatever the thread count.
 const NORM_BLOCK_ROWS: usize = 64;
 
+/// The sums, in order, of the tasks' partial gradients of two `[d]` parameters (each task's
+/// `2·d` entries: the first parameter's, then the second's).
+fn sum_parts(parts: &[f32], d: usize) -> [Vec<f32>; 2] {
+    let (mut first, mut second) = (vec![0.0f32; d], vec![0.0f32; d]);
+    for part in parts.chunks_exact(2 * d) {
+        for j in 0..d {
+            first[j] += part[j];
+            second[j] += part[d + j];
+        }
+    }
+    [first, second]
+}
+
 /// [`layer_norm_body`] over every row of `buf`, one rayon task per block of rows.
 fn layer_norm_par(buf: &mut [f32], d: usize, eps: f32, w: &[f32], b: &[f32]) {
     buf.par_chunks_mut(NORM_BLOCK_ROWS * d).for_each(|block| layer_norm_rows(block, d, eps, w, b));
@@ -659,13 +659,7 @@ fn layer_norm_grads(g: &[f32], x: &[f32], w: &[f32], d: usize, eps: f32) -> [Vec
         let (dw, db) = part.split_at_mut(d);
         layer_norm_grad_rows(&g[rows.clone()], &x[rows], w, d, eps, dxb, dw, db);
     });
-    let (mut dw, mut db) = (vec![0.0f32; d], vec![0.0f32; d]);
-    for part in parts.chunks_exact(2 * d) {
-        for j in 0..d {
-            dw[j] += part[j];
-            db[j] += part[d + j];
-        }
-    }
+    let [dw, db] = sum_parts(&parts, d);
     [dx, dw, db]
 }
 
@@ -694,22 +688,12 @@ fn rms_modulate_grads(g: &[f32], x: &[f32], scale: &[f32], d: usize, eps: f32, b
         let rows = b * per..(b + 1) * per;
         rms_modulate_grad_rows(&g[rows.clone()], &x[rows], &scale[at..at + d], d, eps, dxb, ds, dh);
     });
-    let (mut ds, mut dh) = (Vec::with_capacity(scale.len()), Vec::with_capacity(scale.len()));
-    if shared {
-        ds.resize(d, 0.0);
-        dh.resize(d, 0.0);
-        for part in parts.chunks_exact(2 * d) {
-            for j in 0..d {
-                ds[j] += part[j];
-                dh[j] += part[d + j];
-            }
-        }
+    let [ds, dh] = if shared {
+        sum_parts(&parts, d)
     } else {
-        for part in parts.chunks_exact(2 * d) {
-            ds.extend_from_slice(&part[..d]);
-            dh.extend_from_slice(&part[d..]);
-        }
-    }
+        let pick = |from: usize| parts.chunks_exact(2 * d).flat_map(|p| p[from..from + d].iter().copied()).collect();
+        [pick(0), pick(d)]
+    };
     [dx, ds, dh]
 }
 
@@ -961,11 +945,12 @@ pub mod ad {
         Some(Tensor::from_primitive::<Ad>(out))
     }
 
-    /// What RoPE's backward reads: the tables and the sizes.
+    /// What RoPE's backward reads: the cos table, the transposed rotation's sin table
+    /// (`transposed_rotation`) and the sizes.
     #[derive(Clone)]
     pub struct RopeSaved {
         cos: std::sync::Arc<Vec<f32>>,
-        sin: std::sync::Arc<Vec<f32>>,
+        sin_t: std::sync::Arc<Vec<f32>>,
         n: usize,
         s: usize,
         dh: usize,
@@ -983,9 +968,9 @@ pub mod ad {
     impl Backward<Flex, 1> for RopeBackward {
         type State = RopeSaved;
         fn backward(self, ops: Ops<RopeSaved, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
-            let RopeSaved { cos, sin, n, s, dh } = ops.state;
+            let RopeSaved { cos, sin_t, n, s, dh } = ops.state;
             unary::<Flex, _>(ops.parents, ops.node, grads, |g| {
-                on_buffer(contiguous(g), |gb| rope_backward_rows(gb, &cos, &sin, n, s, dh))
+                on_buffer(contiguous(g), |gb| rope_rows(gb, &cos, &sin_t, n, s, dh))
             });
         }
     }
@@ -998,11 +983,14 @@ pub mod ad {
         }
         let [_, n, s, dh] = x.dims();
         let t = x.clone().try_into_primitive::<Ad>().ok()?;
-        let table = |v: &Tensor<4>| v.to_data().try_to_vec::<f32>().ok().map(std::sync::Arc::new);
-        let (c, sn) = (table(cos)?, table(sin)?);
+        let table = |v: &Tensor<4>| v.to_data().try_to_vec::<f32>().ok();
+        let (c, sn) = (std::sync::Arc::new(table(cos)?), table(sin)?);
         let y = on_buffer(contiguous(t.primitive().clone()), |b| rope_rows(b, &c, &sn, n, s, dh));
         let out = match RopeBackward.prepare::<NoCheckpointing>([t.node()]).compute_bound().stateful() {
-            OpsKind::Tracked(prep) => prep.finish(RopeSaved { cos: c, sin: sn, n, s, dh }, y),
+            OpsKind::Tracked(prep) => {
+                let sin_t = std::sync::Arc::new(transposed_rotation(&sn, dh));
+                prep.finish(RopeSaved { cos: c, sin_t, n, s, dh }, y)
+            }
             OpsKind::UnTracked(prep) => prep.finish(y),
         };
         Some(Tensor::from_primitive::<Ad>(out))
