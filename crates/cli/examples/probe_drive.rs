@@ -170,46 +170,65 @@ fn brake_2s(chunk: &[[f64; 2]]) -> f64 {
 }
 
 fn clips(checkpoint: &str, data: &str, split: &str) -> anyhow::Result<()> {
+    let reader = pidrive_data::SplitReader::open(std::path::Path::new(data), split)?;
+    let rows = brake_rows(
+        checkpoint,
+        &reader,
+        "policy\tpolicy_black",
+        |s| s.v0_mps > 3.0 && s.ego_state.accel_mps2 > -0.3 && brake_2s(&s.actions) < -1.0,
+        |s, rgb| {
+            let black = vec![0u8; rgb.len()];
+            [(rgb, s.ego_state), (black, s.ego_state)]
+        },
+    )?;
+    look_alikes(&reader)?;
+    let n = rows.len().max(1) as f64;
+    let mean = |k: usize| rows.iter().fold(0.0, |acc, r| acc + r[k]) / n;
+    let off = |k: usize| rows.iter().fold(0.0, |acc, r| acc + (r[k] - r[0]).abs()) / n;
+    println!(
+        "# {} surprises in {split}: mean label {:+.2}, policy {:+.2}, policy with a black frame {:+.2} m/s²",
+        rows.len(),
+        mean(0),
+        mean(1),
+        mean(2)
+    );
+    println!("# mean |policy − label|: own camera {:.2}, black frame {:.2} m/s²", off(1), off(2));
+    Ok(())
+}
+
+/// For every clip `keep` accepts, the label's mean acceleration over 2 s and the policy's on the
+/// two `variants` of its input (frame, state) made from the clip and its frame; each printed as
+/// a row (`columns` names the two policy columns), all returned.
+fn brake_rows(
+    checkpoint: &str,
+    reader: &pidrive_data::SplitReader,
+    columns: &str,
+    keep: impl Fn(&pidrive_core::sample::Sample) -> bool,
+    variants: impl Fn(&pidrive_core::sample::Sample, Vec<u8>) -> [(Vec<u8>, pidrive_core::scene::EgoState); 2],
+) -> anyhow::Result<Vec<[f64; 3]>> {
     use pidrive_model::policy::PolicyInput;
     let device = burn::prelude::Device::flex();
     let policy = deterministic_policy(checkpoint, &device)?;
     let size = policy.model.cfg.vision.image_size;
-    let reader = pidrive_data::SplitReader::open(std::path::Path::new(data), split)?;
-    let mut n = 0;
-    let (mut sums, mut all) = ([0.0f64; 3], [0.0f64; 3]);
-    println!("clip\tv_mps\ta_t0\tlabel\tpolicy\tpolicy_black");
+    let mut rows = Vec::new();
+    println!("clip\tv_mps\ta_t0\tlabel\t{columns}");
     for sample in reader.iter() {
         let s = sample?;
-        let label = brake_2s(&s.actions);
-        if !(s.v0_mps > 3.0 && s.ego_state.accel_mps2 > -0.3 && label < -1.0) {
+        if !keep(&s) {
             continue;
         }
-        let rgb = frame(&s, size)?;
-        let black = vec![0u8; rgb.len()];
+        let pair = variants(&s, frame(&s, size)?);
         let inputs: Vec<PolicyInput> =
-            [&rgb, &black].iter().map(|img| PolicyInput { rgb: img, state: s.ego_state, command: s.command }).collect();
+            pair.iter().map(|(rgb, state)| PolicyInput { rgb, state: *state, command: s.command }).collect();
         let chunks = plan(&policy, &inputs, &device)?;
-        let row = [label, brake_2s(&chunks[0]), brake_2s(&chunks[1])];
+        let row = [brake_2s(&s.actions), brake_2s(&chunks[0]), brake_2s(&chunks[1])];
         println!(
             "{}\t{:.2}\t{:+.2}\t{:+.2}\t{:+.2}\t{:+.2}",
             s.clip_id, s.v0_mps, s.ego_state.accel_mps2, row[0], row[1], row[2]
         );
-        for k in 0..3 {
-            sums[k] += row[k];
-            all[k] += (row[k] - row[0]).abs();
-        }
-        n += 1;
+        rows.push(row);
     }
-    look_alikes(&reader)?;
-    let m = |x: f64| x / n.max(1) as f64;
-    println!(
-        "# {n} surprises in {split}: mean label {:+.2}, policy {:+.2}, policy with a black frame {:+.2} m/s²",
-        m(sums[0]),
-        m(sums[1]),
-        m(sums[2])
-    );
-    println!("# mean |policy − label|: own camera {:.2}, black frame {:.2} m/s²", m(all[1]), m(all[2]));
-    Ok(())
+    Ok(rows)
 }
 
 /// The labels of clips one frame cannot tell apart: the ego at 6–14 m/s and not braking, a lead
@@ -319,41 +338,25 @@ fn commands(checkpoint: &str, data: &str, split: &str) -> anyhow::Result<()> {
 /// Clips whose ego brakes harder than 1 m/s² at t0: the label's mean acceleration over 2 s, the
 /// policy's with the true state, and with the state's measured acceleration set to 0.
 fn accel(checkpoint: &str, data: &str, split: &str) -> anyhow::Result<()> {
-    use pidrive_model::policy::PolicyInput;
-    let device = burn::prelude::Device::flex();
-    let policy = deterministic_policy(checkpoint, &device)?;
-    let size = policy.model.cfg.vision.image_size;
     let reader = pidrive_data::SplitReader::open(std::path::Path::new(data), split)?;
-    let (mut n, mut sums) = (0usize, [0.0f64; 3]);
-    println!("clip\tv_mps\ta_t0\tlabel\tpolicy\tpolicy_a0");
-    for sample in reader.iter() {
-        let s = sample?;
-        if !(s.v0_mps > 3.0 && s.ego_state.accel_mps2 < -1.0) {
-            continue;
-        }
-        let rgb = frame(&s, size)?;
-        let coasting = pidrive_core::scene::EgoState { accel_mps2: 0.0, ..s.ego_state };
-        let inputs: Vec<PolicyInput> = [s.ego_state, coasting]
-            .into_iter()
-            .map(|state| PolicyInput { rgb: &rgb, state, command: s.command })
-            .collect();
-        let chunks = plan(&policy, &inputs, &device)?;
-        let row = [brake_2s(&s.actions), brake_2s(&chunks[0]), brake_2s(&chunks[1])];
-        println!(
-            "{}\t{:.2}\t{:+.2}\t{:+.2}\t{:+.2}\t{:+.2}",
-            s.clip_id, s.v0_mps, s.ego_state.accel_mps2, row[0], row[1], row[2]
-        );
-        for k in 0..3 {
-            sums[k] += row[k];
-        }
-        n += 1;
-    }
-    let m = |x: f64| x / n.max(1) as f64;
+    let rows = brake_rows(
+        checkpoint,
+        &reader,
+        "policy\tpolicy_a0",
+        |s| s.v0_mps > 3.0 && s.ego_state.accel_mps2 < -1.0,
+        |s, rgb| {
+            let coasting = pidrive_core::scene::EgoState { accel_mps2: 0.0, ..s.ego_state };
+            [(rgb.clone(), s.ego_state), (rgb, coasting)]
+        },
+    )?;
+    let n = rows.len().max(1) as f64;
+    let mean = |k: usize| rows.iter().fold(0.0, |acc, r| acc + r[k]) / n;
     println!(
-        "# {n} braking clips in {split}: mean label {:+.2}, policy {:+.2}, policy with the acceleration set to 0 {:+.2} m/s²",
-        m(sums[0]),
-        m(sums[1]),
-        m(sums[2])
+        "# {} braking clips in {split}: mean label {:+.2}, policy {:+.2}, policy with the acceleration set to 0 {:+.2} m/s²",
+        rows.len(),
+        mean(0),
+        mean(1),
+        mean(2)
     );
     Ok(())
 }
