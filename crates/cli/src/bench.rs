@@ -87,7 +87,8 @@ fn replica_grads(
     let jobs: Vec<_> = pidrive_train::data::shards(n, k)
         .into_iter()
         .map(|r| {
-            let replica = model.clone().fork(device);
+            // As `bc::step_grads` forks a replica whose losses read the action expert alone.
+            let replica = model.clone().freeze_prefix_tail().fork(device);
             let (o, a, e) = (
                 rows(obs, r.clone()),
                 actions.clone().narrow(0, r.start, r.len()),

@@ -66,6 +66,26 @@ impl Pi05 {
         }
     }
 
+    /// Freezes what only the prefix outputs read — the last backbone layer after its attention
+    /// (output projection, norm, MLP) and the backbone's final norm — for a training step whose
+    /// losses read the action expert alone. Their gradients are absent either way; frozen, a
+    /// data-parallel replica does not make them leaves that no backward reaches (DESIGN.md §4).
+    pub fn freeze_prefix_tail(mut self) -> Self {
+        if let Some(last) = self.backbone.layers.pop() {
+            let last = crate::gemma::GemmaLayer {
+                o_proj: last.o_proj.no_grad(),
+                post_attention_layernorm: last.post_attention_layernorm.no_grad(),
+                gate_proj: last.gate_proj.no_grad(),
+                up_proj: last.up_proj.no_grad(),
+                down_proj: last.down_proj.no_grad(),
+                ..last
+            };
+            self.backbone.layers.push(last);
+        }
+        self.backbone.norm = self.backbone.norm.no_grad();
+        self
+    }
+
     /// Parameter counts per group: `vision`, `projector`, `embedding`, `backbone`, `backbone_lora`,
     /// `expert`, `projections`.
     pub fn param_groups(&self) -> BTreeMap<String, usize> {

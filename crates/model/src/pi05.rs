@@ -327,6 +327,10 @@ impl Pi05 {
 
     /// Both experts through every layer with one joint attention. Returns the final-normed
     /// outputs `(prefix [B, L, W], suffix [B, H, We])`.
+    ///
+    /// Without `keep_prefix` the last layer's prefix half (its output projection, MLP and the
+    /// final norm) is not built: nothing reads it, and on the autodiff device such a dead branch
+    /// is a graph that backward never visits (DESIGN.md §4).
     fn joint_forward(
         &self,
         prefix: Tensor<3>,
@@ -334,7 +338,8 @@ impl Pi05 {
         bias: &Tensor<4>,
         pos: &[Vec<i64>],
         cond: &Tensor<2>,
-    ) -> (Tensor<3>, Tensor<3>) {
+        keep_prefix: bool,
+    ) -> (Option<Tensor<3>>, Tensor<3>) {
         let [b, lp, _] = prefix.dims();
         let ls = suffix.dims()[1];
         let hd = self.cfg.paligemma.head_dim;
@@ -342,24 +347,40 @@ impl Pi05 {
         let (cos, sin) = rope_tables(pos, hd, &self.device());
         let scale = (hd as f64).powf(-0.5);
         let (mut hp, mut hs) = (prefix, suffix);
-        for (lb, le) in self.backbone.layers.iter().zip(&self.expert.layers) {
+        let depth = self.backbone.layers.len();
+        for (i, (lb, le)) in self.backbone.layers.iter().zip(&self.expert.layers).enumerate() {
             let p = lb.qkv(&hp, None);
             let s = le.qkv(&hs, Some(cond));
             let q = apply_rope(Tensor::cat(vec![p.q, s.q], 2), &cos, &sin);
             let k = apply_rope(Tensor::cat(vec![p.k, s.k], 2), &cos, &sin);
             let v = Tensor::cat(vec![p.v, s.v], 2);
             let att = attention(q, k, v, Some(bias), scale).swap_dims(1, 2).reshape([b, lp + ls, nhd]);
-            let att_p = att.clone().slice([0..b, 0..lp, 0..nhd]);
+            if keep_prefix || i + 1 < depth {
+                let att_p = att.clone().slice([0..b, 0..lp, 0..nhd]);
+                hp = lb.finish(hp, att_p, p.gate, None);
+            }
             let att_s = att.slice([0..b, lp..lp + ls, 0..nhd]);
-            hp = lb.finish(hp, att_p, p.gate, None);
             hs = le.finish(hs, att_s, s.gate, Some(cond));
         }
-        (self.backbone.norm.forward(hp, None).0, self.expert.norm.forward(hs, Some(cond)).0)
+        let prefix_out = keep_prefix.then(|| self.backbone.norm.forward(hp, None).0);
+        (prefix_out, self.expert.norm.forward(hs, Some(cond)).0)
     }
 
     /// The training forward's outputs for noisy actions `x_t` at times `t`: the predicted
     /// velocity `[B, H, D]` and the prefix outputs (for mask tests).
     pub fn forward_velocity(&self, obs: &Observation, x_t: Tensor<3>, t: &[f32]) -> (Tensor<3>, Tensor<3>) {
+        let (v, prefix_out) = self.velocity(obs, x_t, t, true);
+        (v, prefix_out.expect("kept"))
+    }
+
+    /// `forward_velocity`, the prefix outputs only where `keep_prefix` asks for them.
+    fn velocity(
+        &self,
+        obs: &Observation,
+        x_t: Tensor<3>,
+        t: &[f32],
+        keep_prefix: bool,
+    ) -> (Tensor<3>, Option<Tensor<3>>) {
         let prefix = self.embed_prefix(obs);
         let cond = self.time_condition(t);
         let suffix = self.action_in_proj.forward(x_t);
@@ -374,14 +395,17 @@ impl Pi05 {
         ar.extend(std::iter::repeat_n(false, h - 1));
         let s = lp + h;
         let bias = mask_bias(&make_att_2d_masks(&pad, &ar), b, s, s, &self.device());
-        let (prefix_out, suffix_out) = self.joint_forward(prefix.embs, suffix, &bias, &positions(&pad), &cond);
+        let (prefix_out, suffix_out) =
+            self.joint_forward(prefix.embs, suffix, &bias, &positions(&pad), &cond, keep_prefix);
         (self.action_out_proj.forward(suffix_out), prefix_out)
     }
 
     /// Per-element flow-matching loss `(u − v)²`, `[B, H, D]`, for given noise and times (openpi
     /// convention). RL and DPO evaluate it on fixed (t, ε) draws.
     pub fn compute_loss(&self, obs: &Observation, actions: Tensor<3>, noise: Tensor<3>, t: &[f32]) -> Tensor<3> {
-        self.compute_loss_with_prefix(obs, actions, noise, t).0
+        let (x_t, u) = self.noisy_actions(actions, noise, t);
+        let (v, _) = self.velocity(obs, x_t, t, false);
+        (u - v).square()
     }
 
     /// `compute_loss` and the final-normed prefix outputs `[B, L, W]` of the same forward (what a

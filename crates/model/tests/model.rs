@@ -235,6 +235,48 @@ fn select_rows(obs: &Observation, rows: &[usize]) -> Observation {
 }
 
 #[test]
+fn the_flow_loss_builds_no_prefix_tail_and_freezing_it_changes_no_gradient() {
+    let device = Device::flex().autodiff();
+    let cfg = Pi05Config::debug();
+    let m = Pi05::new(&cfg, &Weights::random_all(5, &device)).unwrap();
+    let obs = observation(&cfg, &device, 6);
+    let (a, e, t) = (actions_like(&cfg, &device), actions_like(&cfg, &device), [0.3f32, 0.7]);
+    let (with_prefix, _) = m.compute_loss_with_prefix(&obs, a.clone(), e.clone(), &t);
+    let plain = m.compute_loss(&obs, a.clone(), e.clone(), &t);
+    assert_eq!(max_abs_diff(with_prefix, plain.clone()), 0.0, "the prefix outputs changed the flow loss");
+    let check = |model: &Pi05, loss: Tensor<3>| {
+        let grads = loss.mean().backward();
+        let mut check = GradCheck {
+            grads: &grads,
+            path: vec![],
+            with_grad: vec![],
+            zero_grad: vec![],
+            frozen_with_grad: vec![],
+            frozen: 0,
+        };
+        model.visit(&mut check);
+        (check.with_grad, check.zero_grad, check.frozen_with_grad, check.frozen)
+    };
+    let full = check(&m, plain);
+    // What only the prefix outputs read: the last layer after its attention, the final norm.
+    let last = cfg.paligemma.depth - 1;
+    let tail: Vec<String> =
+        ["o_proj.weight", "post_attention_layernorm.weight", "gate_proj.weight", "up_proj.weight", "down_proj.weight"]
+            .iter()
+            .map(|p| format!("backbone.layers.{last}.{p} (none)"))
+            .chain(["backbone.norm.weight (none)".to_string()])
+            .collect();
+    for name in &tail {
+        assert!(full.1.contains(name), "{name} is read by the flow loss: {:?}", full.1);
+    }
+    let frozen = m.clone().freeze_prefix_tail();
+    let after = check(&frozen, frozen.compute_loss(&obs, a, e, &t));
+    assert_eq!(after.3, full.3 + tail.len());
+    assert_eq!(after.0, full.0, "freezing the tail changed which parameters train");
+    assert!(after.2.is_empty());
+}
+
+#[test]
 fn the_flow_loss_on_a_shared_prefix_equals_the_full_forward_values_and_gradients() {
     let device = Device::flex().autodiff();
     let m = model(&device);

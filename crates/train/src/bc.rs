@@ -81,12 +81,41 @@ pub fn batch_loss_weighted(
     rng: &mut rand_chacha::ChaCha8Rng,
     device: &Device,
 ) -> Result<BatchLoss> {
+    batch_loss_parts(model, batch, draws, LossParts { meta, prefix: true }, time_beta, weights, rng, device)
+}
+
+/// Which parts beside the flow loss a step reads: the meta-action loss, the prefix outputs
+/// (`BatchLoss::prefix_out`, for the scene loss). A part nobody reads is not built (DESIGN.md §4).
+#[derive(Clone, Copy, Debug)]
+pub struct LossParts {
+    pub meta: bool,
+    pub prefix: bool,
+}
+
+/// `batch_loss_weighted` building only `parts` beside the flow loss.
+#[allow(clippy::too_many_arguments)]
+pub fn batch_loss_parts(
+    model: &Pi05,
+    batch: &HostBatch,
+    draws: usize,
+    parts: LossParts,
+    time_beta: (f64, f64),
+    weights: Option<&[f32]>,
+    rng: &mut rand_chacha::ChaCha8Rng,
+    device: &Device,
+) -> Result<BatchLoss> {
+    let meta = parts.meta;
     let obs = batch.observation(device);
     if draws <= 1 {
-        let (loss, prefix_out) =
-            model.compute_loss_with_prefix(&obs, batch.actions(device), batch.noise(device), &batch.time);
+        let (actions, noise) = (batch.actions(device), batch.noise(device));
+        if !(meta || parts.prefix) {
+            let loss = model.compute_loss(&obs, actions, noise, &batch.time);
+            return Ok(BatchLoss { flow: channel_weighted_mean(loss, weights), meta: None, prefix_out: None });
+        }
+        let (loss, prefix_out) = model.compute_loss_with_prefix(&obs, actions, noise, &batch.time);
         let meta = meta.then(|| meta_loss(model, prefix_out.clone(), batch, device));
-        return Ok(BatchLoss { flow: channel_weighted_mean(loss, weights), meta, prefix_out: Some(prefix_out) });
+        let prefix_out = parts.prefix.then_some(prefix_out);
+        return Ok(BatchLoss { flow: channel_weighted_mean(loss, weights), meta, prefix_out });
     }
     anyhow::ensure!(!meta, "the meta-action loss needs flow_draws = 1");
     let (b, h, d) = (batch.batch_size(), batch.horizon, batch.action_dim);
@@ -198,11 +227,11 @@ pub fn shard_grads(
     step: usize,
     device: &Device,
 ) -> Result<ShardGrads> {
-    let losses = batch_loss_weighted(
+    let losses = batch_loss_parts(
         model,
         batch,
         cfg.flow_draws,
-        cfg.meta_loss_weight > 0.0,
+        loss_parts(cfg, head, labels),
         (cfg.time_beta_alpha, cfg.time_beta_beta),
         cfg.action_loss_weights().as_ref().map(|w| w.as_slice()),
         &mut step_rng(cfg.seed, DRAWS_STREAM, step as u64),
@@ -232,6 +261,11 @@ pub fn shard_grads(
         model: GradientsParams::from_grads(raw, model),
         head: head_grads,
     })
+}
+
+/// What a step's losses read beside the flow loss.
+fn loss_parts(cfg: &TrainConfig, head: Option<&Linear>, labels: Option<&[f32]>) -> LossParts {
+    LossParts { meta: cfg.meta_loss_weight > 0.0, prefix: head.is_some() && labels.is_some() }
 }
 
 /// Where a run's data-parallel replicas go and how their gradients meet, fixed once per run.
@@ -338,7 +372,11 @@ pub fn step_grads(
         .iter()
         .zip(devices.iter().cycle())
         .map(|(r, dev)| {
-            let replica = model.clone().fork(dev);
+            // Parameters no loss of the step reads are frozen in the replica: as leaves no
+            // backward reaches they would pile up in the autodiff graph registry.
+            let parts = loss_parts(cfg, head, labels);
+            let replica = if parts.meta || parts.prefix { model.clone() } else { model.clone().freeze_prefix_tail() };
+            let replica = replica.fork(dev);
             let replica_head = head.map(|h| h.clone().fork(dev));
             let shard = batch.rows(r.clone());
             let shard_labels = labels.map(|l| l[r.start * label_dim..r.end * label_dim].to_vec());
