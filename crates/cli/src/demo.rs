@@ -46,6 +46,9 @@ pub struct DemoPlan {
     pub dagger_routes: usize,
     pub dagger_steps: usize,
     pub dagger_val_routes: usize,
+    /// DAgger's peak learning rate and warm-up steps.
+    pub dagger_lr: f64,
+    pub dagger_warmup: usize,
     /// The DPO rows drive the first this many test routes, and the best policy's blind variant
     /// the first `blind_drive_routes` (subsets, to keep the demo within its time).
     pub dpo_drive_routes: usize,
@@ -89,6 +92,8 @@ impl DemoPlan {
                 dagger_routes: 2,
                 dagger_steps: 4,
                 dagger_val_routes: 2,
+                dagger_lr: 1e-4,
+                dagger_warmup: 1,
                 dpo_drive_routes: 3,
                 blind_drive_routes: 3,
                 grpo_drive_routes: 3,
@@ -124,10 +129,15 @@ impl DemoPlan {
                 drive_duration_s: 10.0,
                 clips_per_episode: 8,
                 recovery_fraction: 0.25,
-                dagger_rounds: 2,
-                dagger_routes: 27,
-                dagger_steps: 300,
+                // The stronger of the two recipes compared over three seeds on the validation
+                // routes (docs/results/dagger-recipe-2026-12-18.md; the two were not told apart),
+                // about 13 minutes estimated (16.9 measured before DAgger's steps stopped slowing).
+                dagger_rounds: 3,
+                dagger_routes: 54,
+                dagger_steps: 1000,
                 dagger_val_routes: 18,
+                dagger_lr: 3e-4,
+                dagger_warmup: 50,
                 // Two and four routes of each kind: the full set takes 4.2 min per policy.
                 dpo_drive_routes: 18,
                 blind_drive_routes: 36,
@@ -385,7 +395,8 @@ fn dagger_stage(run: &Path, bc: &Path, data: &Path, plan: &DemoPlan, seed: u64) 
         format!("steps_per_round={}", plan.dagger_steps),
         format!("val_routes={}", plan.dagger_val_routes),
         format!("drive_duration_s={:?}", plan.drive_duration_s),
-        format!("warmup_steps={}", (plan.dagger_steps / 10).max(1)),
+        format!("lr={:?}", plan.dagger_lr),
+        format!("warmup_steps={}", plan.dagger_warmup),
         format!("batch_size={}", plan.bc_batch),
         format!("data_parallel={}", plan.bc_data_parallel),
         format!("curvature_loss_weight={:?}", plan.bc_curvature_loss_weight),
@@ -680,7 +691,8 @@ fn report_header(plan: &DemoPlan, quick: bool, seed: u64, runs: &Runs, total_s: 
          average {}); then DAgger from BC: {} rounds of {} closed-loop training routes driven by the \
          β-mixture of expert and policy (β = 0.5, halved each round), every second visited state labelled \
          by the expert from a copy of the world, {} fine-tuning steps per round on the aggregate with BC's \
-         data, the best round on {} validation routes kept (round 0 is BC). Flow-GRPO for {} steps and the \
+         data (peak learning rate {}, {} warm-up steps), the best round on {} validation routes kept \
+         (round 0 is BC). Flow-GRPO for {} steps and the \
          DPO ablation for {} steps start from **{}** (the better of BC and DAgger on the validation routes) with the \
          built-in safety judge, naive (`dpo`, λ = 0) and with the imitation anchor (`dpo_anchored`, \
          λ = {DPO_ANCHOR}). Closed-loop GRPO (`grpo_closed_loop`) starts from the same policy: {} steps, each \
@@ -715,6 +727,8 @@ fn report_header(plan: &DemoPlan, quick: bool, seed: u64, runs: &Runs, total_s: 
         plan.dagger_rounds,
         plan.dagger_routes,
         plan.dagger_steps,
+        plan.dagger_lr,
+        plan.dagger_warmup,
         plan.dagger_val_routes,
         plan.grpo_steps,
         plan.dpo_steps,

@@ -70,6 +70,8 @@ impl Pi05 {
     /// (output projection, norm, MLP) and the backbone's final norm — for a training step whose
     /// losses read the action expert alone. Their gradients are absent either way; frozen, a
     /// data-parallel replica does not make them leaves that no backward reaches (DESIGN.md §4).
+    /// The last layer's query projection stays: backward reaches it through the joint attention
+    /// (a zero gradient, so AdamW's weight decay still applies), and freezing it would change that.
     pub fn freeze_prefix_tail(mut self) -> Self {
         if let Some(last) = self.backbone.layers.pop() {
             let last = crate::gemma::GemmaLayer {

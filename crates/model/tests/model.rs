@@ -274,6 +274,7 @@ fn the_flow_loss_builds_no_prefix_tail_and_freezing_it_changes_no_gradient() {
     assert_eq!(after.3, full.3 + tail.len());
     assert_eq!(after.0, full.0, "freezing the tail changed which parameters train");
     assert!(after.2.is_empty());
+    assert!(!after.1.iter().any(|n| n.ends_with("(none)")), "untrained leaves left: {:?}", after.1);
 }
 
 #[test]

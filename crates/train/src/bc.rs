@@ -366,16 +366,17 @@ pub fn step_grads(
     }
     let label_dim = labels.map_or(0, |l| l.len() / n.max(1));
     let collective = replicas.collective.as_ref().map(|(inner, _)| inner.as_slice());
+    // Parameters no loss of the step reads are frozen in the replicas: as leaves no backward
+    // reaches they would pile up in the autodiff graph registry (DESIGN.md §4).
+    let reads = loss_parts(cfg, head, labels);
+    let expert_only = !(reads.meta || reads.prefix);
     // Replica k on the config's k-th device (`device = "cuda:0,cuda:1"`); with one device
     // listed (burn has one CPU device) every replica shares it.
     let jobs: Vec<_> = parts
         .iter()
         .zip(devices.iter().cycle())
         .map(|(r, dev)| {
-            // Parameters no loss of the step reads are frozen in the replica: as leaves no
-            // backward reaches they would pile up in the autodiff graph registry.
-            let parts = loss_parts(cfg, head, labels);
-            let replica = if parts.meta || parts.prefix { model.clone() } else { model.clone().freeze_prefix_tail() };
+            let replica = if expert_only { model.clone().freeze_prefix_tail() } else { model.clone() };
             let replica = replica.fork(dev);
             let replica_head = head.map(|h| h.clone().fork(dev));
             let shard = batch.rows(r.clone());
