@@ -36,7 +36,14 @@ pub struct DemoPlan {
     pub grpo_steps: usize,
     pub dpo_steps: usize,
     pub drive_routes: usize,
+    /// The training and selection drives' goal (DAgger, closed-loop GRPO): the expert's
+    /// progress in this many seconds after take-over.
     pub drive_duration_s: f64,
+    /// The closed-loop benchmark's goal (`pidrive drive --duration`, its default 12 s). On 108
+    /// validation routes constant velocity scores 0.425 with 10 s, 0.376 with 12 s and 0.348 with
+    /// 14 s, the expert 1.000, 1.000 and 0.981: a goal further past each route's manoeuvre stops
+    /// crediting the straight driver's progress before it, while the expert still reaches it.
+    pub bench_duration_s: f64,
     /// Clips per scenario episode and the recovery fraction of the data (`pidrive synth`).
     pub clips_per_episode: usize,
     pub recovery_fraction: f64,
@@ -86,6 +93,7 @@ impl DemoPlan {
                 dpo_steps: 4,
                 drive_routes: 3,
                 drive_duration_s: 4.0,
+                bench_duration_s: 4.0,
                 clips_per_episode: 8,
                 recovery_fraction: 0.25,
                 dagger_rounds: 1,
@@ -127,6 +135,7 @@ impl DemoPlan {
                 // Twelve routes of each kind: narrow enough intervals to tell drivers apart.
                 drive_routes: 108,
                 drive_duration_s: 10.0,
+                bench_duration_s: 12.0,
                 clips_per_episode: 8,
                 recovery_fraction: 0.25,
                 // The stronger of the two recipes compared over three seeds on the validation
@@ -620,7 +629,7 @@ fn drive_args(out: &Path, plan: &DemoPlan, models: &[String], best: &str, seed: 
         seed,
         split: pidrive_eval::closed_loop::RouteSplit::Test,
         rate: 10.0,
-        duration: plan.drive_duration_s,
+        duration: plan.bench_duration_s,
         animate: 2,
         out: out.join("drive"),
         noise_scale: DRIVE_NOISE_SCALE,
