@@ -116,7 +116,7 @@ fn drive(checkpoint: &str, routes_n: usize, split: RouteSplit, kinds: &[Scenario
     let policy = deterministic_policy(checkpoint, &device)?;
     let cfg = DriveConfig { routes: routes_n, split, duration_s: 10.0, ..Default::default() };
     let routes: Vec<_> = benchmark_routes(&cfg).into_iter().filter(|r| kinds.contains(&r.kind)).collect();
-    let synth = pidrive_train::dagger::label_config(policy.model.cfg.vision.image_size);
+    let synth = pidrive_train::dagger::label_config(&policy.model.cfg);
     let mut seen: BTreeMap<(usize, usize), Seen> = BTreeMap::new();
     let mut observe = |v: pidrive_eval::closed_loop::Visit| -> anyhow::Result<()> {
         if !v.tick.is_multiple_of(5) || v.poses.len() < 16 {
@@ -218,8 +218,10 @@ fn brake_rows(
             continue;
         }
         let pair = variants(&s, frame(&s, size)?);
-        let inputs: Vec<PolicyInput> =
-            pair.iter().map(|(rgb, state)| PolicyInput { rgb, state: *state, command: s.command }).collect();
+        let inputs: Vec<PolicyInput> = pair
+            .iter()
+            .map(|(rgb, state)| PolicyInput { rgb, prev_rgb: None, state: *state, command: s.command })
+            .collect();
         let chunks = plan(&policy, &inputs, &device)?;
         let row = [brake_2s(&s.actions), brake_2s(&chunks[0]), brake_2s(&chunks[1])];
         println!(
@@ -299,8 +301,10 @@ fn commands(checkpoint: &str, data: &str, split: &str) -> anyhow::Result<()> {
         // How far a path has moved across the lane by 4 s.
         let across = |p: pidrive_core::geometry::Vec2| lane.project(p).d_m - foot.d_m;
         let rgb = frame(&s, size)?;
-        let inputs: Vec<PolicyInput> =
-            commands.iter().map(|&command| PolicyInput { rgb: &rgb, state: s.ego_state, command }).collect();
+        let inputs: Vec<PolicyInput> = commands
+            .iter()
+            .map(|&command| PolicyInput { rgb: &rgb, prev_rgb: None, state: s.ego_state, command })
+            .collect();
         for (k, chunk) in plan(&policy, &inputs, &device)?.iter().enumerate() {
             let path = pidrive_core::kinematics::action_to_traj(chunk, s.v0_mps, pidrive_core::kinematics::DT_S);
             let moved = across(path[39].position());

@@ -39,6 +39,7 @@ fn main() -> anyhow::Result<()> {
                 let (img, black) = pick(i);
                 PolicyInput {
                     rgb: if black { &blank } else { &rgbs[img] },
+                    prev_rgb: None,
                     state: samples[i].ego_state,
                     command: if drive { pidrive_core::scene::Command::Drive } else { samples[i].command },
                 }

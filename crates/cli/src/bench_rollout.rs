@@ -88,7 +88,7 @@ fn dagger_collection(
     device: &burn::prelude::Device,
     preset: &str,
 ) -> Result<serde_json::Value> {
-    let synth = pidrive_train::dagger::label_config(policy.model.cfg.vision.image_size);
+    let synth = pidrive_train::dagger::label_config(&policy.model.cfg);
     let (mut label_s, mut labelled, mut visited) = (0.0, 0usize, 0usize);
     let mut observe = |v: Visit| -> Result<()> {
         if !v.tick.is_multiple_of(label_every) {

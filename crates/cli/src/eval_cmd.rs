@@ -4,7 +4,7 @@ use anyhow::{Context, Result};
 use clap::Args;
 use pidrive_core::sample::Sample;
 use pidrive_eval::{Ablation, ClipResult, EvalClip, Predictor, Report, csv, evaluate, markdown};
-use pidrive_model::policy::{decode_png, load_policy, resize_rgb};
+use pidrive_model::policy::{load_policy, sample_frames};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -58,8 +58,8 @@ fn prepare(samples: &[Sample], size: usize) -> Result<Vec<EvalClip>> {
     samples
         .iter()
         .map(|s| {
-            let (w, h, rgb) = decode_png(&s.image_png).with_context(|| s.clip_id.clone())?;
-            Ok(EvalClip { sample: s.clone(), rgb: resize_rgb(w, h, &rgb, size) })
+            let (rgb, prev_rgb) = sample_frames(s, size)?;
+            Ok(EvalClip { sample: s.clone(), rgb, prev_rgb })
         })
         .collect()
 }
@@ -97,7 +97,8 @@ pub fn run(args: &EvalArgs) -> Result<Report> {
     let mut summaries = BTreeMap::new();
     let mut order = Vec::new();
     // Baselines need no image.
-    let bare: Vec<EvalClip> = samples.iter().map(|s| EvalClip { sample: s.clone(), rgb: vec![] }).collect();
+    let bare: Vec<EvalClip> =
+        samples.iter().map(|s| EvalClip { sample: s.clone(), rgb: vec![], prev_rgb: None }).collect();
     for spec in &args.models {
         let (name, path) =
             spec.split_once('=').with_context(|| format!("--model {spec:?}: expected NAME=CHECKPOINT"))?;

@@ -140,6 +140,10 @@ struct SynthArgs {
     /// label (besides `--recovery-fraction`; off by default, docs/results/braking-2026-12-18.md).
     #[arg(long, default_value_t = 0.0)]
     late_brake_fraction: f64,
+    /// Also store the camera frame 1 s before each t0 (`prev_image_png`), the second image
+    /// of a two-frame policy (`pidrive train bc --set num_images=2`).
+    #[arg(long)]
+    prev_frame: bool,
 }
 
 #[derive(Subcommand)]
@@ -276,6 +280,7 @@ fn synth_cmd(a: &SynthArgs) -> Result<()> {
     let cfg = pidrive_sim::SynthConfig {
         camera: pidrive_sim::Camera::new(a.width, a.height, a.fov),
         episode,
+        prev_frame: a.prev_frame,
         ..Default::default()
     };
     let threads = a.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));

@@ -227,3 +227,44 @@ fn read_with_pandas(shard: &Path) {
     let py = Command::new("python3").args(["-c", &script]).output().expect("python3 runs");
     assert!(py.status.success(), "pandas could not read the shard: {}", String::from_utf8_lossy(&py.stderr));
 }
+
+#[test]
+fn the_earlier_frame_is_stored_and_a_shard_without_its_column_reads_as_one_frame() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("d");
+    let status = pidrive()
+        .args(["synth", "--out", dir.to_str().unwrap(), "--train", "16", "--val", "0", "--test", "0"])
+        .args(["--width", "32", "--height", "32", "--threads", "2", "--prev-frame"])
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let read = || -> Vec<pidrive_core::sample::Sample> {
+        SplitReader::open(&dir, "train").unwrap().iter().map(|s| s.unwrap()).collect()
+    };
+    let two = read();
+    assert_eq!(two.len(), 16);
+    for s in &two {
+        let (now, prev) = pidrive_model::policy::sample_frames(s, 32).unwrap();
+        assert_eq!(prev.as_ref().map(Vec::len), Some(now.len()), "{}", s.clip_id);
+        assert_ne!(prev.unwrap(), now, "{}: the scene moved in 1 s", s.clip_id);
+    }
+    if !pandas_available() {
+        return;
+    }
+    // The layout before the column existed: the same shard without it.
+    let shard = dir.join("train/shard-00000.parquet");
+    let script = format!(
+        "import pyarrow.parquet as pq\n\
+         t = pq.read_table('{0}')\n\
+         assert all(x[:4] == b'\\x89PNG' for x in t.column('prev_image_png').to_pylist())\n\
+         pq.write_table(t.drop_columns(['prev_image_png']), '{0}')",
+        shard.display()
+    );
+    let py = Command::new("python3").args(["-c", &script]).output().expect("python3 runs");
+    assert!(py.status.success(), "{}", String::from_utf8_lossy(&py.stderr));
+    rechecksum(&dir);
+    for (old, new) in read().iter().zip(&two) {
+        assert!(old.prev_image_png.is_empty());
+        assert_eq!(old.image_png, new.image_png);
+    }
+}

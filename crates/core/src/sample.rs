@@ -20,6 +20,10 @@ pub struct CameraInfo {
     pub pitch_rad: f64,
 }
 
+/// How many 10 Hz records before t0 a clip's second camera frame (`Sample::prev_image_png`)
+/// was taken, and a two-frame policy's second image (model input 1; input 0 is t0's frame).
+pub const PREV_FRAME_STEPS: usize = 10;
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Sample {
     /// Unique within a data set, e.g. `synth-train-000042`.
@@ -36,6 +40,11 @@ pub struct Sample {
     pub command_source: String,
     /// The front-camera frame at t0, PNG-encoded RGB8.
     pub image_png: Vec<u8>,
+    /// The same camera's frame `PREV_FRAME_STEPS` records (1 s) before t0, PNG-encoded RGB8
+    /// at the size of `image_png`; empty where the data set holds one frame per clip
+    /// (DESIGN.md §2: a second frame shows how the scene moves, a lead's closing speed above all).
+    #[serde(default)]
+    pub prev_image_png: Vec<u8>,
     pub camera: CameraInfo,
     /// 16 poses, oldest first, the last one at t0 (the origin); t0 frame.
     pub history: Vec<Pose2>,

@@ -88,6 +88,8 @@ pub fn schema() -> Schema {
         fields.push(Field::new(format!("ego_{name}"), DataType::Float64, false));
     }
     fields.push(Field::new("scene_json", DataType::Utf8, false));
+    // Added after schema 1's first shards: a reader takes its absence for one frame per clip.
+    fields.push(Field::new("prev_image_png", DataType::Binary, false));
     Schema::new(fields).with_metadata(std::collections::HashMap::from([(
         "pidrive.schema_version".to_string(),
         SCHEMA_VERSION.to_string(),
@@ -106,6 +108,7 @@ pub fn to_batch(samples: &[Sample]) -> RecordBatch {
         .collect();
     let mut scalars: Vec<Float64Builder> = (0..5).map(|_| Float64Builder::new()).collect();
     let mut scene = StringBuilder::new();
+    let mut prev_image = BinaryBuilder::new();
     for s in samples {
         for (b, v) in strings.iter_mut().zip([&s.clip_id, &s.split, &s.source, &s.scenario]) {
             b.append_value(v);
@@ -136,6 +139,7 @@ pub fn to_batch(samples: &[Sample]) -> RecordBatch {
             b.append_value(v);
         }
         scene.append_value(serde_json::to_string(&s.scene).expect("scene serialises"));
+        prev_image.append_value(&s.prev_image_png);
     }
     let mut columns: Vec<ArrayRef> = Vec::new();
     let mut strings = strings.into_iter();
@@ -156,6 +160,7 @@ pub fn to_batch(samples: &[Sample]) -> RecordBatch {
         columns.push(Arc::new(b.finish()));
     }
     columns.push(Arc::new(scene.finish()));
+    columns.push(Arc::new(prev_image.finish()));
     RecordBatch::try_new(Arc::new(schema()), columns).expect("batch matches schema")
 }
 
@@ -227,6 +232,10 @@ pub fn from_batch(batch: &RecordBatch, file: &Path, first_row: usize) -> Result<
     );
     let night = column::<BooleanArray>(batch, "is_night", file)?;
     let image = column::<BinaryArray>(batch, "image_png", file)?;
+    let prev_image = match batch.column_by_name("prev_image_png") {
+        None => None,
+        Some(_) => Some(column::<BinaryArray>(batch, "prev_image_png", file)?),
+    };
     let _ = column::<Int32Array>(batch, "image_width", file)?;
     let l = |name| column::<ListArray>(batch, name, file);
     let lists = [
@@ -272,8 +281,13 @@ pub fn from_batch(batch: &RecordBatch, file: &Path, first_row: usize) -> Result<
         let camera: CameraInfo = serde_json::from_str(camera.value(i)).map_err(|e| bad(format!("camera_json: {e}")))?;
         let scene: SceneContext = serde_json::from_str(scene.value(i)).map_err(|e| bad(format!("scene_json: {e}")))?;
         let png = image.value(i);
-        if png.len() < 8 || &png[..8] != b"\x89PNG\r\n\x1a\n" {
+        let is_png = |png: &[u8]| png.len() >= 8 && &png[..8] == b"\x89PNG\r\n\x1a\n";
+        if !is_png(png) {
             return Err(bad("image_png is not a PNG".into()));
+        }
+        let prev_png = prev_image.map(|c| c.value(i)).unwrap_or_default();
+        if !prev_png.is_empty() && !is_png(prev_png) {
+            return Err(bad("prev_image_png is neither empty nor a PNG".into()));
         }
         out.push(Sample {
             clip_id: clip_id.value(i).to_string(),
@@ -284,6 +298,7 @@ pub fn from_batch(batch: &RecordBatch, file: &Path, first_row: usize) -> Result<
             command,
             command_source: command_source.value(i).to_string(),
             image_png: png.to_vec(),
+            prev_image_png: prev_png.to_vec(),
             camera,
             history,
             future,

@@ -39,6 +39,7 @@ use burn::prelude::*;
 use pidrive_core::geometry::Pose2;
 use pidrive_core::kinematics::{DT_S, HISTORY, InverseConfig};
 use pidrive_core::metrics::{ComfortBounds, comfort, longitudinal_jerk};
+use pidrive_core::sample::PREV_FRAME_STEPS;
 use pidrive_core::scene::{AgentKind, Command, EgoState};
 use pidrive_model::policy::{Policy, PolicyInput};
 use pidrive_sim::expert::Expert;
@@ -47,6 +48,7 @@ use pidrive_sim::scenario::{Scenario, ScenarioConfig, generate};
 use pidrive_sim::world::{EgoMotion, StepReport, World};
 use pidrive_sim::{Lighting, ScenarioKind, mix_seed};
 use serde::Serialize;
+use std::collections::VecDeque;
 use std::time::Instant;
 
 /// Bench2Drive's infraction multipliers.
@@ -185,13 +187,15 @@ impl Driver<'_> {
 
 /// A state a driver visited, as the policy sees it at a replanning: the route, its world and
 /// the route's expert (to label the state: `pidrive_sim::episode::label_state`), the executed
-/// 10 Hz poses so far (world frame, oldest first) and the tick.
+/// 10 Hz poses so far (world frame, oldest first), the tick, and a two-frame policy's camera
+/// `PREV_FRAME_STEPS` before (its second image; `None` for any other driver).
 pub struct Visit<'a> {
     pub route: &'a Route,
     pub world: &'a World,
     pub expert: &'a Expert,
     pub poses: &'a [Pose2],
     pub tick: usize,
+    pub prev_view: Option<&'a RgbImage>,
 }
 
 /// One benchmark route, validated with the expert.
@@ -421,6 +425,37 @@ struct Episode {
     frames: Vec<Frame>,
     /// The expert drives the current replanning interval (`Driver::Mixed`).
     expert_drives: bool,
+    /// A two-frame policy's camera at the last `PREV_FRAME_STEPS + 1` steps, oldest first (the
+    /// last is now): its second image is the first. Empty for any other driver.
+    views: VecDeque<RgbImage>,
+}
+
+impl Episode {
+    /// A two-frame policy's second image now: the frame `PREV_FRAME_STEPS` ago.
+    fn prev_view(&self) -> Option<&RgbImage> {
+        (self.views.len() == PREV_FRAME_STEPS + 1).then(|| &self.views[0])
+    }
+}
+
+/// The earlier camera frames a two-frame policy reads (`Episode::views`): rendered after every
+/// step, at the policy's camera.
+struct ViewHistory {
+    camera: Camera,
+}
+
+impl ViewHistory {
+    fn for_driver(driver: &Driver) -> Option<Self> {
+        let (policy, blind) = driver.policy()?;
+        (policy.model.cfg.num_images == 2 && !blind)
+            .then(|| Self { camera: camera_for(policy.model.cfg.vision.image_size) })
+    }
+
+    fn remember(&self, e: &mut Episode, route: &Route) {
+        e.views.push_back(render_world(&self.camera, &e.world, route));
+        while e.views.len() > PREV_FRAME_STEPS + 1 {
+            e.views.pop_front();
+        }
+    }
 }
 
 fn camera_for(size: usize) -> Camera {
@@ -455,6 +490,7 @@ pub struct Decision<'a> {
     pub route_pos: usize,
     pub tick: usize,
     pub rgb: &'a [u8],
+    pub prev_rgb: Option<&'a [u8]>,
     pub state: EgoState,
     pub command: Command,
     pub chunk: &'a [[f64; 2]],
@@ -474,7 +510,8 @@ pub fn drive_recorded(
     let exec = ((1.0 / cfg.rate_hz) / DT_S).round().max(1.0) as usize;
     let budget = (cfg.time_factor * cfg.duration_s / DT_S).round() as usize;
     let wall = Instant::now();
-    let mut eps: Vec<Episode> = routes.iter().map(start_episode).collect();
+    let history = ViewHistory::for_driver(driver);
+    let mut eps: Vec<Episode> = routes.iter().map(|r| start_episode(r, history.as_ref())).collect();
     let mut clock = ModelClock::default();
     for tick in 0..budget {
         let active: Vec<usize> = (0..eps.len()).filter(|&i| eps[i].done.is_none()).collect();
@@ -484,7 +521,8 @@ pub fn drive_recorded(
         if tick % exec == 0 {
             for &i in &active {
                 let (e, route) = (&eps[i], &routes[i]);
-                observe(Visit { route, world: &e.world, expert: &e.expert, poses: &e.poses, tick })?;
+                let prev_view = e.prev_view();
+                observe(Visit { route, world: &e.world, expert: &e.expert, poses: &e.poses, tick, prev_view })?;
             }
             replan(driver, &mut eps, routes, &active, tick, exec, cfg, device, &mut clock, decide)?;
         }
@@ -493,6 +531,15 @@ pub fn drive_recorded(
             execute_step(driver, &mut eps[i], &routes[i], cfg, budget, &mut clock);
         }
         clock.world_s += t.elapsed().as_secs_f64();
+        if let Some(h) = &history {
+            let t = Instant::now();
+            for &i in &active {
+                if eps[i].done.is_none() {
+                    h.remember(&mut eps[i], &routes[i]);
+                }
+            }
+            clock.render_s += t.elapsed().as_secs_f64();
+        }
         clock.route_steps += active.len();
     }
     for (e, r) in eps.iter_mut().zip(routes) {
@@ -528,13 +575,18 @@ struct ModelClock {
     route_steps: usize,
 }
 
-/// A route's world after the expert's warm-up (the 16-pose history the policy needs).
-fn start_episode(r: &Route) -> Episode {
+/// A route's world after the expert's warm-up (the 16-pose history the policy needs, and the
+/// earlier frames a two-frame policy reads).
+fn start_episode(r: &Route, history: Option<&ViewHistory>) -> Episode {
     let (mut world, mut expert) = start(&r.scenario, r.seed);
     let mut poses = vec![world.ego.pose];
-    for _ in 0..WARMUP_STEPS {
+    let mut views = VecDeque::new();
+    for k in 1..=WARMUP_STEPS {
         expert_step(&mut world, &mut expert);
         poses.push(world.ego.pose);
+        if let Some(v) = history.filter(|_| k + PREV_FRAME_STEPS >= WARMUP_STEPS) {
+            views.push_back(render_world(&v.camera, &world, r));
+        }
     }
     let start_m = world.report().route_progress_m;
     Episode {
@@ -554,6 +606,7 @@ fn start_episode(r: &Route) -> Episode {
         in_wrong_lane: false,
         frames: Vec::new(),
         expert_drives: false,
+        views,
     }
 }
 
@@ -583,12 +636,12 @@ fn replan(
             let inputs = policy_inputs(policy, blind, eps, routes, active)?;
             clock.render_s += t_render.elapsed().as_secs_f64();
             let t_model = Instant::now();
-            let chunks =
-                plan_batch(policy, &inputs.rgb, &inputs.states, &inputs.commands, cfg.seed, active, tick, device)?;
+            let chunks = plan_batch(policy, &inputs, cfg.seed, active, tick, device)?;
             clock.model_s += t_model.elapsed().as_secs_f64();
             for (j, (&i, chunk)) in active.iter().zip(&chunks).enumerate() {
-                let (rgb, state, command) = (&inputs.rgb[j][..], inputs.states[j], inputs.commands[j]);
-                decide(Decision { route_pos: i, tick, rgb, state, command, chunk })?;
+                let input = inputs.get(j);
+                let (rgb, prev_rgb, state, command) = (input.rgb, input.prev_rgb, input.state, input.command);
+                decide(Decision { route_pos: i, tick, rgb, prev_rgb, state, command, chunk })?;
             }
             chunks
         }
@@ -617,12 +670,20 @@ fn replan(
     Ok(())
 }
 
-/// What the policy sees of each active route: the camera frame, the state from its last 16
-/// executed poses, and the route planner's command.
+/// What the policy sees of each active route: the camera frame (and a two-frame policy's
+/// earlier one), the state from its last 16 executed poses, and the route planner's command.
 struct PolicyInputs {
     rgb: Vec<Vec<u8>>,
+    prev_rgb: Vec<Option<Vec<u8>>>,
     states: Vec<EgoState>,
     commands: Vec<Command>,
+}
+
+impl PolicyInputs {
+    fn get(&self, j: usize) -> PolicyInput<'_> {
+        let (rgb, prev_rgb) = (&self.rgb[j][..], self.prev_rgb[j].as_deref());
+        PolicyInput { rgb, prev_rgb, state: self.states[j], command: self.commands[j] }
+    }
 }
 
 fn policy_inputs(
@@ -635,7 +696,8 @@ fn policy_inputs(
     let image_size = policy.model.cfg.vision.image_size;
     let camera = camera_for(image_size);
     let inv = InverseConfig::default();
-    let mut inputs = PolicyInputs { rgb: Vec::new(), states: Vec::new(), commands: Vec::new() };
+    let two_frames = policy.model.cfg.num_images == 2;
+    let mut inputs = PolicyInputs { rgb: Vec::new(), prev_rgb: Vec::new(), states: Vec::new(), commands: Vec::new() };
     for &i in active {
         let (e, route) = (&eps[i], &routes[i]);
         let origin = *e.poses.last().expect("history");
@@ -644,18 +706,29 @@ fn policy_inputs(
         inputs.commands.push(route.scenario.command_at(e.world.ego_on_route().s_m));
         if blind {
             // Nothing to render: every pixel 0 (→ −1.0), as `evaluate`'s ablation.
-            inputs.rgb.push(vec![0; image_size * image_size * 3]);
+            let black = vec![0; image_size * image_size * 3];
+            inputs.prev_rgb.push(two_frames.then(|| black.clone()));
+            inputs.rgb.push(black);
             continue;
         }
-        inputs.rgb.push(render_view(&camera, e, route).data);
+        match e.views.back() {
+            // A two-frame policy's frames were rendered as the steps were made.
+            Some(now) => inputs.rgb.push(now.data.clone()),
+            None => inputs.rgb.push(render_view(&camera, e, route).data),
+        }
+        inputs.prev_rgb.push(e.prev_view().map(|v| v.data.clone()));
     }
     Ok(inputs)
 }
 
 /// The route's world through `camera`, in the scenario's light.
 fn render_view(camera: &Camera, e: &Episode, route: &Route) -> RgbImage {
+    render_world(camera, &e.world, route)
+}
+
+fn render_world(camera: &Camera, world: &World, route: &Route) -> RgbImage {
     let palette = Palette::for_lighting(route.scenario.lighting, route.scenario.palette_tint);
-    render(camera, &e.world.network, &e.world.vehicles, &e.world.ego, route.scenario.lighting, &palette)
+    render(camera, &world.network, &world.vehicles, &world.ego, route.scenario.lighting, &palette)
 }
 
 /// One 10 Hz step of a route: the expert's control, or the plan's next (a, κ) as two 20 Hz world
@@ -828,12 +901,9 @@ fn finish(e: &mut Episode, rc: f64, end: Ending, route: &Route) -> RouteResult {
 }
 
 /// One batched policy call: a chunk (physical units) per active route.
-#[allow(clippy::too_many_arguments)]
 fn plan_batch(
     policy: &Policy,
-    rgb: &[Vec<u8>],
-    states: &[EgoState],
-    commands: &[Command],
+    inputs: &PolicyInputs,
     seed: u64,
     routes: &[usize],
     tick: usize,
@@ -841,12 +911,7 @@ fn plan_batch(
 ) -> Result<Vec<Vec<[f64; 2]>>> {
     let cfg = &policy.model.cfg;
     let (h, d) = (cfg.action_horizon, cfg.action_dim);
-    let inputs: Vec<PolicyInput> = rgb
-        .iter()
-        .zip(states)
-        .zip(commands)
-        .map(|((rgb, state), command)| PolicyInput { rgb, state: *state, command: *command })
-        .collect();
+    let inputs: Vec<PolicyInput> = (0..inputs.rgb.len()).map(|j| inputs.get(j)).collect();
     let obs = pidrive_model::policy::observation(&inputs, &policy.model, &policy.norm, device)?;
     // Noise per (route, tick): every model sees the same draws.
     let noise: Vec<f32> = routes.iter().flat_map(|&r| clip_noise(seed ^ 0xC105_ED10, r, tick, h * d)).collect();

@@ -31,6 +31,8 @@ use std::time::Instant;
 pub struct EvalClip {
     pub sample: Sample,
     pub rgb: Vec<u8>,
+    /// The earlier frame at the model's size, where the clip holds one (`Sample::prev_image_png`).
+    pub prev_rgb: Option<Vec<u8>>,
 }
 
 /// How a model's inputs are altered for an ablation.
@@ -96,8 +98,10 @@ pub fn observation(
     let mut inputs = Vec::with_capacity(clips.len());
     for c in clips {
         anyhow::ensure!(c.rgb.len() == s * s * 3, "{}: image is not {s}×{s}", c.sample.clip_id);
+        let prev = c.prev_rgb.as_deref().map(|p| if ablation.blank_camera { &blank[..] } else { p });
         inputs.push(PolicyInput {
             rgb: if ablation.blank_camera { &blank } else { &c.rgb },
+            prev_rgb: prev,
             state: c.sample.ego_state,
             command: if ablation.drop_commands { Command::Drive } else { c.sample.command },
         });

@@ -186,3 +186,43 @@ fn validation_test_and_training_routes_never_share_a_seed() {
     let test = benchmark_routes(&DriveConfig { routes: 4, split: RouteSplit::Test, ..Default::default() });
     assert!(val.iter().zip(&test).all(|(a, b)| a.seed != b.seed));
 }
+
+#[test]
+fn a_two_frame_policy_sees_the_camera_a_second_before() {
+    use pidrive_sim::render::{Camera, Palette, RgbImage, render};
+    let device = Device::flex();
+    let mut policy = policy_with(Weights::random_all(3, &device));
+    policy.model.cfg.num_images = 2;
+    let cfg = DriveConfig { routes: 2, duration_s: 2.5, rate_hz: 10.0, ..Default::default() };
+    let routes = benchmark_routes(&cfg);
+    let size = policy.model.cfg.vision.image_size as u32;
+    let camera = Camera::new(size, size, 70.0);
+    let mut seen: std::collections::HashMap<(usize, usize), (RgbImage, Option<RgbImage>)> = Default::default();
+    let mut observe = |v: pidrive_eval::closed_loop::Visit| {
+        let sc = &v.route.scenario;
+        let palette = Palette::for_lighting(sc.lighting, sc.palette_tint);
+        let now = render(&camera, &v.world.network, &v.world.vehicles, &v.world.ego, sc.lighting, &palette);
+        seen.insert((v.route.index, v.tick), (now, v.prev_view.cloned()));
+        Ok(())
+    };
+    pidrive_eval::closed_loop::drive_observed(&Driver::Policy(&policy), &routes, &cfg, &device, &mut observe).unwrap();
+    let mut checked = 0;
+    for (&(route, tick), (now, prev)) in &seen {
+        let prev = prev.as_ref().expect("an earlier frame from the first replanning on (the warm-up's)");
+        assert_eq!((prev.width, prev.height), (now.width, now.height));
+        if tick >= 10 {
+            assert!(*prev == seen[&(route, tick - 10)].0, "route {route} tick {tick}: not the frame of 1 s before");
+            checked += 1;
+        }
+    }
+    assert!(checked >= 10, "{checked}");
+    // One-frame policies are shown none.
+    policy.model.cfg.num_images = 1;
+    let mut none = true;
+    let mut observe = |v: pidrive_eval::closed_loop::Visit| {
+        none &= v.prev_view.is_none();
+        Ok(())
+    };
+    pidrive_eval::closed_loop::drive_observed(&Driver::Policy(&policy), &routes, &cfg, &device, &mut observe).unwrap();
+    assert!(none);
+}

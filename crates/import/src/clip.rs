@@ -290,6 +290,8 @@ pub fn build_samples(
             command_source: label.source,
             camera: intr.camera_info(image.width, image.height, cfg),
             image_png,
+            // One frame per clip: the importer decodes t0's frame only (README: Importing).
+            prev_image_png: Vec::new(),
             history,
             future,
             actions: fit.actions,

@@ -47,7 +47,8 @@ pub struct Pi05Config {
     /// Text tokens of the prompt (openpi `max_token_len`; 200 for π0.5).
     #[serde(default = "default_max_tokens")]
     pub max_tokens: usize,
-    /// Camera images per sample (π-Drive: the front camera).
+    /// Camera images per sample (π-Drive: the front camera at t0; a two-frame policy's second
+    /// image is the same camera `sample::PREV_FRAME_STEPS` records earlier, `policy::frame_tensors`).
     #[serde(default = "default_num_images")]
     pub num_images: usize,
 }

@@ -122,6 +122,17 @@ pub fn decode_png(bytes: &[u8]) -> anyhow::Result<(u32, u32, Vec<u8>)> {
     Ok((info.width, info.height, rgb))
 }
 
+/// A sample's camera frames as the model reads them: t0's and, where the sample holds one, the
+/// earlier frame, each decoded and resized to `size × size` RGB8.
+pub fn sample_frames(sample: &Sample, size: usize) -> anyhow::Result<(Vec<u8>, Option<Vec<u8>>)> {
+    let at_size = |png: &[u8]| -> anyhow::Result<Vec<u8>> {
+        let (w, h, rgb) = decode_png(png).with_context(|| sample.clip_id.clone())?;
+        Ok(resize_rgb(w, h, &rgb, size))
+    };
+    let prev = if sample.prev_image_png.is_empty() { None } else { Some(at_size(&sample.prev_image_png)?) };
+    Ok((at_size(&sample.image_png)?, prev))
+}
+
 /// The π0.5 text of a sample: its command (or `drive`) and its discretised normalised state.
 pub fn prompt_for(sample: &Sample, command: Command, norm: &ModelNorm) -> String {
     prompt_for_state(&sample.ego_state, command, norm)
@@ -141,12 +152,47 @@ pub fn prompt_with_channels(state: &EgoState, command: Command, norm: &ModelNorm
 }
 
 /// What the policy sees at t0: the front camera (RGB8, `image_size × image_size`, row-major
-/// HWC), the ego state and the navigation command.
+/// HWC), the ego state and the navigation command; a two-frame policy (`num_images == 2`) also
+/// the same camera `PREV_FRAME_STEPS` records earlier, its image masked out where it is `None`
+/// (π0.5's missing camera). A one-frame policy ignores `prev_rgb`.
 #[derive(Clone, Copy, Debug)]
 pub struct PolicyInput<'a> {
     pub rgb: &'a [u8],
+    pub prev_rgb: Option<&'a [u8]>,
     pub state: EgoState,
     pub command: Command,
+}
+
+/// The model's image inputs, `frames` per row (t0's frame, then the earlier one), each
+/// `[B, 3, S, S]` in [−1, 1], with π0.5's per-image masks; an absent earlier frame is black and
+/// masked. Evaluation, the server and the trainers' batches all build them here.
+pub fn frame_tensors(
+    rows: &[(&[u8], Option<&[u8]>)],
+    frames: usize,
+    s: usize,
+    device: &Device,
+) -> anyhow::Result<(Vec<Tensor<4>>, Vec<Vec<bool>>)> {
+    anyhow::ensure!((1..=2).contains(&frames), "a policy reads 1 or 2 camera frames, not {frames}");
+    let b = rows.len();
+    let (mut tensors, mut masks) = (Vec::new(), Vec::new());
+    for f in 0..frames {
+        let mut images = Vec::with_capacity(b * 3 * s * s);
+        let mut mask = Vec::with_capacity(b);
+        for &(now, prev) in rows {
+            let rgb = if f == 0 { Some(now) } else { prev };
+            match rgb {
+                Some(rgb) => {
+                    anyhow::ensure!(rgb.len() == s * s * 3, "image is not {s}×{s} RGB ({} bytes)", rgb.len());
+                    push_chw(rgb, &mut images);
+                }
+                None => images.extend(std::iter::repeat_n(-1.0, 3 * s * s)),
+            }
+            mask.push(rgb.is_some());
+        }
+        tensors.push(Tensor::<4>::from_data(TensorData::new(images, [b, 3, s, s]), device));
+        masks.push(mask);
+    }
+    Ok((tensors, masks))
 }
 
 /// Appends an RGB8 image (`H·W·3`, row-major) to `out` as the model reads it: channel-major,
@@ -170,22 +216,15 @@ pub fn observation(
 ) -> anyhow::Result<Observation> {
     let s = model.cfg.vision.image_size;
     let tokenizer = BuiltinVocab::new();
-    let mut images = Vec::with_capacity(inputs.len() * 3 * s * s);
+    let rows: Vec<_> = inputs.iter().map(|i| (i.rgb, i.prev_rgb)).collect();
+    let (images, image_masks) = frame_tensors(&rows, model.cfg.num_images, s, device)?;
     let (mut tokens, mut mask) = (Vec::new(), Vec::new());
     for input in inputs {
-        anyhow::ensure!(input.rgb.len() == s * s * 3, "image is not {s}×{s} RGB ({} bytes)", input.rgb.len());
-        push_chw(input.rgb, &mut images);
         let t = tokenizer.encode_padded(&prompt_for_state(&input.state, input.command, norm), model.cfg.max_tokens)?;
         tokens.push(t.ids);
         mask.push(t.mask);
     }
-    let b = inputs.len();
-    Ok(Observation {
-        images: vec![Tensor::<4>::from_data(TensorData::new(images, [b, 3, s, s]), device)],
-        image_masks: vec![vec![true; b]],
-        tokens,
-        token_mask: mask,
-    })
+    Ok(Observation { images, image_masks, tokens, token_mask: mask })
 }
 
 /// A checkpoint directory from a path that is either one, or a run (then `best/`, else the

@@ -372,3 +372,45 @@ fn the_prompt_holds_the_state_channels_its_stats_name_and_old_stats_read_as_all_
     let round = serde_json::to_string(&speed_only).unwrap();
     assert_eq!(serde_json::from_str::<ModelNorm>(&round).unwrap().prompt_state_channels, 1);
 }
+
+#[test]
+fn a_two_frame_policy_reads_the_earlier_frame_and_masks_a_missing_one() {
+    use pidrive_core::scene::{Command, EgoState};
+    use pidrive_model::policy::{ModelNorm, Policy, PolicyInput, observation};
+    let device = Device::flex();
+    let policy_of = |num_images| {
+        let cfg = Pi05Config { num_images, ..Pi05Config::debug() };
+        Policy::new(
+            Pi05::new(&cfg, &Weights::random_all(3, &device)).unwrap(),
+            ModelNorm::nominal(),
+            Default::default(),
+        )
+    };
+    let s = Pi05Config::debug().vision.image_size;
+    let (now, bright, dark) = (vec![40u8; s * s * 3], vec![220u8; s * s * 3], vec![90u8; s * s * 3]);
+    let state = EgoState::from_array([6.0, 0.1, 0.0, 0.0]);
+    let input = |prev| PolicyInput { rgb: &now, prev_rgb: prev, state, command: Command::FollowLane };
+    let rows = [input(Some(&bright)), input(Some(&dark)), input(None)];
+    let (h, d) = (Pi05Config::debug().action_horizon, Pi05Config::debug().action_dim);
+    let noise: Vec<f32> = (0..3 * h * d).map(|i| ((i % (h * d)) as f32 * 0.37).sin()).collect();
+    let two = policy_of(2);
+    let obs = observation(&rows, &two.model, &two.norm, &device).unwrap();
+    assert_eq!(obs.images.len(), 2);
+    assert_eq!(obs.image_masks, vec![vec![true; 3], vec![true, true, false]]);
+    let chunks = two.sample(&obs, noise.clone(), &device).unwrap();
+    let differ = |a: &[[f64; 2]], b: &[[f64; 2]]| {
+        a.iter().zip(b).any(|(x, y)| (x[0] - y[0]).abs() > 1e-6 || (x[1] - y[1]).abs() > 1e-7)
+    };
+    assert!(differ(&chunks[0], &chunks[1]), "the earlier frame changes nothing");
+    // A masked earlier frame's pixels are not read.
+    let mut other = obs.clone();
+    other.images[1] =
+        other.images[1].clone().slice_assign([2..3, 0..3, 0..s, 0..s], Tensor::<4>::ones([1, 3, s, s], &device));
+    assert!(!differ(&two.sample(&other, noise.clone(), &device).unwrap()[2], &chunks[2]));
+    // A one-frame policy ignores it.
+    let one = policy_of(1);
+    let obs = observation(&rows, &one.model, &one.norm, &device).unwrap();
+    assert_eq!(obs.images.len(), 1);
+    let chunks = one.sample(&obs, noise, &device).unwrap();
+    assert!(!differ(&chunks[0], &chunks[1]) && !differ(&chunks[0], &chunks[2]));
+}

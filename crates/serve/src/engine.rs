@@ -41,6 +41,7 @@ impl Engine for PolicyEngine {
         ModelInfo {
             preset: cfg.preset_name().unwrap_or("custom").to_string(),
             image_size: cfg.vision.image_size,
+            num_images: cfg.num_images,
             action_horizon: cfg.action_horizon,
             action_dim: cfg.action_dim,
             num_steps: cfg.num_steps,
@@ -54,8 +55,10 @@ impl Engine for PolicyEngine {
     fn infer(&mut self, batch: &[&InferRequest], seeds: &[u64]) -> anyhow::Result<Vec<Vec<[f64; 2]>>> {
         let model = &self.policy.model;
         let (h, d) = (model.cfg.action_horizon, model.cfg.action_dim);
-        let inputs: Vec<PolicyInput> =
-            batch.iter().map(|r| PolicyInput { rgb: &r.rgb, state: r.state, command: r.command }).collect();
+        let inputs: Vec<PolicyInput> = batch
+            .iter()
+            .map(|r| PolicyInput { rgb: &r.rgb, prev_rgb: r.prev_rgb.as_deref(), state: r.state, command: r.command })
+            .collect();
         let obs = policy::observation(&inputs, model, &self.policy.norm, &self.device)?;
         let noise: Vec<f32> = seeds.iter().flat_map(|&s| request_noise(s, h * d)).collect();
         self.policy.sample(&obs, noise, &self.device)

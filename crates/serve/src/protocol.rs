@@ -2,7 +2,8 @@
 //!
 //! openpi's websocket protocol, unchanged: binary frames of msgpack, numpy arrays in
 //! `msgpack_numpy`'s `__ndarray__` form, one reply per request, errors as text frames. The keys
-//! are openpi's usual ones (`observation/image`, `observation/state`, `prompt`).
+//! are openpi's usual ones (`observation/image`, `observation/state`, `prompt`); a two-frame
+//! policy also reads the optional `observation/prev_image`, the same camera 1 s earlier.
 
 use crate::msgpack_numpy::{DType, NdArray, NdArrayError};
 use pidrive_core::geometry::Pose2;
@@ -13,6 +14,9 @@ use rmpv::Value;
 pub const IMAGE_KEY: &str = "observation/image";
 pub const STATE_KEY: &str = "observation/state";
 pub const PROMPT_KEY: &str = "prompt";
+/// Optional: the same camera `PREV_FRAME_STEPS` records (1 s) before `observation/image`,
+/// a two-frame policy's second image (masked out where absent; a one-frame policy ignores it).
+pub const PREV_IMAGE_KEY: &str = "observation/prev_image";
 /// Optional: the seed of the request's flow-matching noise (a non-negative integer).
 pub const NOISE_SEED_KEY: &str = "noise_seed";
 pub const ACTION_CHANNELS: [&str; 2] = ["accel_mps2", "curvature_per_m"];
@@ -23,6 +27,8 @@ pub const TRAJECTORY_CHANNELS: [&str; 3] = ["x_m", "y_m", "heading_rad"];
 pub struct InferRequest {
     /// RGB8, `image_size × image_size`, row-major HWC.
     pub rgb: Vec<u8>,
+    /// `observation/prev_image` at the model's resolution, where the request holds one.
+    pub prev_rgb: Option<Vec<u8>>,
     pub state: EgoState,
     pub command: Command,
     pub noise_seed: Option<u64>,
@@ -41,10 +47,12 @@ pub enum RequestError {
     Missing(&'static str),
     #[error("`{key}` must be a numpy array (openpi msgpack_numpy encoding): {source}")]
     NotAnArray { key: &'static str, source: NdArrayError },
-    #[error("`observation/image` must be uint8, got dtype {0}. HINT: send the camera frame as np.uint8 H×W×3")]
-    ImageDtype(&'static str),
-    #[error("`observation/image` must have shape H×W×3 with H, W > 0, got {0:?}")]
-    ImageShape(Vec<usize>),
+    #[error("`{key}` must be uint8, got dtype {dtype}. HINT: send the camera frame as np.uint8 H×W×3")]
+    ImageDtype { key: &'static str, dtype: &'static str },
+    #[error("`{key}` must have shape H×W×3 with H, W > 0, got {shape:?}")]
+    ImageShape { key: &'static str, shape: Vec<usize> },
+    #[error("`observation/prev_image` must have the shape of `observation/image` ({now:?}), got {prev:?}")]
+    PrevImageShape { now: Vec<usize>, prev: Vec<usize> },
     #[error(
         "`observation/state` must be float32, got dtype {0}. HINT: np.asarray(state, dtype=np.float32), fields {fields:?}",
         fields = EgoState::FIELDS
@@ -105,14 +113,18 @@ pub fn parse_request(bytes: &[u8], image_size: usize) -> Result<InferRequest, Re
     };
 
     let image = array(IMAGE_KEY)?;
-    if image.dtype != DType::U8 {
-        return Err(RequestError::ImageDtype(image.dtype.numpy_str()));
-    }
-    let &[h, w, 3] = image.shape.as_slice() else { return Err(RequestError::ImageShape(image.shape)) };
-    if h == 0 || w == 0 {
-        return Err(RequestError::ImageShape(image.shape));
-    }
-    let rgb = pidrive_core::image::resize_rgb(w as u32, h as u32, &image.data, image_size);
+    let rgb = camera_frame(&image, IMAGE_KEY, image_size)?;
+    let prev_rgb = match get(map, PREV_IMAGE_KEY) {
+        None | Some(Value::Nil) => None,
+        Some(_) => {
+            let prev = array(PREV_IMAGE_KEY)?;
+            let frame = camera_frame(&prev, PREV_IMAGE_KEY, image_size)?;
+            if prev.shape != image.shape {
+                return Err(RequestError::PrevImageShape { now: image.shape, prev: prev.shape });
+            }
+            Some(frame)
+        }
+    };
 
     let state = array(STATE_KEY)?;
     if state.dtype != DType::F32 {
@@ -140,7 +152,21 @@ pub fn parse_request(bytes: &[u8], image_size: usize) -> Result<InferRequest, Re
         None | Some(Value::Nil) => None,
         Some(v) => Some(parse_seed(v)?),
     };
-    Ok(InferRequest { rgb, state, command, noise_seed })
+    Ok(InferRequest { rgb, prev_rgb, state, command, noise_seed })
+}
+
+/// A camera frame of a request (uint8 H×W×3), resized to `image_size` (bilinear).
+fn camera_frame(image: &NdArray, key: &'static str, image_size: usize) -> Result<Vec<u8>, RequestError> {
+    if image.dtype != DType::U8 {
+        return Err(RequestError::ImageDtype { key, dtype: image.dtype.numpy_str() });
+    }
+    let &[h, w, 3] = image.shape.as_slice() else {
+        return Err(RequestError::ImageShape { key, shape: image.shape.clone() });
+    };
+    if h == 0 || w == 0 {
+        return Err(RequestError::ImageShape { key, shape: image.shape.clone() });
+    }
+    Ok(pidrive_core::image::resize_rgb(w as u32, h as u32, &image.data, image_size))
 }
 
 /// A plain msgpack integer, or a numpy integer scalar (`__npgeneric__`).
@@ -208,6 +234,8 @@ pub struct ModelInfo {
     /// `debug`, `tiny`, `small`, `pi05`, or `custom`.
     pub preset: String,
     pub image_size: usize,
+    /// Camera frames the policy reads: 1, or 2 (`observation/prev_image` too).
+    pub num_images: usize,
     pub action_horizon: usize,
     pub action_dim: usize,
     pub num_steps: usize,
@@ -247,6 +275,8 @@ pub fn metadata(info: &ModelInfo, limits: &Limits) -> Value {
         (Value::from("norm_stats_id"), Value::from(info.norm_stats_id.as_str())),
         (Value::from("image_size"), Value::from(info.image_size as u64)),
         (Value::from("image_key"), Value::from(IMAGE_KEY)),
+        (Value::from("num_images"), Value::from(info.num_images as u64)),
+        (Value::from("prev_image_key"), Value::from(PREV_IMAGE_KEY)),
         (Value::from("state_key"), Value::from(STATE_KEY)),
         (Value::from("prompt_key"), Value::from(PROMPT_KEY)),
         (Value::from("num_steps"), Value::from(info.num_steps as u64)),
@@ -295,9 +325,15 @@ mod tests {
         let good_state = state([5.0, 0.0, 0.0, 0.0]);
         let err = |bytes: Vec<u8>| parse_request(&bytes, 16).unwrap_err();
         let f32_image = NdArray::from_f32(vec![2, 2, 3], &[0.0; 12]);
-        assert_eq!(err(request(f32_image, good_state.clone(), "drive".into())), RequestError::ImageDtype("<f4"));
+        assert_eq!(
+            err(request(f32_image, good_state.clone(), "drive".into())),
+            RequestError::ImageDtype { key: IMAGE_KEY, dtype: "<f4" }
+        );
         let flat = NdArray { dtype: DType::U8, shape: vec![4, 12], data: vec![0; 48] };
-        assert_eq!(err(request(flat, good_state.clone(), "drive".into())), RequestError::ImageShape(vec![4, 12]));
+        assert_eq!(
+            err(request(flat, good_state.clone(), "drive".into())).to_string(),
+            "`observation/image` must have shape H×W×3 with H, W > 0, got [4, 12]"
+        );
         assert_eq!(
             err(request(image(4, 4), state([5.0, f32::NAN, 0.0, 0.0]), "drive".into())).to_string(),
             "`observation/state` field accel_mps2 is not finite (NaN)"
@@ -322,5 +358,34 @@ mod tests {
         let msg = err(request(huge, good_state.clone(), "drive".into())).to_string();
         assert!(msg.contains("more elements than this machine can address"), "{msg}");
         assert_eq!(err(to_bytes(&Value::from(1))), RequestError::NotAMap("an integer"));
+    }
+
+    fn with_prev(prev: NdArray) -> Vec<u8> {
+        to_bytes(&Value::Map(vec![
+            (Value::from(IMAGE_KEY), image(48, 80).encode()),
+            (Value::from(PREV_IMAGE_KEY), prev.encode()),
+            (Value::from(STATE_KEY), state([5.0, 0.0, 0.0, 0.0]).encode()),
+            (Value::from(PROMPT_KEY), "drive".into()),
+        ]))
+    }
+
+    #[test]
+    fn the_earlier_frame_is_optional_and_checked_like_the_first() {
+        let mut prev = image(48, 80);
+        prev.data.fill(7);
+        let r = parse_request(&with_prev(prev), 16).unwrap();
+        assert_eq!(r.prev_rgb, Some(vec![7; 16 * 16 * 3]));
+        assert_eq!(r.rgb, vec![128; 16 * 16 * 3]);
+        assert_eq!(
+            parse_request(&request(image(4, 4), state([5.0, 0.0, 0.0, 0.0]), "drive".into()), 16).unwrap().prev_rgb,
+            None
+        );
+        let err = |bytes: Vec<u8>| parse_request(&bytes, 16).unwrap_err().to_string();
+        assert_eq!(
+            err(with_prev(NdArray::from_f32(vec![2, 2, 3], &[0.0; 12]))),
+            "`observation/prev_image` must be uint8, got dtype <f4. HINT: send the camera frame as np.uint8 H×W×3"
+        );
+        let msg = err(with_prev(image(24, 40)));
+        assert!(msg.contains("must have the shape of `observation/image` ([48, 80, 3])"), "{msg}");
     }
 }

@@ -19,6 +19,7 @@ impl Engine for Fake {
         ModelInfo {
             preset: "fake".into(),
             image_size: 8,
+            num_images: 1,
             action_horizon: 64,
             action_dim: 2,
             num_steps: 1,
@@ -168,6 +169,7 @@ fn batched_inference_gives_each_request_its_own_draw() {
     let s = cfg.vision.image_size;
     let req = |shade: u8, command| InferRequest {
         rgb: vec![shade; s * s * 3],
+        prev_rgb: None,
         state: EgoState::from_array([6.0, 0.1, 0.0, 0.0]),
         command,
         noise_seed: None,

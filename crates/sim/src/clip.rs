@@ -10,7 +10,7 @@ use crate::scenario::{Scenario, ScenarioConfig, generate};
 use crate::world::World;
 use pidrive_core::geometry::{Polygon, Polyline, Pose2, Vec2};
 use pidrive_core::kinematics::{DT_S, HISTORY, HORIZON, InverseConfig, traj_to_action};
-use pidrive_core::sample::{CameraInfo, Sample};
+use pidrive_core::sample::{CameraInfo, PREV_FRAME_STEPS, Sample};
 use pidrive_core::scene::{AgentTrack, Command, DrivableArea, EgoGeometry, EgoState, SceneContext};
 use serde::{Deserialize, Serialize};
 
@@ -27,6 +27,10 @@ pub struct SynthConfig {
     /// `scenario.t0_s`, unperturbed.
     #[serde(default)]
     pub episode: EpisodeConfig,
+    /// Also render the camera `PREV_FRAME_STEPS` records before t0 (`Sample::prev_image_png`),
+    /// the second frame of a two-frame policy. Off by default (one frame per clip).
+    #[serde(default)]
+    pub prev_frame: bool,
 }
 
 impl Default for SynthConfig {
@@ -37,6 +41,7 @@ impl Default for SynthConfig {
             max_attempts: 30,
             context_radius_m: 170.0,
             episode: Default::default(),
+            prev_frame: false,
         }
     }
 }
@@ -198,6 +203,13 @@ impl Recording {
     }
 }
 
+/// A clip's camera frames: at t0, and `PREV_FRAME_STEPS` records before it where
+/// `SynthConfig::prev_frame` asks for one.
+pub(crate) struct Frames {
+    pub(crate) now: RgbImage,
+    pub(crate) prev: Option<RgbImage>,
+}
+
 /// Simulates one clip. `clip_id` and `split` are copied into the sample.
 pub fn synthesize(seed: u64, clip_id: &str, split: &str, cfg: &SynthConfig) -> Result<(Sample, ClipStats), SynthError> {
     let t0_index = (cfg.scenario.t0_s / DT_S).round() as usize;
@@ -205,7 +217,7 @@ pub fn synthesize(seed: u64, clip_id: &str, split: &str, cfg: &SynthConfig) -> R
     for attempt in 0..cfg.max_attempts {
         let sub_seed = mix_seed(seed ^ (attempt as u64).wrapping_mul(0xA24B_AED4_963E_E407));
         let sc = generate(sub_seed, None, &cfg.scenario);
-        let (rec, image, command, route_offset_m) = match simulate(&sc, sub_seed, cfg, t0_index) {
+        let (rec, frames, command, route_offset_m) = match simulate(&sc, sub_seed, cfg, t0_index) {
             Ok(done) => done,
             Err(Rejected::Collision) => {
                 rejected_collision += 1;
@@ -216,7 +228,7 @@ pub fn synthesize(seed: u64, clip_id: &str, split: &str, cfg: &SynthConfig) -> R
                 continue;
             }
         };
-        let (sample, fit_ade) = build_sample(seed, clip_id, split, cfg, &sc, &rec, t0_index, image, command)?;
+        let (sample, fit_ade) = build_sample(seed, clip_id, split, cfg, &sc, &rec, t0_index, frames, command)?;
         let stats = ClipStats {
             scenario: sc.kind.as_str().into(),
             command: command.as_str().into(),
@@ -251,13 +263,15 @@ fn simulate(
     sub_seed: u64,
     cfg: &SynthConfig,
     t0_index: usize,
-) -> Result<(Recording, RgbImage, Command, f64), Rejected> {
+) -> Result<(Recording, Frames, Command, f64), Rejected> {
     let last_index = t0_index + HORIZON;
     let first_checked = t0_index + 1 - HISTORY;
     let mut world = World::new(sc.network.clone(), sc.vehicles.clone(), sc.ego, sc.route.clone());
     let mut expert = Expert::new(sc.style.clone(), sc.speed_limit_mps, mix_seed(sub_seed), 0.0, sc.ego.curvature_per_m);
     let mut rec = Recording::start(&world);
     let mut at_t0 = None;
+    let mut prev = None;
+    let palette = Palette::for_lighting(sc.lighting, sc.palette_tint);
     for k in 1..=last_index {
         let mut report = Default::default();
         for _ in 0..2 {
@@ -276,14 +290,16 @@ fn simulate(
             }
         }
         rec.push(&world);
+        let view = || render(&cfg.camera, &world.network, &world.vehicles, &world.ego, sc.lighting, &palette);
+        if cfg.prev_frame && k + PREV_FRAME_STEPS == t0_index {
+            prev = Some(view());
+        }
         if k == t0_index {
-            let palette = Palette::for_lighting(sc.lighting, sc.palette_tint);
-            let image = render(&cfg.camera, &world.network, &world.vehicles, &world.ego, sc.lighting, &palette);
-            at_t0 = Some((image, sc.command_at(report.route_progress_m), report.route_offset_m));
+            at_t0 = Some((view(), sc.command_at(report.route_progress_m), report.route_offset_m));
         }
     }
-    let (image, command, offset) = at_t0.expect("t0 reached");
-    Ok((rec, image, command, offset))
+    let (now, command, offset) = at_t0.expect("t0 reached");
+    Ok((rec, Frames { now, prev }, command, offset))
 }
 
 /// The sample of a recording at t0 (history, future, the fitted actions, the ego state, the
@@ -297,7 +313,7 @@ pub(crate) fn build_sample(
     sc: &Scenario,
     rec: &Recording,
     t0_index: usize,
-    image: RgbImage,
+    frames: Frames,
     command: Command,
 ) -> Result<(Sample, f64), SynthError> {
     let last_index = t0_index + HORIZON;
@@ -320,7 +336,8 @@ pub(crate) fn build_sample(
         is_night: sc.lighting == crate::render::Lighting::Night,
         command,
         command_source: "route_planner".into(),
-        image_png: image.encode_png(),
+        image_png: frames.now.encode_png(),
+        prev_image_png: frames.prev.map(|f| f.encode_png()).unwrap_or_default(),
         camera: camera_info(&cfg.camera),
         history,
         future,

@@ -16,7 +16,8 @@
 //! retried at half the perturbation, then the clip falls back to the nominal state (counted).
 
 use crate::clip::{
-    ClipStats, EpisodeConfig, Recording, RecoveryConfig, Rejected, SynthConfig, SynthError, build_sample, mix_seed,
+    ClipStats, EpisodeConfig, Frames, Recording, RecoveryConfig, Rejected, SynthConfig, SynthError, build_sample,
+    mix_seed,
 };
 use crate::expert::{Expert, Intent};
 use crate::render::{Palette, RgbImage, render};
@@ -24,7 +25,7 @@ use crate::scenario::{Scenario, generate};
 use crate::world::World;
 use pidrive_core::geometry::Pose2;
 use pidrive_core::kinematics::{DT_S, HISTORY, HORIZON};
-use pidrive_core::sample::Sample;
+use pidrive_core::sample::{PREV_FRAME_STEPS, Sample};
 use pidrive_core::scene::Command;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -121,8 +122,9 @@ pub fn synthesize_episode(
         let cut = cut_clips(&sc, sub_seed, &slots, cfg);
         let mut out = Vec::with_capacity(slots.len());
         for (clip_id, c) in clip_ids.iter().zip(cut) {
+            let frames = Frames { now: c.image, prev: c.prev };
             let (sample, fit_ade) =
-                build_sample(seed, clip_id, split, cfg, &sc, &c.rec, c.t0_index, c.image, c.command)?;
+                build_sample(seed, clip_id, split, cfg, &sc, &c.rec, c.t0_index, frames, c.command)?;
             let stats = ClipStats {
                 scenario: sc.kind.as_str().into(),
                 command: c.command.as_str().into(),
@@ -240,11 +242,13 @@ fn draw_perturbation(rng: &mut ChaCha8Rng, r: &RecoveryConfig, lateral: bool, la
 }
 
 /// A clip as cut from the episode: its recording (nominal, or the branch's), t0, the camera
-/// there, the planner's command and the ego's offset from the route at t0.
+/// there (and `PREV_FRAME_STEPS` before, where the branch rendered it; else the nominal
+/// drive's), the planner's command and the ego's offset from the route at t0.
 struct Cut {
     rec: Recording,
     t0_index: usize,
     image: RgbImage,
+    prev: Option<RgbImage>,
     command: Command,
     recovery: bool,
     late_brake: bool,
@@ -252,14 +256,16 @@ struct Cut {
     route_offset_m: f64,
 }
 
-/// The second pass: the nominal drive again, a camera frame at every nominal t0, a branch at
-/// every recovery clip's start.
+/// The second pass: the nominal drive again, a camera frame at every nominal t0 (and
+/// `PREV_FRAME_STEPS` before it, where asked for), a branch at every recovery clip's start.
 fn cut_clips(sc: &Scenario, sub_seed: u64, slots: &[Slot], cfg: &SynthConfig) -> Vec<Cut> {
     let last = slots.iter().map(|s| s.t0_index).max().unwrap_or(0) + HORIZON;
     let (mut world, mut expert) = start(sc, sub_seed);
     let mut rec = Recording::start(&world);
     let mut cuts: Vec<Option<Cut>> = (0..slots.len()).map(|_| None).collect();
     let mut fallback = vec![false; slots.len()];
+    // The nominal drive's earlier frame of each slot: a branch that starts later keeps it.
+    let mut prev: Vec<Option<RgbImage>> = (0..slots.len()).map(|_| None).collect();
     let mut report = world.report();
     for k in 0..=last {
         if k > 0 {
@@ -267,6 +273,9 @@ fn cut_clips(sc: &Scenario, sub_seed: u64, slots: &[Slot], cfg: &SynthConfig) ->
             rec.push(&world);
         }
         for (j, slot) in slots.iter().enumerate() {
+            if cfg.prev_frame && k + PREV_FRAME_STEPS == slot.t0_index && cuts[j].is_none() {
+                prev[j] = Some(camera(sc, &world, cfg));
+            }
             match slot.perturbation {
                 Some(p) if k + p.lead_steps == slot.t0_index && !fallback[j] => {
                     if let Some(p) = p.at_branch(closing_on_leader(&world)) {
@@ -284,6 +293,7 @@ fn cut_clips(sc: &Scenario, sub_seed: u64, slots: &[Slot], cfg: &SynthConfig) ->
                     rec: Recording::default(),
                     t0_index: k,
                     image,
+                    prev: None,
                     command,
                     recovery,
                     late_brake: false,
@@ -294,11 +304,13 @@ fn cut_clips(sc: &Scenario, sub_seed: u64, slots: &[Slot], cfg: &SynthConfig) ->
         }
     }
     cuts.into_iter()
-        .map(|c| {
+        .zip(prev)
+        .map(|(c, nominal_prev)| {
             let mut c = c.expect("every slot cut");
             if !c.recovery {
                 c.rec = rec.truncated(c.t0_index + HORIZON + 1);
             }
+            c.prev = c.prev.or(nominal_prev);
             c
         })
         .collect()
@@ -336,6 +348,7 @@ fn try_branch(
     let (mut world, mut expert, mut rec) = (world.clone(), expert.clone(), rec.clone());
     let start = t0_index - p.lead_steps;
     let mut at_t0 = None;
+    let mut prev = None;
     for k in start + 1..=t0_index + HORIZON {
         if k <= t0_index {
             // Ramped in over the first half of the drift, then held.
@@ -347,12 +360,16 @@ fn try_branch(
         }
         let report = expert_step(&mut world, &mut expert)?;
         rec.push(&world);
+        if cfg.prev_frame && k + PREV_FRAME_STEPS == t0_index {
+            prev = Some(camera(sc, &world, cfg));
+        }
         if k == t0_index {
             at_t0 = Some((camera(sc, &world, cfg), sc.command_at(report.route_progress_m), report.route_offset_m));
         }
     }
     let (image, command, route_offset_m) = at_t0.expect("t0 inside the branch");
-    Ok(Cut { rec, t0_index, image, command, recovery: true, late_brake: p.late_brake, fallback: false, route_offset_m })
+    let (recovery, late_brake, fallback) = (true, p.late_brake, false);
+    Ok(Cut { rec, t0_index, image, prev, command, recovery, late_brake, fallback, route_offset_m })
 }
 
 /// The expert's label of a state another driver brought the world into (DAgger, DESIGN.md §5.4):
@@ -360,8 +377,9 @@ fn try_branch(
 /// frame, oldest first, the last the ego's current pose) and, as the future, the expert's own
 /// 6.4 s drive from that exact state, simulated on a copy of the world (its actuators taking
 /// over from the ego's current acceleration and curvature); `seed` (the route's) names the clip
-/// in an error. `None` when the expert cannot drive on cleanly from there (a collision or
-/// leaving the road within the horizon: no label to learn from).
+/// in an error; `prev`, the frame the driver saw `PREV_FRAME_STEPS` before (at `cfg.camera`),
+/// is stored where `cfg.prev_frame` asks for it. `None` when the expert cannot drive on cleanly
+/// from there (a collision or leaving the road within the horizon: no label to learn from).
 #[allow(clippy::too_many_arguments)]
 pub fn label_state(
     seed: u64,
@@ -369,6 +387,7 @@ pub fn label_state(
     world: &World,
     expert: &Expert,
     poses: &[Pose2],
+    prev: Option<&RgbImage>,
     clip_id: &str,
     split: &str,
     cfg: &SynthConfig,
@@ -396,6 +415,7 @@ pub fn label_state(
         rec.push(&world);
     }
     // `build_sample`'s seed only names the clip in an error: a labelled state's is its route's.
-    let (sample, _) = build_sample(seed, clip_id, split, cfg, sc, &rec, t0_index, image, command)?;
+    let frames = Frames { now: image, prev: prev.filter(|_| cfg.prev_frame).cloned() };
+    let (sample, _) = build_sample(seed, clip_id, split, cfg, sc, &rec, t0_index, frames, command)?;
     Ok(Some(sample))
 }

@@ -281,3 +281,38 @@ fn a_lane_change_is_commanded_when_it_begins() {
     }
     assert!(checked >= 10, "only {checked} commanded clips");
 }
+
+#[test]
+fn the_earlier_frame_is_the_camera_a_second_before_t0_and_changes_nothing_else() {
+    let one = episode_cfg(Some(ScenarioKind::StoppedVehicle), 30, 0.0);
+    let two = SynthConfig { prev_frame: true, ..one.clone() };
+    let mut pairs = 0;
+    for seed in 0..2u64 {
+        let a = pidrive_sim::synthesize_episode(700 + seed, &ids(30), "train", &two).unwrap();
+        assert_eq!(a, pidrive_sim::synthesize_episode(700 + seed, &ids(30), "train", &two).unwrap());
+        let b = pidrive_sim::synthesize_episode(700 + seed, &ids(30), "train", &one).unwrap();
+        for ((sa, _), (sb, _)) in a.iter().zip(&b) {
+            assert!(sb.prev_image_png.is_empty(), "one frame unless asked for");
+            assert!(sa.prev_image_png.starts_with(b"\x89PNG") && sa.prev_image_png != sa.image_png);
+            assert_eq!(pidrive_core::sample::Sample { prev_image_png: Vec::new(), ..sa.clone() }, *sb);
+        }
+        // Where two clips of the episode lie 1 s apart, the later one's earlier frame is the
+        // camera frame of the first.
+        for (i, (_, si)) in a.iter().enumerate() {
+            for (sj, stj) in &a[i + 1..] {
+                if ((stj.t0_s - si.t0_s) - 1.0).abs() < 1e-9 {
+                    assert_eq!(sj.prev_image_png, a[i].0.image_png, "{}", sj.clip_id);
+                    pairs += 1;
+                }
+            }
+        }
+    }
+    assert!(pairs >= 3, "only {pairs} clip pairs 1 s apart");
+    // The recovery clips' branches and the one-clip path render it too.
+    let recovery = SynthConfig { prev_frame: true, ..episode_cfg(None, 6, 1.0) };
+    for (s, _) in pidrive_sim::synthesize_episode(9, &ids(6), "train", &recovery).unwrap() {
+        assert!(s.prev_image_png.starts_with(b"\x89PNG"), "{}", s.clip_id);
+    }
+    let (s, _) = synthesize(3, "c", "train", &SynthConfig { prev_frame: true, ..cfg(None, None) }).unwrap();
+    assert!(s.prev_image_png.starts_with(b"\x89PNG") && s.prev_image_png != s.image_png);
+}

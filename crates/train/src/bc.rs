@@ -476,6 +476,14 @@ pub fn train(
     let tokenizer = BuiltinVocab::new();
     let train_data = load_split(&cfg.data, "train", mcfg.vision.image_size, None)?;
     let val_data = load_split(&cfg.data, "val", mcfg.vision.image_size, Some(cfg.eval_batches * cfg.batch_size))?;
+    if cfg.num_images == 2 {
+        let without = train_data.iter().filter(|p| p.prev_rgb.is_none()).count();
+        anyhow::ensure!(
+            without < train_data.len(),
+            "num_images = 2 reads the frame 1 s before t0, and no clip of {} holds one (pidrive synth --prev-frame)",
+            cfg.data.display()
+        );
+    }
     let samples: Vec<_> = train_data.iter().map(|p| p.sample.clone()).collect();
     let mut norm = ModelNorm::fit(&samples).context("normalisation stats of the train split")?;
     norm.prompt_state_channels = cfg.prompt_state_channels;

@@ -108,6 +108,12 @@ pub struct TrainConfig {
     /// past-motion dropout against the copycat shortcut, DESIGN.md §4); 0 turns it off.
     #[serde(default)]
     pub state_dropout: f64,
+    /// Camera frames per observation (`Pi05Config::num_images`, stored with the model): 1, t0's
+    /// frame, or 2, also the frame 1 s earlier, which shows how the scene moves (a lead's
+    /// closing speed; DESIGN.md §2). 2 needs data with `prev_image_png` (`pidrive synth
+    /// --prev-frame`); a config without the key reads as 1.
+    #[serde(default = "one_usize")]
+    pub num_images: usize,
 }
 
 pub(crate) fn cpu() -> String {
@@ -178,6 +184,7 @@ impl TrainConfig {
             curvature_loss_weight: 1.0,
             prompt_state_channels: pidrive_model::policy::all_state_channels(),
             state_dropout: 0.0,
+            num_images: 1,
         };
         Ok(match name {
             "debug" => Self {
@@ -245,6 +252,9 @@ impl TrainConfig {
         if self.data_parallel == 0 || self.data_parallel > self.batch_size {
             return bad("data_parallel must be between 1 and batch_size");
         }
+        if !(1..=2).contains(&self.num_images) {
+            return bad("num_images must be 1 (t0's frame) or 2 (also the frame 1 s earlier)");
+        }
         if self.data_parallel > 1 && self.flow_draws > 1 {
             return bad(
                 "data_parallel > 1 needs flow_draws = 1 (set data_parallel = 1 to draw several flow times per sample)",
@@ -301,7 +311,7 @@ impl TrainConfig {
     }
 
     pub fn model_config(&self) -> Pi05Config {
-        Pi05Config::preset(&self.preset).expect("validated")
+        Pi05Config { num_images: self.num_images, ..Pi05Config::preset(&self.preset).expect("validated") }
     }
 
     pub fn to_toml(&self) -> String {

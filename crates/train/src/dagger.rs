@@ -45,16 +45,19 @@ use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-/// The synthesis settings of an expert label for a policy reading `image_size` px frames.
-pub fn label_config(image_size: usize) -> pidrive_sim::SynthConfig {
-    let size = image_size as u32;
-    pidrive_sim::SynthConfig { camera: pidrive_sim::Camera::new(size, size, 70.0), ..Default::default() }
+/// The synthesis settings of an expert label for a policy of `cfg`: frames at its image size,
+/// and the earlier frame too for a two-frame policy.
+pub fn label_config(cfg: &pidrive_model::Pi05Config) -> pidrive_sim::SynthConfig {
+    let size = cfg.vision.image_size as u32;
+    let camera = pidrive_sim::Camera::new(size, size, 70.0);
+    pidrive_sim::SynthConfig { camera, prev_frame: cfg.num_images == 2, ..Default::default() }
 }
 
 /// The expert's label of a visited state (`pidrive_sim::episode::label_state` on a copy of its
 /// world), a sample `id` of the train split; `None` where the expert cannot drive on cleanly.
 pub fn label_visit(v: &Visit, id: &str, synth: &pidrive_sim::SynthConfig) -> Result<Option<Sample>> {
-    pidrive_sim::episode::label_state(v.route.seed, &v.route.scenario, v.world, v.expert, v.poses, id, "train", synth)
+    let (r, prev) = (v.route, v.prev_view);
+    pidrive_sim::episode::label_state(r.seed, &r.scenario, v.world, v.expert, v.poses, prev, id, "train", synth)
         .with_context(|| format!("labelling {id}"))
 }
 
@@ -358,7 +361,7 @@ impl Dagger {
         let drive = cfg.round_drive(round);
         let routes = benchmark_routes(&drive);
         let policy = self.policy();
-        let synth = label_config(policy.model.cfg.vision.image_size);
+        let synth = label_config(&policy.model.cfg);
         let mut got = Collected::default();
         let mut observe = |v: Visit| -> Result<()> {
             if !v.tick.is_multiple_of(cfg.label_every) {

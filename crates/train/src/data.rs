@@ -21,12 +21,22 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::path::Path;
 
-/// A sample in memory, image already at the model's resolution.
+/// A sample in memory, images already at the model's resolution.
 #[derive(Clone, Debug)]
 pub struct LoadedSample {
     pub sample: Sample,
     /// RGB8, `size × size × 3`.
     pub rgb: Vec<u8>,
+    /// The earlier frame (`Sample::prev_image_png`), where the data hold one.
+    pub prev_rgb: Option<Vec<u8>>,
+}
+
+impl LoadedSample {
+    /// A sample's frames at `image_size`.
+    pub fn new(sample: Sample, image_size: usize) -> anyhow::Result<Self> {
+        let (rgb, prev_rgb) = pidrive_model::policy::sample_frames(&sample, image_size)?;
+        Ok(Self { sample, rgb, prev_rgb })
+    }
 }
 
 /// Loads a whole split into memory at the model's image size.
@@ -39,9 +49,7 @@ pub fn load_split(
     let reader = SplitReader::open(dir, split)?;
     let mut out = Vec::with_capacity(reader.len());
     for s in reader.iter() {
-        let s = s?;
-        let (w, h, rgb) = decode_png(&s.image_png).map_err(|e| anyhow::anyhow!("{}: {e}", s.clip_id))?;
-        out.push(LoadedSample { rgb: resize_rgb(w, h, &rgb, image_size), sample: s });
+        out.push(LoadedSample::new(s?, image_size)?);
         if limit.is_some_and(|l| out.len() >= l) {
             break;
         }
@@ -54,6 +62,10 @@ pub fn load_split(
 #[derive(Clone, Debug)]
 pub struct HostBatch {
     pub images: Vec<f32>,
+    /// A two-frame model's earlier frames (`[B, 3, S, S]`, black where a sample has none: see
+    /// `prev_present`); empty for a one-frame model.
+    pub prev_images: Vec<f32>,
+    pub prev_present: Vec<bool>,
     pub image_size: usize,
     pub tokens: Vec<Vec<u32>>,
     pub token_mask: Vec<Vec<bool>>,
@@ -79,8 +91,15 @@ impl HostBatch {
     pub fn rows(&self, r: std::ops::Range<usize>) -> HostBatch {
         let img = 3 * self.image_size * self.image_size;
         let hd = self.horizon * self.action_dim;
+        let prev = if self.prev_images.is_empty() {
+            Vec::new()
+        } else {
+            self.prev_images[r.start * img..r.end * img].to_vec()
+        };
         HostBatch {
             images: self.images[r.start * img..r.end * img].to_vec(),
+            prev_images: prev,
+            prev_present: self.prev_present.get(r.clone()).map(<[bool]>::to_vec).unwrap_or_default(),
             image_size: self.image_size,
             tokens: self.tokens[r.clone()].to_vec(),
             token_mask: self.token_mask[r.clone()].to_vec(),
@@ -96,12 +115,13 @@ impl HostBatch {
 
     pub fn observation(&self, device: &Device) -> Observation {
         let (b, s) = (self.batch_size(), self.image_size);
-        Observation {
-            images: vec![Tensor::<4>::from_data(TensorData::new(self.images.clone(), [b, 3, s, s]), device)],
-            image_masks: vec![vec![true; b]],
-            tokens: self.tokens.clone(),
-            token_mask: self.token_mask.clone(),
+        let mut images = vec![Tensor::<4>::from_data(TensorData::new(self.images.clone(), [b, 3, s, s]), device)];
+        let mut image_masks = vec![vec![true; b]];
+        if !self.prev_images.is_empty() {
+            images.push(Tensor::<4>::from_data(TensorData::new(self.prev_images.clone(), [b, 3, s, s]), device));
+            image_masks.push(self.prev_present.clone());
         }
+        Observation { images, image_masks, tokens: self.tokens.clone(), token_mask: self.token_mask.clone() }
     }
 
     pub fn actions(&self, device: &Device) -> Tensor<3> {
@@ -247,6 +267,21 @@ pub fn batch_indices(n: usize, batch: usize, seed: u64, step: usize) -> Vec<usiz
     (0..batch).map(|k| perm[(within * batch + k) % n]).collect()
 }
 
+/// Appends one frame to a batch's images: black where the camera is blanked or the frame is
+/// absent, else CHW in [−1, 1], colour-jittered where asked for.
+fn push_frame(images: &mut Vec<f32>, rgb: Option<&[u8]>, s: usize, opts: &BatchOptions, rng: &mut ChaCha8Rng) {
+    let n = images.len();
+    match rgb {
+        Some(rgb) if !opts.blank_images => {
+            push_chw(rgb, images);
+            if opts.color_jitter {
+                color_jitter(&mut images[n..], rng);
+            }
+        }
+        _ => images.extend(std::iter::repeat_n(-1.0, 3 * s * s)),
+    }
+}
+
 /// Assembles a batch from `indices` with randomness from `rng`.
 pub fn assemble(
     data: &[LoadedSample],
@@ -259,22 +294,28 @@ pub fn assemble(
 ) -> anyhow::Result<HostBatch> {
     let s = cfg.vision.image_size;
     let (h, d) = (cfg.action_horizon, cfg.action_dim);
+    anyhow::ensure!((1..=2).contains(&cfg.num_images), "a policy reads 1 or 2 camera frames, not {}", cfg.num_images);
+    let two_frames = cfg.num_images == 2;
     let mut images = Vec::with_capacity(indices.len() * 3 * s * s);
+    let (mut prev_images, mut prev_present) = (Vec::new(), Vec::new());
     let (mut tokens, mut token_mask, mut actions, mut commands) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let mut meta = Vec::with_capacity(indices.len());
     let vocab = pidrive_model::prompt::BuiltinVocab::new();
     for &i in indices {
         let p = &data[i];
         anyhow::ensure!(p.rgb.len() == s * s * 3, "{}: image is not {s}×{s}", p.sample.clip_id);
-        // CHW in [−1, 1]; a blanked camera is black.
-        if opts.blank_images {
-            images.extend(std::iter::repeat_n(-1.0, 3 * s * s));
-        } else {
-            push_chw(&p.rgb, &mut images);
-            if opts.color_jitter {
-                let start = images.len() - 3 * s * s;
-                color_jitter(&mut images[start..], rng);
-            }
+        // CHW in [−1, 1]; a blanked camera is black. The earlier frame gets the same jitter.
+        let jitter_rng = rng.clone();
+        push_frame(&mut images, Some(&p.rgb), s, opts, rng);
+        if two_frames {
+            let prev = p.prev_rgb.as_deref();
+            anyhow::ensure!(
+                prev.is_none_or(|f| f.len() == s * s * 3),
+                "{}: earlier image is not {s}×{s}",
+                p.sample.clip_id
+            );
+            push_frame(&mut prev_images, prev, s, opts, &mut jitter_rng.clone());
+            prev_present.push(prev.is_some());
         }
         let dropped = opts.drop_all_commands || rng.random_bool(opts.command_dropout);
         let command = if dropped { Command::Drive } else { p.sample.command };
@@ -300,6 +341,8 @@ pub fn assemble(
         crate::rollout::FlowDraws::sample(b, 1, h * d, opts.time_beta, rng)?;
     Ok(HostBatch {
         images,
+        prev_images,
+        prev_present,
         image_size: s,
         tokens,
         token_mask,

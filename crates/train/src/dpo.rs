@@ -432,7 +432,7 @@ pub fn train(
     let train_data = load_split(&cfg.data, "train", size, None)?;
     let val = load_split(&cfg.data, "val", size, Some(cfg.eval_scenes))?
         .into_iter()
-        .map(|p| EvalClip { sample: p.sample, rgb: p.rgb })
+        .map(|p| EvalClip { sample: p.sample, rgb: p.rgb, prev_rgb: p.prev_rgb })
         .collect();
     let mut r = DpoTrainer {
         cfg: cfg.clone(),

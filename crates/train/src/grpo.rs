@@ -411,7 +411,7 @@ impl GrpoTrainer {
             train = load_split(&cfg.data, "train", size, None)?;
             val = load_split(&cfg.data, "val", size, Some(cfg.eval_scenes))?
                 .into_iter()
-                .map(|p| EvalClip { sample: p.sample, rgb: p.rgb })
+                .map(|p| EvalClip { sample: p.sample, rgb: p.rgb, prev_rgb: p.prev_rgb })
                 .collect();
         }
         let weight = resolve_curvature_weight(cfg.curvature_loss_weight, &cfg.init)?;

@@ -70,6 +70,7 @@ pub fn rollout_return(r: &RouteResult, w: &ReturnWeights) -> f64 {
 struct Recorded {
     rollout: usize,
     rgb: Vec<u8>,
+    prev_rgb: Option<Vec<u8>>,
     state: EgoState,
     command: Command,
     actions: Vec<f32>,
@@ -157,7 +158,7 @@ impl GrpoTrainer {
                 .iter()
                 .map(|&i| {
                     let d = &decisions[i];
-                    PolicyInput { rgb: &d.rgb, state: d.state, command: d.command }
+                    PolicyInput { rgb: &d.rgb, prev_rgb: d.prev_rgb.as_deref(), state: d.state, command: d.command }
                 })
                 .collect();
             let obs = observation(&inputs, &self.model, &self.norm, &self.device)?;
@@ -184,6 +185,7 @@ impl GrpoTrainer {
             decisions.push(Recorded {
                 rollout: d.route_pos,
                 rgb: d.rgb.to_vec(),
+                prev_rgb: d.prev_rgb.map(<[u8]>::to_vec),
                 state: d.state,
                 command: d.command,
                 actions,

@@ -7,8 +7,13 @@ use pidrive_train::bc::train;
 use pidrive_train::checkpoint::{latest, load_policy};
 use std::path::Path;
 
+/// Clips with the earlier frame (a one-frame model ignores it; `num_images = 2` reads it).
 fn dataset(dir: &Path) {
-    let cfg = SynthConfig { camera: Camera::new(32, 32, 70.0), ..Default::default() };
+    dataset_with(dir, true)
+}
+
+fn dataset_with(dir: &Path, prev_frame: bool) {
+    let cfg = SynthConfig { camera: Camera::new(32, 32, 70.0), prev_frame, ..Default::default() };
     let mut splits = std::collections::BTreeMap::new();
     for (split, n) in [("train", 8), ("val", 4)] {
         let mut w = SplitWriter::new(dir, split).unwrap();
@@ -84,6 +89,27 @@ fn resume_is_exact_with_the_scene_loss() {
 #[test]
 fn resume_is_exact_with_two_replicas_and_colour_jitter() {
     resume_is_exact(&["data_parallel=2", "color_jitter=true"]);
+}
+
+#[test]
+fn resume_is_exact_with_two_frames_on_two_replicas_with_colour_jitter() {
+    resume_is_exact(&["num_images=2", "data_parallel=2", "color_jitter=true"]);
+}
+
+#[test]
+fn two_frames_on_data_of_one_frame_is_an_error_that_says_how_to_make_them() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    dataset_with(&data, false);
+    let err = train(&config_with(&data, &["num_images=2"]), &tmp.path().join("run"), false, None, false).unwrap_err();
+    assert!(format!("{err:#}").contains("--prev-frame"), "{err:#}");
+    // The trained two-frame model says so in its config, which every consumer reads.
+    let two = tmp.path().join("two");
+    dataset_with(&two, true);
+    let run = tmp.path().join("run2");
+    train(&config_with(&two, &["num_images=2", "steps=2"]), &run, false, None, false).unwrap();
+    let policy = load_policy(&latest(&run).unwrap().unwrap(), &burn::prelude::Device::flex()).unwrap();
+    assert_eq!(policy.model.cfg.num_images, 2);
 }
 
 #[test]

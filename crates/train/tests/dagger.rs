@@ -32,8 +32,17 @@ fn config(data: &Path, init: &Path, extra: &[&str]) -> DaggerConfig {
 
 #[test]
 fn a_round_labels_the_states_the_policy_visited() {
+    round_labels_visited_states(1);
+}
+
+#[test]
+fn a_two_frame_policys_labels_hold_the_frame_it_saw_a_second_before() {
+    round_labels_visited_states(2);
+}
+
+fn round_labels_visited_states(num_images: usize) {
     let root = tempfile::tempdir().unwrap();
-    let (data, bc) = common::fixture(root.path());
+    let (data, bc) = common::fixture_with(root.path(), num_images);
     // β = 0: round 1 is the policy alone, so the same drive can be replayed here.
     let cfg = config(&data, &bc, &["beta=0.0", "rounds=1"]);
     let run = root.path().join("dagger");
@@ -52,18 +61,22 @@ fn a_round_labels_the_states_the_policy_visited() {
     policy.noise_scale = cfg.noise_scale;
     let drive = cfg.round_drive(1);
     let routes = benchmark_routes(&drive);
-    let mut visited: BTreeMap<String, Vec<Pose2>> = BTreeMap::new();
+    let mut visited: BTreeMap<String, (Vec<Pose2>, Vec<u8>)> = BTreeMap::new();
     let mut observe = |v: Visit| {
         if v.tick.is_multiple_of(cfg.label_every) {
             let origin = *v.poses.last().unwrap();
             let hist = v.poses[v.poses.len() - HISTORY..].iter().map(|p| origin.relative(*p)).collect();
-            visited.insert(format!("dagger-r01-route{:03}-t{:03}", v.route.index, v.tick), hist);
+            let prev = v.prev_view.map(|f| f.encode_png()).unwrap_or_default();
+            visited.insert(format!("dagger-r01-route{:03}-t{:03}", v.route.index, v.tick), (hist, prev));
         }
         Ok(())
     };
     drive_observed(&Driver::Policy(&policy), &routes, &drive, &device, &mut observe).unwrap();
     for s in &stored {
-        let hist = visited.get(&s.clip_id).unwrap_or_else(|| panic!("{} was not visited", s.clip_id));
+        let (hist, prev) = visited.get(&s.clip_id).unwrap_or_else(|| panic!("{} was not visited", s.clip_id));
+        // A two-frame policy's label holds the earlier frame it saw; a one-frame policy's none.
+        assert_eq!(prev.is_empty(), num_images == 1);
+        assert!(s.prev_image_png == *prev, "{}: not the earlier frame the policy saw", s.clip_id);
         for (a, b) in s.history.iter().zip(hist) {
             assert!((a.x - b.x).abs() < 2e-3 && (a.y - b.y).abs() < 2e-3, "{}: {a:?} vs {b:?}", s.clip_id);
         }

@@ -6,7 +6,12 @@ use pidrive_train::TrainConfig;
 use std::path::{Path, PathBuf};
 
 pub fn dataset(dir: &Path) {
-    let cfg = SynthConfig { camera: Camera::new(32, 32, 70.0), ..Default::default() };
+    dataset_with(dir, false)
+}
+
+/// `dataset`, its clips with the earlier frame (`prev_frame`) or without.
+pub fn dataset_with(dir: &Path, prev_frame: bool) {
+    let cfg = SynthConfig { camera: Camera::new(32, 32, 70.0), prev_frame, ..Default::default() };
     let mut splits = std::collections::BTreeMap::new();
     for (split, n) in [("train", 6), ("val", 3)] {
         let mut w = SplitWriter::new(dir, split).unwrap();
@@ -28,10 +33,16 @@ pub fn dataset(dir: &Path) {
 
 /// A data set and a two-step BC run on it (the GRPO init).
 pub fn fixture(root: &Path) -> (PathBuf, PathBuf) {
+    fixture_with(root, 1)
+}
+
+/// `fixture` with a BC of `num_images` camera frames (2: on clips with the earlier frame).
+pub fn fixture_with(root: &Path, num_images: usize) -> (PathBuf, PathBuf) {
     let data = root.join("data");
-    dataset(&data);
+    dataset_with(&data, num_images == 2);
     let bc = root.join("bc");
-    let cfg = TrainConfig::resolve("debug", None, &[format!("data=\"{}\"", data.display()), "steps=2".into()]).unwrap();
+    let sets = [format!("data=\"{}\"", data.display()), "steps=2".into(), format!("num_images={num_images}")];
+    let cfg = TrainConfig::resolve("debug", None, &sets).unwrap();
     pidrive_train::bc::train(&cfg, &bc, false, None, false).unwrap();
     (data, bc)
 }
