@@ -64,8 +64,7 @@ fn deterministic_policy(checkpoint: &str, device: &burn::prelude::Device) -> any
 
 /// A sample's camera frame at the model's `size`.
 fn frame(s: &pidrive_core::sample::Sample, size: usize) -> anyhow::Result<Vec<u8>> {
-    let (w, h, rgb) = pidrive_model::policy::decode_png(&s.image_png)?;
-    Ok(pidrive_model::policy::resize_rgb(w, h, &rgb, size))
+    Ok(pidrive_model::policy::sample_frames(s, size)?.0)
 }
 
 /// The policy's deterministic chunk for each input, in physical units.
@@ -217,10 +216,23 @@ fn brake_rows(
         if !keep(&s) {
             continue;
         }
-        let pair = variants(&s, frame(&s, size)?);
+        let (now, prev) = pidrive_model::policy::sample_frames(&s, size)?;
+        let pair = variants(&s, now.clone());
+        // A variant with the clip's own frame sees its earlier frame too; a blacked-out one a
+        // black earlier frame.
+        let earlier: Vec<Option<Vec<u8>>> = pair
+            .iter()
+            .map(|(rgb, _)| if *rgb == now { prev.clone() } else { prev.as_ref().map(|p| vec![0; p.len()]) })
+            .collect();
         let inputs: Vec<PolicyInput> = pair
             .iter()
-            .map(|(rgb, state)| PolicyInput { rgb, prev_rgb: None, state: *state, command: s.command })
+            .zip(&earlier)
+            .map(|((rgb, state), prev)| PolicyInput {
+                rgb,
+                prev_rgb: prev.as_deref(),
+                state: *state,
+                command: s.command,
+            })
             .collect();
         let chunks = plan(&policy, &inputs, &device)?;
         let row = [brake_2s(&s.actions), brake_2s(&chunks[0]), brake_2s(&chunks[1])];

@@ -5,6 +5,7 @@ use pidrive_sim::{Camera, SynthConfig, synthesize};
 use pidrive_train::TrainConfig;
 use std::path::{Path, PathBuf};
 
+#[allow(dead_code)] // each test binary compiles this module; not all of them use it
 pub fn dataset(dir: &Path) {
     dataset_with(dir, false)
 }
