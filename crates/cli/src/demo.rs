@@ -31,7 +31,9 @@ pub struct DemoPlan {
     pub bc_ema_decay: f64,
     /// BC's `curvature_loss_weight`: the flow loss weights the curvature channel 4× the
     /// acceleration's, so that bends, whose curvature is a small fraction of the junction-set σ,
-    /// are read from the camera (docs/results/bc-brake-lights-2026-12-13.md).
+    /// are read from the camera (docs/results/bc-brake-lights-2026-12-13.md, on test). On the
+    /// whole-episode data's validation split the plain mean (1) plans 0.40 m closer, as well on
+    /// bends (docs/results/bc-curvature-weight-val-2026-12-24.md): the committed demo used 4.
     pub bc_curvature_loss_weight: f64,
     pub grpo_steps: usize,
     pub dpo_steps: usize,
