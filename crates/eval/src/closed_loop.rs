@@ -714,7 +714,7 @@ fn policy_inputs(
         match e.views.back() {
             // A two-frame policy's frames were rendered as the steps were made.
             Some(now) => inputs.rgb.push(now.data.clone()),
-            None => inputs.rgb.push(render_view(&camera, e, route).data),
+            None => inputs.rgb.push(render_world(&camera, &e.world, route).data),
         }
         inputs.prev_rgb.push(e.prev_view().map(|v| v.data.clone()));
     }
@@ -722,10 +722,6 @@ fn policy_inputs(
 }
 
 /// The route's world through `camera`, in the scenario's light.
-fn render_view(camera: &Camera, e: &Episode, route: &Route) -> RgbImage {
-    render_world(camera, &e.world, route)
-}
-
 fn render_world(camera: &Camera, world: &World, route: &Route) -> RgbImage {
     let palette = Palette::for_lighting(route.scenario.lighting, route.scenario.palette_tint);
     render(camera, &world.network, &world.vehicles, &world.ego, route.scenario.lighting, &palette)
@@ -769,7 +765,7 @@ fn execute_step(
     e.poses.push(e.world.ego.pose);
     e.ticks += 1;
     if route.index < cfg.record_routes {
-        let camera = render_view(&camera_for(128), e, route);
+        let camera = render_world(&camera_for(128), &e.world, route);
         e.frames.push(Frame {
             time_s: e.world.time_s,
             camera,

@@ -165,7 +165,8 @@ pub struct PolicyInput<'a> {
 
 /// The model's image inputs, `frames` per row (t0's frame, then the earlier one), each
 /// `[B, 3, S, S]` in [−1, 1], with π0.5's per-image masks; an absent earlier frame is black and
-/// masked. Evaluation, the server and the trainers' batches all build them here.
+/// masked. Evaluation, the closed loop and the server build them here (`observation`); the
+/// trainers' batches hold their frames as floats already (`HostBatch::observation`).
 pub fn frame_tensors(
     rows: &[(&[u8], Option<&[u8]>)],
     frames: usize,

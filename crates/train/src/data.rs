@@ -91,15 +91,15 @@ impl HostBatch {
     pub fn rows(&self, r: std::ops::Range<usize>) -> HostBatch {
         let img = 3 * self.image_size * self.image_size;
         let hd = self.horizon * self.action_dim;
-        let prev = if self.prev_images.is_empty() {
-            Vec::new()
+        let (prev_images, prev_present) = if self.prev_images.is_empty() {
+            (Vec::new(), Vec::new())
         } else {
-            self.prev_images[r.start * img..r.end * img].to_vec()
+            (self.prev_images[r.start * img..r.end * img].to_vec(), self.prev_present[r.clone()].to_vec())
         };
         HostBatch {
             images: self.images[r.start * img..r.end * img].to_vec(),
-            prev_images: prev,
-            prev_present: self.prev_present.get(r.clone()).map(<[bool]>::to_vec).unwrap_or_default(),
+            prev_images,
+            prev_present,
             image_size: self.image_size,
             tokens: self.tokens[r.clone()].to_vec(),
             token_mask: self.token_mask[r.clone()].to_vec(),
@@ -305,7 +305,7 @@ pub fn assemble(
         let p = &data[i];
         anyhow::ensure!(p.rgb.len() == s * s * 3, "{}: image is not {s}×{s}", p.sample.clip_id);
         // CHW in [−1, 1]; a blanked camera is black. The earlier frame gets the same jitter.
-        let jitter_rng = rng.clone();
+        let mut jitter_rng = rng.clone();
         push_frame(&mut images, Some(&p.rgb), s, opts, rng);
         if two_frames {
             let prev = p.prev_rgb.as_deref();
@@ -314,7 +314,7 @@ pub fn assemble(
                 "{}: earlier image is not {s}×{s}",
                 p.sample.clip_id
             );
-            push_frame(&mut prev_images, prev, s, opts, &mut jitter_rng.clone());
+            push_frame(&mut prev_images, prev, s, opts, &mut jitter_rng);
             prev_present.push(prev.is_some());
         }
         let dropped = opts.drop_all_commands || rng.random_bool(opts.command_dropout);
