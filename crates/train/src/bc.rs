@@ -5,14 +5,14 @@
 use crate::checkpoint::{self, TrainState};
 use crate::config::TrainConfig;
 use crate::data::{
-    BatchOptions, HostBatch, LoadedSample, ModelNorm, assemble, batch_indices, load_split, shards, step_rng,
+    BatchOptions, HostBatch, LoadedSample, ModelNorm, assemble, batch_indices, load_split, oversampled_order, shards,
+    step_rng,
 };
 use crate::ema::Ema;
 use crate::init::initial_model;
 use crate::optim::{clip_grad_norm, optimizer, sum_grads, take_grads};
 use crate::parallel::run_replicas;
 use crate::runlog::{TrainSummary, append_jsonl, truncate_metrics};
-use crate::scene::N_LABELS;
 use anyhow::{Context, Result};
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::optim::{GradientsParams, ModuleOptimizer};
@@ -189,7 +189,7 @@ fn last_prompt_token(prefix_out: Tensor<3>, batch: &HostBatch, device: &Device) 
 }
 
 /// The scene-label loss: a linear `head` on the last prompt token's output regresses the
-/// standardised `scene::scene_labels` (`labels`, `[B·N_LABELS]`), mean squared error over the
+/// standardised `scene::bc_scene_labels` (`labels`, `[B·N]`), mean squared error over the
 /// labels that exist (`scene::masked_mse`). Like
 /// `meta_loss` a π0.5-style perception target for the backbone, but of what only the camera
 /// shows (the lane ahead, the lead), so the backbone must gather it from the image tokens.
@@ -200,7 +200,7 @@ pub fn scene_loss(
     labels: &[f32],
     device: &Device,
 ) -> Tensor<1> {
-    let pred = head.forward(last_prompt_token(prefix_out, batch, device)); // [B, N_LABELS]
+    let pred = head.forward(last_prompt_token(prefix_out, batch, device)); // [B, N]
     crate::scene::masked_mse(pred, labels, device)
 }
 
@@ -488,8 +488,20 @@ pub fn train(
     let mut norm = ModelNorm::fit(&samples).context("normalisation stats of the train split")?;
     norm.prompt_state_channels = cfg.prompt_state_channels;
     let scene = scene_targets(cfg, &train_data)?;
+    let order = oversampled_order(&train_data, cfg.lead_oversample);
+    if cfg.lead_oversample > 1 && show_progress {
+        let near = (order.len() - train_data.len()) / (cfg.lead_oversample - 1);
+        eprintln!(
+            "lead_oversample {}: {near} of {} clips have a lead within {} m; an epoch draws {}",
+            cfg.lead_oversample,
+            train_data.len(),
+            crate::data::LEAD_NEAR_M,
+            order.len()
+        );
+    }
     let metrics = run.join("metrics.jsonl");
-    let (mut learner, mut model) = Learner::start(cfg, run, resume, scene.is_some(), &device, &metrics)?;
+    let scene_width = scene.as_ref().map(|t| t[0].len());
+    let (mut learner, mut model) = Learner::start(cfg, run, resume, scene_width, &device, &metrics)?;
     std::fs::write(run.join("config.toml"), cfg.to_toml())?;
     std::fs::write(run.join("norm_stats.json"), serde_json::to_string_pretty(&norm)?)?;
 
@@ -516,9 +528,11 @@ pub fn train(
         let rx = rx;
         let (data, mcfg, norm, opts, tokenizer) = (&train_data, &mcfg, &norm, &opts, &tokenizer);
         let first = learner.state.step;
+        let order = &order;
         scope.spawn(move || {
             for step in first..end {
-                let idx = batch_indices(data.len(), cfg.batch_size, cfg.seed, step);
+                let idx: Vec<usize> =
+                    batch_indices(order.len(), cfg.batch_size, cfg.seed, step).into_iter().map(|k| order[k]).collect();
                 let rng = &mut step_rng(cfg.seed, TRAIN_STREAM, step as u64);
                 let b = assemble(data, &idx, mcfg, norm, tokenizer, opts, rng);
                 if tx.send(b.map(|b| (step, idx, b))).is_err() {
@@ -528,7 +542,8 @@ pub fn train(
         });
         for _ in first..end {
             let (step, idx, batch) = rx.recv().context("data thread ended early")??;
-            let labels: Option<Vec<f32>> = scene.as_ref().map(|table| idx.iter().flat_map(|&i| table[i]).collect());
+            let labels: Option<Vec<f32>> =
+                scene.as_ref().map(|table| idx.iter().flat_map(|&i| table[i].iter().copied()).collect());
             (model, last_loss) = learner.step(&run_ctx, model, step, &batch, labels.as_deref(), &replicas)?;
             bar.set_position(learner.state.step as u64);
             bar.set_message(format!("{last_loss:.4}"));
@@ -546,19 +561,22 @@ pub fn train(
     })
 }
 
-/// The scene-label targets of the train split, standardised over it, when the scene loss is on.
-fn scene_targets(cfg: &TrainConfig, train_data: &[LoadedSample]) -> Result<Option<Vec<[f32; N_LABELS]>>> {
+/// The scene-label targets of the train split (`scene::bc_scene_labels`, one row per clip),
+/// standardised over it, when the scene loss is on.
+fn scene_targets(cfg: &TrainConfig, train_data: &[LoadedSample]) -> Result<Option<Vec<Vec<f32>>>> {
     if cfg.scene_loss_weight <= 0.0 {
         return Ok(None);
     }
+    let closing = cfg.closing_speed_label;
     let raw = train_data
         .iter()
         .map(|p| {
-            crate::scene::scene_labels(&p.sample).with_context(|| format!("{}: no lane to label", p.sample.clip_id))
+            crate::scene::bc_scene_labels(&p.sample, closing)
+                .with_context(|| format!("{}: no lane to label", p.sample.clip_id))
         })
         .collect::<Result<Vec<_>>>()?;
-    let stats = crate::scene::SceneStats::fit(&raw)?;
-    Ok(Some(raw.iter().map(|l| stats.standardise(l)).collect()))
+    let stats = crate::scene::SceneStats::fit_named(&raw, &crate::scene::bc_label_names(closing))?;
+    Ok(Some(raw.iter().map(|l| stats.standardise_row(l)).collect()))
 }
 
 /// What every step of a run reads.
@@ -588,15 +606,14 @@ impl Learner {
         cfg: &TrainConfig,
         run: &Path,
         resume: bool,
-        with_scene_head: bool,
+        scene_width: Option<usize>,
         device: &Device,
         metrics: &Path,
     ) -> Result<(Self, Pi05)> {
         let mcfg = cfg.model_config();
-        let mut scene_head = if with_scene_head {
-            Some(crate::scene::scene_head(cfg.seed, mcfg.paligemma.width, device)?)
-        } else {
-            None
+        let mut scene_head = match scene_width {
+            Some(n) => Some(crate::scene::scene_head_of(cfg.seed, mcfg.paligemma.width, n, device)?),
+            None => None,
         };
         let (mut model, mut optim) = (initial_model(cfg, device)?, optimizer(cfg));
         let mut state = TrainState { step: 0, best_eval_loss: None, best_step: None };

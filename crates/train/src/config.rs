@@ -114,6 +114,17 @@ pub struct TrainConfig {
     /// --prev-frame`); a config without the key reads as 1.
     #[serde(default = "one_usize")]
     pub num_images: usize,
+    /// With the scene loss, also regress the lead's closing speed (`scene::bc_scene_labels`: the
+    /// ego's speed minus the lead's), which only two frames show (DESIGN.md §2). Off by default.
+    #[serde(default)]
+    pub closing_speed_label: bool,
+    /// How many times per epoch a training clip with a lead within `data::LEAD_NEAR_M` ahead is
+    /// drawn (`data::oversampled_order`): the clips that brake for a lead are few (239 late
+    /// surprises in 8,000) and the flow loss averages them away. A lead within that range is
+    /// common (29% of the clips with late brakes), so k = 3 makes them over half the draws.
+    /// 1 (the default) draws every clip once.
+    #[serde(default = "one_usize")]
+    pub lead_oversample: usize,
 }
 
 pub(crate) fn cpu() -> String {
@@ -185,6 +196,8 @@ impl TrainConfig {
             prompt_state_channels: pidrive_model::policy::all_state_channels(),
             state_dropout: 0.0,
             num_images: 1,
+            closing_speed_label: false,
+            lead_oversample: 1,
         };
         Ok(match name {
             "debug" => Self {
@@ -251,6 +264,12 @@ impl TrainConfig {
         }
         if self.data_parallel == 0 || self.data_parallel > self.batch_size {
             return bad("data_parallel must be between 1 and batch_size");
+        }
+        if self.lead_oversample == 0 {
+            return bad("lead_oversample must be at least 1 (1 draws every clip once per epoch)");
+        }
+        if self.closing_speed_label && self.scene_loss_weight <= 0.0 {
+            return bad("closing_speed_label is a scene label: it needs scene_loss_weight > 0");
         }
         if !(1..=2).contains(&self.num_images) {
             return bad("num_images must be 1 (t0's frame) or 2 (also the frame 1 s earlier)");
@@ -433,6 +452,10 @@ mod tests {
         let c2 = TrainConfig::resolve("tiny", None, &["init_checkpoint=\"/m.safetensors\"".into()]).unwrap();
         assert_eq!(c2.init_checkpoint.as_deref(), Some(Path::new("/m.safetensors")));
         assert!(TrainConfig::resolve("tiny", None, &["lr=-1".into()]).is_err());
+        // The closing-speed label is a scene label; a clip is drawn at least once.
+        let closing = TrainConfig::resolve("tiny", None, &["closing_speed_label=true".into()]).unwrap_err();
+        assert!(closing.contains("scene_loss_weight"), "{closing}");
+        assert!(TrainConfig::resolve("tiny", None, &["lead_oversample=0".into()]).unwrap_err().contains("at least 1"));
         // Round trip through the saved form.
         let back: TrainConfig = toml::from_str(&c.to_toml()).unwrap();
         assert_eq!(back, c);

@@ -267,6 +267,22 @@ pub fn batch_indices(n: usize, batch: usize, seed: u64, step: usize) -> Vec<usiz
     (0..batch).map(|k| perm[(within * batch + k) % n]).collect()
 }
 
+/// A lead this near ahead (m along the lane, `scene::lead_distance`) makes a clip one that
+/// `lead_oversample` draws more often: the expert brakes for a standing car from 50–70 m.
+pub const LEAD_NEAR_M: f64 = 60.0;
+
+/// The order an epoch draws `data` from: every index once, and `lead_oversample` times where
+/// the clip has a lead within `LEAD_NEAR_M` (`batch_indices` permutes positions of this list).
+pub fn oversampled_order(data: &[LoadedSample], lead_oversample: usize) -> Vec<usize> {
+    data.iter()
+        .enumerate()
+        .flat_map(|(i, p)| {
+            let near = crate::scene::lead_distance(&p.sample).is_some_and(|d| d <= LEAD_NEAR_M);
+            std::iter::repeat_n(i, if near { lead_oversample } else { 1 })
+        })
+        .collect()
+}
+
 /// Appends one frame to a batch's images: black where the camera is blanked or the frame is
 /// absent, else CHW in [−1, 1], colour-jittered where asked for.
 fn push_frame(images: &mut Vec<f32>, rgb: Option<&[u8]>, s: usize, opts: &BatchOptions, rng: &mut ChaCha8Rng) {

@@ -97,6 +97,18 @@ fn resume_is_exact_with_two_frames_on_two_replicas_with_colour_jitter() {
 }
 
 #[test]
+fn resume_is_exact_with_two_frames_the_closing_speed_label_and_lead_oversampling() {
+    resume_is_exact(&[
+        "num_images=2",
+        "finetune=\"full\"",
+        "freeze_vision=true",
+        "scene_loss_weight=0.5",
+        "closing_speed_label=true",
+        "lead_oversample=3",
+    ]);
+}
+
+#[test]
 fn two_frames_on_data_of_one_frame_is_an_error_that_says_how_to_make_them() {
     let tmp = tempfile::tempdir().unwrap();
     let data = tmp.path().join("data");

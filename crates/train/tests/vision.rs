@@ -52,6 +52,45 @@ fn scene_labels_read_the_lane_ahead_and_the_lead() {
 }
 
 #[test]
+fn the_closing_speed_label_tells_a_standing_lead_from_a_followed_one_and_oversampling_draws_near_leads_more() {
+    use pidrive_train::data::{LEAD_NEAR_M, LoadedSample, oversampled_order};
+    use pidrive_train::scene::{bc_label_names, bc_scene_labels, lead_distance};
+    let cfg = SynthConfig { camera: Camera::new(32, 32, 70.0), ..Default::default() };
+    let mut sample = synthesize(5, "s", "train", &cfg).unwrap().0;
+    sample.scene.lane_reference = Some(Polyline::new((0..40).map(|i| Vec2::new(i as f64 * 4.0 - 20.0, 0.0)).collect()));
+    sample.v0_mps = 10.0;
+    // Without the extra label BC's labels are the tower's.
+    sample.scene.agents = vec![agent(25.0, 0.4)];
+    let plain = bc_scene_labels(&sample, false).unwrap();
+    assert_eq!(plain, scene_labels(&sample).unwrap().to_vec());
+    assert_eq!(bc_label_names(false).len(), plain.len());
+    // A standing car 25 m ahead closes at the ego's own speed …
+    let standing = bc_scene_labels(&sample, true).unwrap();
+    assert_eq!((standing.len(), bc_label_names(true).len()), (plain.len() + 1, plain.len() + 1));
+    assert_eq!(&standing[..plain.len()], &plain[..]);
+    assert!((standing[plain.len()] - 10.0).abs() < 1e-6, "{standing:?}");
+    // … a car driving at 10 m/s at the same place (the same frame at t0) does not close …
+    sample.scene.agents[0].poses = (0..65).map(|i| Pose2::new(25.0 + i as f64, 0.4, 0.0)).collect();
+    let followed = bc_scene_labels(&sample, true).unwrap();
+    assert!(followed[plain.len()].abs() < 1e-6, "{followed:?}");
+    assert_eq!(followed[6], standing[6], "the same distance");
+    // … and without a lead in the lane there is no label.
+    sample.scene.agents = vec![agent(12.0, 3.5)];
+    assert!(bc_scene_labels(&sample, true).unwrap()[plain.len()].is_nan());
+    assert_eq!(lead_distance(&sample), None);
+
+    // Oversampling repeats the clips with a lead within LEAD_NEAR_M, each k times, in order.
+    let at = |x: f64| {
+        let mut s = sample.clone();
+        s.scene.agents = vec![agent(x, 0.0)];
+        LoadedSample { sample: s, rgb: vec![], prev_rgb: None }
+    };
+    let data = vec![at(LEAD_NEAR_M - 5.0), at(LEAD_NEAR_M + 5.0), at(10.0)];
+    assert_eq!(oversampled_order(&data, 1), vec![0, 1, 2]);
+    assert_eq!(oversampled_order(&data, 3), vec![0, 0, 0, 1, 2, 2, 2]);
+}
+
+#[test]
 fn lane_labels_exist_only_while_the_ego_drives_along_the_lane_and_losses_skip_the_missing() {
     use pidrive_train::scene::{N_LABELS, SceneStats, masked_mse};
     let cfg = SynthConfig { camera: Camera::new(32, 32, 70.0), ..Default::default() };
