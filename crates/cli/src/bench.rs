@@ -161,6 +161,7 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
                     .with_weight_decay(1e-10)
                     .init();
                 let obs = observation(&cfg, batch, &device);
+                let on_cpu = matches!(spec, pidrive_model::DeviceSpec::Cpu);
                 let mut times = Vec::new();
                 for i in 0..=iters.max(1) {
                     let actions = Tensor::<3>::random(
@@ -175,18 +176,14 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
                     );
                     let t = Instant::now();
                     let grads = if replicas == 1 {
-                        let loss = model.compute_loss(&obs, actions, noise, &vec![0.5; batch]).mean();
-                        GradientsParams::from_grads(loss.backward(), &model)
+                        let one = || {
+                            let loss = model.compute_loss(&obs, actions, noise, &vec![0.5; batch]).mean();
+                            GradientsParams::from_grads(loss.backward(), &model)
+                        };
+                        // As `bc::step_grads` runs one replica on the CPU: on the host pool.
+                        if on_cpu { pidrive_model::host_matmul::on_pool(one) } else { one() }
                     } else {
-                        replica_grads(
-                            &model,
-                            &obs,
-                            &actions,
-                            &noise,
-                            replicas,
-                            &device,
-                            matches!(spec, pidrive_model::DeviceSpec::Cpu),
-                        )?
+                        replica_grads(&model, &obs, &actions, &noise, replicas, &device, on_cpu)?
                     };
                     model = optim.step(1e-4, model, grads);
                     let _: Vec<f32> = model.action_out_proj.weight.val().try_into_vec_as()?;

@@ -239,7 +239,22 @@ enum TrainCommand {
 
 fn main() -> Result<()> {
     keep_freed_memory();
+    pidrive_model::host_matmul::init_pool();
     match Cli::parse().command {
+        // The server's model calls come from its own threads (and go to the pool themselves);
+        // the benchmarks time what each path does on its own.
+        Command::Serve(args) => serve_cmd::run(&args),
+        Command::Bench { command } => bench::run(command),
+        // Everything else runs on a worker of the host kernels' pool, so every product and
+        // attention it calls splits its work with the other worker instead of handing all of
+        // it over and sleeping until it is done (DESIGN.md §3, "host kernels").
+        command => pidrive_model::host_matmul::on_pool(move || run(command)),
+    }
+}
+
+/// One command, on the host kernels' pool.
+fn run(command: Command) -> Result<()> {
+    match command {
         Command::Demo { out, quick, seed } => demo::run(&out, quick, seed)?,
         Command::Synth(args) => synth_cmd(&args)?,
         Command::Import { command: ImportCommand::Pai(args) } => import_pai(&args)?,

@@ -26,6 +26,27 @@ const PARALLEL_WORK: usize = 192 * 192 * 192;
 /// Weight elements (4 MiB of f32) from which a product is bound by reading the weight.
 const BIG_WEIGHT: usize = 1 << 20;
 
+/// Sets up the host kernels' pool (rayon's global one) before its first use: one worker per
+/// core, each with the 8 MiB stack of a main thread, since whole commands run on a worker
+/// ([`on_pool`]). Later calls, and a pool already built, leave it as it is.
+pub fn init_pool() {
+    let _ = rayon::ThreadPoolBuilder::new().stack_size(8 << 20).build_global();
+}
+
+/// Runs `f` on a worker of the host kernels' pool (where it already is, in place). Called from
+/// outside the pool, every product or attention `f` calls would hand all its blocks to the
+/// workers and put the caller to sleep until they finish — a wake-up and a sleep per call,
+/// 30% of a `tiny` inference at batch 1 in the kernel's scheduler. On a worker, the caller
+/// runs one block itself while the other worker takes the rest.
+pub fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    if rayon::current_thread_index().is_some() {
+        return f();
+    }
+    let mut out = None;
+    rayon::scope(|_| out = Some(f()));
+    out.expect("the scope ran its body")
+}
+
 /// An f32 matrix inside a host buffer: its first element's address and its strides (elements).
 #[derive(Clone, Copy, Debug)]
 pub(crate) struct Mat {

@@ -278,11 +278,12 @@ fn softmax_score_grad_body<M: MulAdd>(dp: &mut [f32], p: &[f32], sk: usize, scal
     }
 }
 
-/// Each kernel body compiled twice — for the baseline x86-64 target and with AVX2 and FMA (its
-/// multiply-adds fused) — and the AVX2 build chosen at run time where the CPU has both;
-/// elsewhere the portable build.
+/// Each kernel body compiled three times — for the baseline x86-64 target, with AVX2 and FMA
+/// (its multiply-adds fused), and with AVX-512F too (16 lanes a vector) — and the widest build
+/// the CPU runs chosen at run time. The two vector builds compute the same operations in the
+/// same order (the bodies' sums keep their own `LANES` accumulators), so they give the same bits.
 macro_rules! multiversion {
-    ($name:ident, $avx:ident, $body:ident, ($($arg:ident: $ty:ty),*)) => {
+    ($name:ident, $avx:ident, $wide:ident, $body:ident, ($($arg:ident: $ty:ty),*)) => {
         #[cfg(target_arch = "x86_64")]
         #[target_feature(enable = "avx2,fma")]
         #[allow(clippy::too_many_arguments)] // the body's own arguments
@@ -290,35 +291,70 @@ macro_rules! multiversion {
             $body::<Fused>($($arg),*)
         }
 
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx512f,avx2,fma")]
+        #[allow(clippy::too_many_arguments)]
+        fn $wide($($arg: $ty),*) {
+            $body::<Fused>($($arg),*)
+        }
+
         #[allow(clippy::too_many_arguments)] // the body's own arguments
         fn $name($($arg: $ty),*) {
             #[cfg(target_arch = "x86_64")]
-            if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-                // SAFETY: the CPU supports AVX2 and FMA, the only features `$avx` is compiled for.
-                return unsafe { $avx($($arg),*) };
+            match isa() {
+                // SAFETY: the CPU supports every feature the chosen build is compiled for.
+                Isa::Avx512 => return unsafe { $wide($($arg),*) },
+                Isa::Avx2 => return unsafe { $avx($($arg),*) },
+                Isa::Baseline => {}
             }
             $body::<Plain>($($arg),*)
         }
     };
 }
 
-multiversion!(scaled_masked_softmax_rows, scaled_masked_softmax_avx2, scaled_masked_softmax_body, (buf: &mut [f32], bias: &[f32], batch: usize, sk: usize, scale: f32));
-multiversion!(softmax_rows, softmax_rows_avx2, softmax_rows_body, (buf: &mut [f32], n: usize));
-multiversion!(gelu_tanh_in_place, gelu_tanh_avx2, gelu_tanh_body, (buf: &mut [f32]));
-multiversion!(rms_modulate_rows, rms_modulate_avx2, rms_modulate_body, (buf: &mut [f32], d: usize, eps: f32, scale: &[f32], shift: Option<&[f32]>, batch: usize));
-multiversion!(softmax_stats_rows, softmax_stats_avx2, softmax_stats_body, (buf: &mut [f32], bias: &[f32], sk: usize, scale: f32, max: &mut [f32], inv: &mut [f32]));
-multiversion!(softmax_recompute_rows, softmax_recompute_avx2, softmax_recompute_body, (buf: &mut [f32], bias: &[f32], sk: usize, scale: f32, max: &[f32], inv: &[f32]));
-multiversion!(softmax_score_grad_rows, softmax_score_grad_avx2, softmax_score_grad_body, (dp: &mut [f32], p: &[f32], sk: usize, scale: f32));
-multiversion!(rope_rows, rope_avx2, rope_body, (buf: &mut [f32], cos: &[f32], sin: &[f32], n: usize, s: usize, dh: usize));
+/// The widest kernel build this CPU runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Isa {
+    Avx512,
+    Avx2,
+    Baseline,
+}
 
-/// The vector instruction set the host kernels run with on this CPU ("avx2+fma", else the x86-64
-/// baseline); the matmuls' gemm crate picks its own (AVX-512 where the CPU has it).
+/// `PIDRIVE_KERNELS=avx2` keeps the kernels at 8 lanes on an AVX-512 CPU (to compare the
+/// builds' speed); read once.
+fn isa() -> Isa {
+    static ISA: std::sync::OnceLock<Isa> = std::sync::OnceLock::new();
+    *ISA.get_or_init(|| {
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::is_x86_feature_detected as has;
+            if has!("avx2") && has!("fma") {
+                let avx2_only = std::env::var("PIDRIVE_KERNELS").is_ok_and(|v| v == "avx2");
+                return if has!("avx512f") && !avx2_only { Isa::Avx512 } else { Isa::Avx2 };
+            }
+        }
+        Isa::Baseline
+    })
+}
+
+multiversion!(scaled_masked_softmax_rows, scaled_masked_softmax_avx2, scaled_masked_softmax_avx512, scaled_masked_softmax_body, (buf: &mut [f32], bias: &[f32], batch: usize, sk: usize, scale: f32));
+multiversion!(softmax_rows, softmax_rows_avx2, softmax_rows_avx512, softmax_rows_body, (buf: &mut [f32], n: usize));
+multiversion!(gelu_tanh_in_place, gelu_tanh_avx2, gelu_tanh_avx512, gelu_tanh_body, (buf: &mut [f32]));
+multiversion!(rms_modulate_rows, rms_modulate_avx2, rms_modulate_avx512, rms_modulate_body, (buf: &mut [f32], d: usize, eps: f32, scale: &[f32], shift: Option<&[f32]>, batch: usize));
+multiversion!(softmax_stats_rows, softmax_stats_avx2, softmax_stats_avx512, softmax_stats_body, (buf: &mut [f32], bias: &[f32], sk: usize, scale: f32, max: &mut [f32], inv: &mut [f32]));
+multiversion!(softmax_recompute_rows, softmax_recompute_avx2, softmax_recompute_avx512, softmax_recompute_body, (buf: &mut [f32], bias: &[f32], sk: usize, scale: f32, max: &[f32], inv: &[f32]));
+multiversion!(softmax_score_grad_rows, softmax_score_grad_avx2, softmax_score_grad_avx512, softmax_score_grad_body, (dp: &mut [f32], p: &[f32], sk: usize, scale: f32));
+multiversion!(rope_rows, rope_avx2, rope_avx512, rope_body, (buf: &mut [f32], cos: &[f32], sin: &[f32], n: usize, s: usize, dh: usize));
+
+/// The vector instruction set the host kernels run with on this CPU ("avx512f+avx2+fma",
+/// "avx2+fma", else the x86-64 baseline); the matmuls' gemm crate picks its own (AVX-512 where
+/// the CPU has it).
 pub fn vector_isa() -> &'static str {
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-        return "avx2+fma";
+    match isa() {
+        Isa::Avx512 => "avx512f+avx2+fma",
+        Isa::Avx2 => "avx2+fma",
+        Isa::Baseline => "baseline",
     }
-    "baseline"
 }
 
 /// Whether `t` can take the host path: f32 on the Flex device, no autodiff.
@@ -499,8 +535,8 @@ fn gelu_backward_body<M: MulAdd>(grad: &mut [f32], x: &[f32]) {
     }
 }
 
-multiversion!(softmax_backward, softmax_backward_avx2, softmax_backward_body, (grad: &mut [f32], y: &[f32], n: usize));
-multiversion!(gelu_backward, gelu_backward_avx2, gelu_backward_body, (grad: &mut [f32], x: &[f32]));
+multiversion!(softmax_backward, softmax_backward_avx2, softmax_backward_avx512, softmax_backward_body, (grad: &mut [f32], y: &[f32], n: usize));
+multiversion!(gelu_backward, gelu_backward_avx2, gelu_backward_avx512, gelu_backward_body, (grad: &mut [f32], x: &[f32]));
 
 /// RMSNorm-with-modulation's backward over rows of `d` of one batch entry (`g`, `x`, `dx` its
 /// rows; `scale` its `d` entries): with r = rsqrt(mean(x²) + eps) and u = g·(1 + scale),
@@ -555,7 +591,7 @@ fn transposed_rotation(sin: &[f32], dh: usize) -> Vec<f32> {
     out
 }
 
-multiversion!(rms_modulate_grad_rows, rms_modulate_grad_avx2, rms_modulate_grad_body, (g: &[f32], x: &[f32], scale: &[f32], d: usize, eps: f32, dx: &mut [f32], ds: &mut [f32], dh: &mut [f32]));
+multiversion!(rms_modulate_grad_rows, rms_modulate_grad_avx2, rms_modulate_grad_avx512, rms_modulate_grad_body, (g: &[f32], x: &[f32], scale: &[f32], d: usize, eps: f32, dx: &mut [f32], ds: &mut [f32], dh: &mut [f32]));
 
 /// The sum of a row, in `LANES` partial sums (the order every LayerNorm pass uses).
 #[inline(always)]
@@ -623,8 +659,8 @@ fn layer_norm_grad_body<M: MulAdd>(
     }
 }
 
-multiversion!(layer_norm_rows, layer_norm_avx2, layer_norm_body, (buf: &mut [f32], d: usize, eps: f32, w: &[f32], b: &[f32]));
-multiversion!(layer_norm_grad_rows, layer_norm_grad_avx2, layer_norm_grad_body, (g: &[f32], x: &[f32], w: &[f32], d: usize, eps: f32, dx: &mut [f32], dw: &mut [f32], db: &mut [f32]));
+multiversion!(layer_norm_rows, layer_norm_avx2, layer_norm_avx512, layer_norm_body, (buf: &mut [f32], d: usize, eps: f32, w: &[f32], b: &[f32]));
+multiversion!(layer_norm_grad_rows, layer_norm_grad_avx2, layer_norm_grad_avx512, layer_norm_grad_body, (g: &[f32], x: &[f32], w: &[f32], d: usize, eps: f32, dx: &mut [f32], dw: &mut [f32], db: &mut [f32]));
 
 /// Rows per task of the LayerNorm passes: a fixed cut, so that the weight's gradient sums in
 /// the same order whatever the thread count.
@@ -1018,6 +1054,67 @@ mod tests {
 
     fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
         t.into_data().try_to_vec::<f32>().unwrap()
+    }
+
+    /// The AVX-512 build of a kernel gives the AVX2 build's bits: the same operations in the
+    /// same order, only more lanes a vector (rows of lengths that leave remainders of both).
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn the_avx512_build_gives_the_avx2_builds_bits() {
+        use std::arch::is_x86_feature_detected as has;
+        if !(has!("avx512f") && has!("avx2") && has!("fma")) {
+            eprintln!("skipped: this CPU has no AVX-512F (the AVX-512 build never runs here)");
+            return;
+        }
+        let mut rng = 0x2545_f491_4f6c_dd1du64;
+        let mut draw = |n: usize| -> Vec<f32> {
+            (0..n)
+                .map(|_| {
+                    rng ^= rng << 13;
+                    rng ^= rng >> 7;
+                    rng ^= rng << 17;
+                    (rng >> 40) as f32 / (1u64 << 24) as f32 * 8.0 - 4.0
+                })
+                .collect()
+        };
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        type Kernel = unsafe fn(&mut [f32], &[f32], &[f32]);
+        // Each case: (name, AVX2 build, AVX-512 build) over (buffer, a, b) of one shape.
+        let cases: [(&str, Kernel, Kernel); 5] = [
+            // SAFETY (every closure): the test checked the CPU for every feature both builds use.
+            (
+                "masked softmax",
+                |x, b, _| unsafe { scaled_masked_softmax_avx2(x, b, 2, 152, 0.25) },
+                |x, b, _| unsafe { scaled_masked_softmax_avx512(x, b, 2, 152, 0.25) },
+            ),
+            ("gelu", |x, _, _| unsafe { gelu_tanh_avx2(x) }, |x, _, _| unsafe { gelu_tanh_avx512(x) }),
+            (
+                "rms modulate",
+                |x, s, h| unsafe { rms_modulate_avx2(x, 76, 1e-6, &s[..152], Some(&h[..152]), 2) },
+                |x, s, h| unsafe { rms_modulate_avx512(x, 76, 1e-6, &s[..152], Some(&h[..152]), 2) },
+            ),
+            (
+                "rope",
+                |x, c, s| unsafe { rope_avx2(x, c, s, 3, 38, 16) },
+                |x, c, s| unsafe { rope_avx512(x, c, s, 3, 38, 16) },
+            ),
+            (
+                "layer norm",
+                |x, w, b| unsafe { layer_norm_avx2(x, 19, 1e-6, &w[..19], &b[..19]) },
+                |x, w, b| unsafe { layer_norm_avx512(x, 19, 1e-6, &w[..19], &b[..19]) },
+            ),
+        ];
+        for (name, avx2, avx512) in cases {
+            // 2 batch rows × 3 heads × 38 rows × 16: 3,648 values; the operands are as long.
+            let (x, a, b) = (draw(3648), draw(3648), draw(3648));
+            let (mut one, mut two) = (x.clone(), x);
+            // SAFETY: as above.
+            unsafe {
+                avx2(&mut one, &a, &b);
+                avx512(&mut two, &a, &b);
+            }
+            assert_eq!(bits(&one), bits(&two), "{name}: the builds differ");
+        }
     }
 
     /// The host kernels equal burn's ops (what the autodiff path runs) on the same inputs.

@@ -505,6 +505,14 @@ impl Pi05 {
     /// N Euler steps from noise (t = 1) to actions (t = 0), the prefix run once (openpi
     /// `sample_actions`).
     pub fn sample_actions(&self, obs: &Observation, noise: Tensor<3>, num_steps: usize) -> Tensor<3> {
+        if self.device() == Device::flex() {
+            crate::host_matmul::on_pool(|| self.sample_actions_here(obs, noise, num_steps))
+        } else {
+            self.sample_actions_here(obs, noise, num_steps)
+        }
+    }
+
+    fn sample_actions_here(&self, obs: &Observation, noise: Tensor<3>, num_steps: usize) -> Tensor<3> {
         let cache = self.prefix_cache(obs);
         let b = obs.batch_size();
         let dt = -1.0 / num_steps as f64;

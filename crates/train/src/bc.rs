@@ -362,7 +362,10 @@ pub fn step_grads(
     let n = batch.batch_size();
     let parts = shards(n, cfg.data_parallel);
     if parts.len() == 1 {
-        return shard_grads(model, head, batch, labels, 1.0, cfg, step, device);
+        let one = || shard_grads(model, head, batch, labels, 1.0, cfg, step, device);
+        // On the CPU the step runs on a worker of the host kernels' pool, which then takes the
+        // products' and attention's other halves without waking the caller (DESIGN.md §3).
+        return if replicas.on_host_pool() { pidrive_model::host_matmul::on_pool(one) } else { one() };
     }
     let label_dim = labels.map_or(0, |l| l.len() / n.max(1));
     let collective = replicas.collective.as_ref().map(|(inner, _)| inner.as_slice());
