@@ -47,6 +47,7 @@ PY
   echo "# π0.5 speed on this CPU: pidrive (burn 0.22 Flex) vs LeRobot 0.4.4 PyTorch PI05"
   echo
   echo "$(date -u +%FT%TZ), $(nproc) cores ($(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs)), 2 threads each, f32."
+  echo "Machine as pidrive reads it: $("$pidrive" bench model --preset debug --iters 1 --inference-only | python3 -c 'import json, sys; print(json.load(sys.stdin)["machine"])')."
   echo "Command: scripts/bench-model.sh. Inference = sample_actions (1 image, prompt, 10 Euler steps, prefix KV cached, batch 1);"
   echo "train step = flow-matching loss forward + backward + AdamW (β 0.9/0.95), batch 8, full fine-tune. Median of 5 after a warm-up,"
   echo "then the median over ${ROUNDS:-3} alternating rounds of ours and the reference."

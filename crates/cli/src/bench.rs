@@ -126,7 +126,7 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
             anyhow::ensure!((1..=batch).contains(&replicas), "--replicas must be between 1 and --batch");
             let cfg = Pi05Config::preset(&preset)?;
             let mode = crate::model_cmd::parse_finetune(&finetune)?;
-            let mut result = serde_json::json!({ "impl": backend_name(spec), "device": spec.to_string(), "preset": preset, "finetune": finetune, "batch": batch, "infer_batch": infer_batch, "replicas": replicas, "threads": std::thread::available_parallelism().map_or(1, |n| n.get()) });
+            let mut result = serde_json::json!({ "impl": backend_name(spec), "device": spec.to_string(), "preset": preset, "finetune": finetune, "batch": batch, "infer_batch": infer_batch, "replicas": replicas, "threads": std::thread::available_parallelism().map_or(1, |n| n.get()), "machine": pidrive_eval::machine() });
             // Inference: batch `infer_batch`, the preset's steps, prefix cached.
             let plain = spec.device().map_err(anyhow::Error::msg)?;
             plain.seed(0);

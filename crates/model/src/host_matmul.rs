@@ -34,10 +34,10 @@ pub fn init_pool() {
 }
 
 /// Runs `f` on a worker of the host kernels' pool (where it already is, in place). Called from
-/// outside the pool, every product or attention `f` calls would hand all its blocks to the
-/// workers and put the caller to sleep until they finish — a wake-up and a sleep per call,
-/// 30% of a `tiny` inference at batch 1 in the kernel's scheduler. On a worker, the caller
-/// runs one block itself while the other worker takes the rest.
+/// outside the pool, every attention and every product that splits its work would hand all its
+/// blocks to the workers and put the caller to sleep until they finish — a wake-up and a sleep
+/// per call, 30% of a `tiny` inference at batch 1 in the kernel's scheduler. On a worker, the
+/// caller runs one block itself while the other worker takes the rest.
 pub fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
     if rayon::current_thread_index().is_some() {
         return f();
@@ -287,6 +287,20 @@ mod tests {
     /// Transposed views of row-major transposes: the same values, strided.
     fn strided(t: Tensor<2>) -> Tensor<2> {
         Tensor::<2>::from_data(t.clone().transpose().into_data(), &t.device()).transpose()
+    }
+
+    /// `on_pool` runs its closure on a worker of the pool and returns its value; on a worker it
+    /// runs in place (the same thread).
+    #[test]
+    fn on_pool_runs_on_a_worker_and_in_place_there() {
+        assert_eq!(rayon::current_thread_index(), None, "the test thread is not a worker");
+        let (outer, inner) = on_pool(|| {
+            let here = rayon::current_thread_index();
+            (here, on_pool(rayon::current_thread_index))
+        });
+        assert!(outer.is_some(), "the closure ran outside the pool");
+        assert_eq!(inner, outer, "a nested call moved to another worker");
+        assert_eq!(on_pool(|| 6 * 7), 42);
     }
 
     /// Every cut (columns, rows, one block) and thread count gives burn's product, on contiguous
