@@ -614,10 +614,8 @@ impl Learner {
         metrics: &Path,
     ) -> Result<(Self, Pi05)> {
         let mcfg = cfg.model_config();
-        let mut scene_head = match scene_width {
-            Some(n) => Some(crate::scene::scene_head_of(cfg.seed, mcfg.paligemma.width, n, device)?),
-            None => None,
-        };
+        let mut scene_head =
+            scene_width.map(|n| crate::scene::scene_head_of(cfg.seed, mcfg.paligemma.width, n, device)).transpose()?;
         let (mut model, mut optim) = (initial_model(cfg, device)?, optimizer(cfg));
         let mut state = TrainState { step: 0, best_eval_loss: None, best_step: None };
         let latest = if resume { checkpoint::latest(run)? } else { None };

@@ -76,7 +76,7 @@ fn labels_and_lead(sample: &Sample) -> Option<([f32; N_LABELS], Lead<'_>)> {
     for (o, ahead) in out.iter_mut().zip([10.0, 20.0, 30.0, 40.0, 60.0]) {
         *o = if along { lane.point_at(s0 + ahead).0.y as f32 } else { f32::NAN };
     }
-    let lead = lead_ahead(sample, lane);
+    let lead = lead_ahead(sample, lane, s0);
     out[5] = lead.is_some() as u8 as f32;
     out[6] = lead.map_or(LEAD_RANGE_M, |l| l.0) as f32;
     out[7] = lead.map_or(0.0, |(_, a)| {
@@ -112,7 +112,8 @@ pub fn bc_label_names(closing: bool) -> Vec<&'static str> {
 /// The distance along the lane to the lead at t0 (`lead_ahead`), `None` without one within
 /// `LEAD_RANGE_M` (or without a lane).
 pub fn lead_distance(sample: &Sample) -> Option<f64> {
-    lead_ahead(sample, label_lane(sample)?).map(|(d, _)| d)
+    let lane = label_lane(sample)?;
+    lead_ahead(sample, lane, lane.project(Vec2::new(0.0, 0.0)).s_m).map(|(d, _)| d)
 }
 
 /// The lane the labels are read along: `lane_reference`, else the route; `None` when neither
@@ -124,9 +125,8 @@ fn label_lane(sample: &Sample) -> Option<&Polyline> {
 }
 
 /// The nearest agent within `LEAD_LATERAL_M` of `lane` and 0–`LEAD_RANGE_M` ahead of the ego
-/// along it at t0, with its distance along the lane.
-fn lead_ahead<'a>(sample: &'a Sample, lane: &Polyline) -> Lead<'a> {
-    let s0 = lane.project(Vec2::new(0.0, 0.0)).s_m;
+/// (at `s0` along it) at t0, with its distance along the lane.
+fn lead_ahead<'a>(sample: &'a Sample, lane: &Polyline, s0: f64) -> Lead<'a> {
     sample
         .scene
         .agents
@@ -178,12 +178,17 @@ impl SceneStats {
 
     /// Standardised labels; a missing one stays NaN.
     pub fn standardise(&self, l: &[f32; N_LABELS]) -> [f32; N_LABELS] {
-        std::array::from_fn(|j| ((l[j] as f64 - self.mean[j]) / self.std[j]) as f32)
+        std::array::from_fn(|j| self.z(j, l[j]))
     }
 
     /// `standardise` for a row of any length (the statistics' own).
     pub fn standardise_row(&self, l: &[f32]) -> Vec<f32> {
-        l.iter().zip(self.mean.iter().zip(&self.std)).map(|(&v, (m, s))| ((v as f64 - m) / s) as f32).collect()
+        l.iter().enumerate().map(|(j, &v)| self.z(j, v)).collect()
+    }
+
+    /// Label `j`'s value `v` standardised.
+    fn z(&self, j: usize, v: f32) -> f32 {
+        ((v as f64 - self.mean[j]) / self.std[j]) as f32
     }
 }
 
