@@ -59,14 +59,23 @@ pub fn batch_loss(
 /// The mean of a per-element flow loss `[B, H, D]`, each action channel weighted by
 /// `weights` (`TrainConfig::action_loss_weights`; `None`: the plain mean).
 pub fn channel_weighted_mean(per_element: Tensor<3>, weights: Option<&[f32]>) -> Tensor<1> {
-    match weights {
-        None => per_element.mean(),
-        Some(w) => {
-            let device = per_element.device();
-            let w = Tensor::<1>::from_data(TensorData::new(w.to_vec(), [w.len()]), &device).reshape([1, 1, w.len()]);
-            (per_element * w).mean()
-        }
+    weighted_flow_mean(per_element, weights, &[])
+}
+
+/// `channel_weighted_mean` with each row also weighted by `rows` (`HostBatch::sample_weights`,
+/// averaging 1; empty: every row 1): mean over rows, steps and channels of w_row·w_d·(u − v)².
+pub fn weighted_flow_mean(per_element: Tensor<3>, weights: Option<&[f32]>, rows: &[f32]) -> Tensor<1> {
+    let device = per_element.device();
+    let mut per = per_element;
+    if let Some(w) = weights {
+        let w = Tensor::<1>::from_data(TensorData::new(w.to_vec(), [w.len()]), &device).reshape([1, 1, w.len()]);
+        per = per * w;
     }
+    if !rows.is_empty() {
+        let r = Tensor::<1>::from_data(TensorData::new(rows.to_vec(), [rows.len()]), &device).reshape([rows.len(), 1, 1]);
+        per = per * r;
+    }
+    per.mean()
 }
 
 /// `batch_loss` with the flow loss's action channels weighted (`channel_weighted_mean`).
@@ -105,17 +114,18 @@ pub fn batch_loss_parts(
     device: &Device,
 ) -> Result<BatchLoss> {
     let meta = parts.meta;
+    let rows_w = &batch.sample_weights[..];
     let obs = batch.observation(device);
     if draws <= 1 {
         let (actions, noise) = (batch.actions(device), batch.noise(device));
         if !(meta || parts.prefix) {
             let loss = model.compute_loss(&obs, actions, noise, &batch.time);
-            return Ok(BatchLoss { flow: channel_weighted_mean(loss, weights), meta: None, prefix_out: None });
+            return Ok(BatchLoss { flow: weighted_flow_mean(loss, weights, rows_w), meta: None, prefix_out: None });
         }
         let (loss, prefix_out) = model.compute_loss_with_prefix(&obs, actions, noise, &batch.time);
         let meta = meta.then(|| meta_loss(model, prefix_out.clone(), batch, device));
         let prefix_out = parts.prefix.then_some(prefix_out);
-        return Ok(BatchLoss { flow: channel_weighted_mean(loss, weights), meta, prefix_out });
+        return Ok(BatchLoss { flow: weighted_flow_mean(loss, weights, rows_w), meta, prefix_out });
     }
     anyhow::ensure!(!meta, "the meta-action loss needs flow_draws = 1");
     let (b, h, d) = (batch.batch_size(), batch.horizon, batch.action_dim);
@@ -125,7 +135,8 @@ pub fn batch_loss_parts(
     let actions = batch.actions(device).repeat_dim(0, draws);
     let noise = Tensor::<3>::from_data(TensorData::new(noise, [draws * b, h, d]), device);
     let (v, u) = model.flow_on_cache(&cache, actions, noise, &time);
-    Ok(BatchLoss { flow: channel_weighted_mean((v - u).square(), weights), meta: None, prefix_out: None })
+    let rows_w: Vec<f32> = (0..draws).flat_map(|_| rows_w.iter().copied()).collect();
+    Ok(BatchLoss { flow: weighted_flow_mean((v - u).square(), weights, &rows_w), meta: None, prefix_out: None })
 }
 
 /// The noise `[draws·B, H, D]` and times `[draws·B]` of `batch_loss`, draw-major: the batch's
@@ -519,6 +530,7 @@ pub fn train(
         command_dropout: cfg.command_dropout,
         color_jitter: cfg.color_jitter,
         state_dropout: cfg.state_dropout,
+        keyframe_weight: cfg.keyframe_weight,
         ..BatchOptions::plain((cfg.time_beta_alpha, cfg.time_beta_beta))
     };
     let run_ctx = RunContext { cfg, run, metrics: &metrics, norm: &norm, end };

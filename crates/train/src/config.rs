@@ -125,6 +125,13 @@ pub struct TrainConfig {
     /// 1 (the default) draws every clip once.
     #[serde(default = "one_usize")]
     pub lead_oversample: usize,
+    /// Keyframe weighting of the flow loss, α (`data::keyframe_weights`, DESIGN.md §4): each
+    /// sample weighs 1 + α·(how far its label's first second departs from continuing the
+    /// state's acceleration and curvature, in σ), rescaled to average 1 per batch. The rare
+    /// states where the expert starts to brake or steer then count for more than the many
+    /// where it continues (the copycat shortcut). 0 (the default) weighs every sample 1.
+    #[serde(default)]
+    pub keyframe_weight: f64,
 }
 
 pub(crate) fn cpu() -> String {
@@ -198,6 +205,7 @@ impl TrainConfig {
             num_images: 1,
             closing_speed_label: false,
             lead_oversample: 1,
+            keyframe_weight: 0.0,
         };
         Ok(match name {
             "debug" => Self {
@@ -264,6 +272,9 @@ impl TrainConfig {
         }
         if self.data_parallel == 0 || self.data_parallel > self.batch_size {
             return bad("data_parallel must be between 1 and batch_size");
+        }
+        if !(0.0..=100.0).contains(&self.keyframe_weight) {
+            return bad("keyframe_weight must be in [0, 100] (0 weighs every sample 1)");
         }
         if self.lead_oversample == 0 {
             return bad("lead_oversample must be at least 1 (1 draws every clip once per epoch)");
@@ -456,6 +467,9 @@ mod tests {
         let closing = TrainConfig::resolve("tiny", None, &["closing_speed_label=true".into()]).unwrap_err();
         assert!(closing.contains("scene_loss_weight"), "{closing}");
         assert!(TrainConfig::resolve("tiny", None, &["lead_oversample=0".into()]).unwrap_err().contains("at least 1"));
+        for bad in ["keyframe_weight=-1", "keyframe_weight=nan", "keyframe_weight=1e9"] {
+            assert!(TrainConfig::resolve("tiny", None, &[bad.into()]).unwrap_err().contains("keyframe_weight"), "{bad}");
+        }
         // Round trip through the saved form.
         let back: TrainConfig = toml::from_str(&c.to_toml()).unwrap();
         assert_eq!(back, c);

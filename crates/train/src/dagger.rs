@@ -105,6 +105,10 @@ pub struct DaggerConfig {
     pub curvature_loss_weight: f64,
     pub time_beta_alpha: f64,
     pub time_beta_beta: f64,
+    /// BC's `keyframe_weight`: the fine-tuning's flow loss weighs each sample by how far its
+    /// label departs from continuing the state's motion; 0 weighs every sample 1.
+    #[serde(default)]
+    pub keyframe_weight: f64,
     /// Keep the SigLIP tower as the init has it (BC's demo recipe freezes it).
     pub freeze_vision: bool,
     /// The weight average that drives, is validated and exported (`ema::Ema`; 0: the trained
@@ -153,6 +157,7 @@ impl Default for DaggerConfig {
             curvature_loss_weight: 4.0,
             time_beta_alpha: 1.5,
             time_beta_beta: 1.0,
+            keyframe_weight: 0.0,
             freeze_vision: true,
             ema_decay: 0.99,
             drive_duration_s: 10.0,
@@ -207,6 +212,7 @@ impl DaggerConfig {
             ("curvature_loss_weight", self.curvature_loss_weight, Range::POSITIVE),
             ("time_beta_alpha", self.time_beta_alpha, Range::POSITIVE),
             ("time_beta_beta", self.time_beta_beta, Range::POSITIVE),
+            ("keyframe_weight", self.keyframe_weight, Range::closed(0.0, 100.0)),
             ("drive_duration_s", self.drive_duration_s, Range { lo: 0.0, lo_open: true, hi: 600.0, hi_open: false }),
             ("time_factor", self.time_factor, Range::closed(1.0, 10.0)),
             ("noise_scale", self.noise_scale as f64, Range::closed(0.0, 10.0)),
@@ -406,6 +412,7 @@ impl Dagger {
         let opts = BatchOptions {
             command_dropout: cfg.command_dropout,
             state_dropout: cfg.state_dropout,
+            keyframe_weight: cfg.keyframe_weight,
             ..BatchOptions::plain((cfg.time_beta_alpha, cfg.time_beta_beta))
         };
         let tokenizer = BuiltinVocab::new();

@@ -80,6 +80,9 @@ pub struct HostBatch {
     /// Per sample, the token ids of its meta-action words `[lateral, longitudinal]`
     /// (`meta_words`), the targets of the language-head loss.
     pub meta_words: Vec<[u32; 2]>,
+    /// Per-sample weights of the flow loss, averaging 1 over the batch (`keyframe_weights`);
+    /// empty: every sample weighs 1.
+    pub sample_weights: Vec<f32>,
 }
 
 impl HostBatch {
@@ -109,7 +112,8 @@ impl HostBatch {
             horizon: self.horizon,
             action_dim: self.action_dim,
             commands: self.commands[r.clone()].to_vec(),
-            meta_words: self.meta_words[r].to_vec(),
+            meta_words: self.meta_words[r.clone()].to_vec(),
+            sample_weights: if self.sample_weights.is_empty() { Vec::new() } else { self.sample_weights[r].to_vec() },
         }
     }
 
@@ -184,6 +188,8 @@ pub struct BatchOptions {
     /// Fraction of samples whose prompt holds the speed alone (`TrainConfig::state_dropout`);
     /// drawn from the batch's RNG only when above 0, so other runs' batches stay as they were.
     pub state_dropout: f64,
+    /// α of `keyframe_weights` (`TrainConfig::keyframe_weight`); 0: every sample weighs 1.
+    pub keyframe_weight: f64,
 }
 
 impl BatchOptions {
@@ -197,8 +203,41 @@ impl BatchOptions {
             drop_all_commands: false,
             color_jitter: false,
             state_dropout: 0.0,
+            keyframe_weight: 0.0,
         }
     }
+}
+
+/// Label steps over which `keyframe_change` compares the label with the state: the first
+/// second of the chunk, what a 10 Hz closed loop executes before it replans ten times.
+pub const KEYFRAME_STEPS: usize = 10;
+
+/// How much the label departs from continuing the ego's current motion (DESIGN.md §4,
+/// keyframes): the mean normalised (a, κ) of the label's first `KEYFRAME_STEPS` steps against
+/// the state's measured acceleration and curvature, in σ of each action channel, summed. Near 0
+/// where the expert keeps doing what it did; large where it starts to brake or to steer.
+pub fn keyframe_change(sample: &Sample, norm: &ModelNorm) -> f64 {
+    let n = sample.actions.len().min(KEYFRAME_STEPS);
+    if n == 0 {
+        return 0.0;
+    }
+    let state = norm.normalise_actions(&[[sample.ego_state.accel_mps2, sample.ego_state.curvature_per_m]]);
+    let label = norm.normalise_actions(&sample.actions[..n]);
+    (0..2)
+        .map(|c| {
+            let mean = label.iter().skip(c).step_by(2).map(|&v| v as f64).sum::<f64>() / n as f64;
+            (mean - state[c] as f64).abs()
+        })
+        .sum()
+}
+
+/// Keyframe weights of a batch (Wen et al. 2021, keyframe-focused imitation against the
+/// copycat shortcut): w_i ∝ 1 + α·min(`keyframe_change`_i, 10), scaled to average 1 over the
+/// batch, so the loss keeps its scale and data-parallel shards still sum to the whole batch's.
+pub fn keyframe_weights(samples: &[&Sample], norm: &ModelNorm, alpha: f64) -> Vec<f32> {
+    let raw: Vec<f64> = samples.iter().map(|s| 1.0 + alpha * keyframe_change(s, norm).min(10.0)).collect();
+    let mean = raw.iter().sum::<f64>() / raw.len().max(1) as f64;
+    raw.iter().map(|w| (w / mean) as f32).collect()
 }
 
 /// Brightness, contrast and saturation ranges of `color_jitter` (openpi's training augmentation
@@ -352,6 +391,12 @@ pub fn assemble(
         meta.push(meta_words(&p.sample).map(|w| vocab.id(w)));
     }
     let b = indices.len();
+    let sample_weights = if opts.keyframe_weight > 0.0 {
+        let samples: Vec<&Sample> = indices.iter().map(|&i| &data[i].sample).collect();
+        keyframe_weights(&samples, norm, opts.keyframe_weight)
+    } else {
+        Vec::new()
+    };
     // openpi `sample_noise` and `sample_time` (t = 1 is noise): one draw per sample.
     let crate::rollout::FlowDraws { noise, t: time, .. } =
         crate::rollout::FlowDraws::sample(b, 1, h * d, opts.time_beta, rng)?;
@@ -369,5 +414,6 @@ pub fn assemble(
         action_dim: d,
         commands,
         meta_words: meta,
+        sample_weights,
     })
 }

@@ -265,12 +265,24 @@ fn vision_lr_scale_scales_the_towers_first_step_and_nothing_else() {
 /// loss and its head, whose gradients are summed too.
 #[test]
 fn two_data_parallel_replicas_take_the_single_device_steps() {
+    replicas_take_the_single_device_steps(&[]);
+}
+
+/// The same with keyframe weights, which average 1 over the whole batch, so the two shards'
+/// weighted losses still sum to the batch's.
+#[test]
+fn two_data_parallel_replicas_take_the_single_device_steps_with_keyframe_weights() {
+    replicas_take_the_single_device_steps(&["keyframe_weight=2.0"]);
+}
+
+fn replicas_take_the_single_device_steps(more: &[&str]) {
     let tmp = tempfile::tempdir().unwrap();
     let data = tmp.path().join("data");
     dataset(&data);
     let base = ["batch_size=4", "finetune=\"full\"", "scene_loss_weight=0.5"];
     let run = |name: &str, extra: &[&str]| {
         let mut sets: Vec<&str> = base.to_vec();
+        sets.extend(more);
         sets.extend(extra);
         let out = tmp.path().join(name);
         let summary = train(&config_with(&data, &sets), &out, false, None, false).unwrap();

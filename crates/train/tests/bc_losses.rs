@@ -274,3 +274,54 @@ fn state_dropout_writes_the_speed_alone_and_leaves_other_batches_as_they_were() 
     assert_eq!(bins(&make(&speed_only, 0.0)), vec![1; 4]);
     assert_eq!(make(&speed_only, 0.0).actions, plain.actions);
 }
+
+#[test]
+fn keyframe_weights_favour_labels_that_depart_from_the_state_and_average_one() {
+    use pidrive_train::bc::weighted_flow_mean;
+    use pidrive_train::data::{KEYFRAME_STEPS, keyframe_change, keyframe_weights};
+    let tmp = tempfile::tempdir().unwrap();
+    common::dataset(tmp.path());
+    let device = Device::flex();
+    let model = model(&device);
+    let (prepared, norm) = prepared(&model, tmp.path());
+
+    // A label that continues the state's acceleration and curvature departs by 0; one that
+    // brakes 3 m/s² harder over the first second departs by 3/σ_a (the curvature continues).
+    let mut steady = prepared[0].sample.clone();
+    let st = steady.ego_state;
+    steady.actions.iter_mut().for_each(|a| *a = [st.accel_mps2, st.curvature_per_m]);
+    let mut brakes = steady.clone();
+    brakes.actions[..KEYFRAME_STEPS].iter_mut().for_each(|a| a[0] -= 3.0);
+    assert!(keyframe_change(&steady, &norm) < 1e-6);
+    let sigma_a = norm.normalise_actions(&[[1.0, 0.0]])[0] - norm.normalise_actions(&[[0.0, 0.0]])[0];
+    let change = keyframe_change(&brakes, &norm);
+    assert!((change - 3.0 * sigma_a as f64).abs() < 1e-4 * change, "{change} vs {}", 3.0 * sigma_a);
+
+    // 1 + α·change, rescaled to average 1.
+    let w = keyframe_weights(&[&steady, &brakes], &norm, 2.0);
+    let raw = [1.0, 1.0 + 2.0 * change.min(10.0)];
+    let mean = (raw[0] + raw[1]) / 2.0;
+    assert!((w[0] as f64 - raw[0] / mean).abs() < 1e-6 && (w[1] as f64 - raw[1] / mean).abs() < 1e-6, "{w:?}");
+    assert!(((w[0] + w[1]) / 2.0 - 1.0).abs() < 1e-6);
+
+    // α = 0 weighs nothing (the batch is as before); α > 0 weighs every row, and the flow loss
+    // is the mean of each row's loss times its weight.
+    let make = |keyframe_weight| {
+        let o = BatchOptions { keyframe_weight, ..BatchOptions::plain((1.5, 1.0)) };
+        assemble(&prepared, &[0, 1, 2, 3], &model.cfg, &norm, &BuiltinVocab::new(), &o, &mut step_rng(0, 9, 0)).unwrap()
+    };
+    let (off, on) = (make(0.0), make(2.0));
+    assert!(off.sample_weights.is_empty());
+    assert_eq!((&off.actions, &off.noise, &off.time), (&on.actions, &on.noise, &on.time));
+    assert_eq!(on.sample_weights.len(), 4);
+    assert!((on.sample_weights.iter().sum::<f32>() / 4.0 - 1.0).abs() < 1e-6);
+    let per = model.compute_loss(&on.observation(&device), on.actions(&device), on.noise(&device), &on.time);
+    let values = per.clone().into_data().try_to_vec::<f32>().unwrap();
+    let row = values.len() / 4;
+    let by_hand = values.chunks(row).zip(&on.sample_weights).map(|(r, &w)| w as f64 * r.iter().sum::<f32>() as f64).sum::<f64>()
+        / values.len() as f64;
+    let got = weighted_flow_mean(per.clone(), None, &on.sample_weights).into_scalar::<f32>() as f64;
+    assert!((got - by_hand).abs() < 1e-5 * by_hand.abs().max(1.0), "{got} vs {by_hand}");
+    let ones = weighted_flow_mean(per.clone(), None, &[1.0; 4]).into_scalar::<f32>();
+    assert!((ones - per.mean().into_scalar::<f32>()).abs() < 1e-6);
+}
