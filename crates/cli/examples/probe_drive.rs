@@ -55,10 +55,15 @@ fn main() -> anyhow::Result<()> {
     drive(&args[1], routes_n, split, &kinds)
 }
 
-/// The checkpoint's policy, sampling deterministically (noise scale 0, as the benchmark drives).
+/// The checkpoint's policy, sampling deterministically (noise scale 0, as the benchmark drives),
+/// or at the noise scale `PROBE_NOISE_SCALE` gives (whether the policy's distribution holds a
+/// mode its deterministic sample does not show).
 fn deterministic_policy(checkpoint: &str, device: &burn::prelude::Device) -> anyhow::Result<Policy> {
     let mut policy = pidrive_model::policy::load_policy(std::path::Path::new(checkpoint), device)?;
-    policy.noise_scale = 0.0;
+    policy.noise_scale = match std::env::var("PROBE_NOISE_SCALE") {
+        Ok(v) => v.parse().map_err(|e| anyhow::anyhow!("PROBE_NOISE_SCALE={v}: {e}"))?,
+        Err(_) => 0.0,
+    };
     Ok(policy)
 }
 
@@ -75,7 +80,24 @@ fn plan(
 ) -> anyhow::Result<Vec<Vec<[f64; 2]>>> {
     let obs = pidrive_model::policy::observation(inputs, &policy.model, &policy.norm, device)?;
     let cfg = &policy.model.cfg;
-    policy.sample(&obs, vec![0.0f32; inputs.len() * cfg.action_horizon * cfg.action_dim], device)
+    let n = inputs.len() * cfg.action_horizon * cfg.action_dim;
+    // ε ~ N(0, I) by Box–Muller on a SplitMix64 stream (the policy scales it by its noise
+    // scale, so at 0 the draw is irrelevant); one fixed stream, so every run probes alike.
+    let mut state = 0x5EED_u64;
+    let mut uniform = || {
+        state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = state;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+    };
+    let noise: Vec<f32> = (0..n)
+        .map(|_| {
+            let (u1, u2) = (uniform().max(1e-12), uniform());
+            ((-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()) as f32
+        })
+        .collect();
+    policy.sample(&obs, noise, device)
 }
 
 /// The kinds a name stands for.

@@ -72,7 +72,8 @@ pub fn weighted_flow_mean(per_element: Tensor<3>, weights: Option<&[f32]>, rows:
         per = per * w;
     }
     if !rows.is_empty() {
-        let r = Tensor::<1>::from_data(TensorData::new(rows.to_vec(), [rows.len()]), &device).reshape([rows.len(), 1, 1]);
+        let r =
+            Tensor::<1>::from_data(TensorData::new(rows.to_vec(), [rows.len()]), &device).reshape([rows.len(), 1, 1]);
         per = per * r;
     }
     per.mean()

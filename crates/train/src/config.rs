@@ -132,6 +132,15 @@ pub struct TrainConfig {
     /// where it continues (the copycat shortcut). 0 (the default) weighs every sample 1.
     #[serde(default)]
     pub keyframe_weight: f64,
+    /// The camera resolution the tower reads, and its patch size, over the preset's (stored with
+    /// the model in `model_config.json`, so `eval`, `drive`, DAgger and `serve` follow). At 128
+    /// px with 16 px patches the tower keeps the `tiny` preset's 64 tokens and cost while each
+    /// token sees four times the pixels: a stopped car 40 m ahead is 4 px wide, not 2
+    /// (DESIGN.md §2). The data should be synthesised at that size (`pidrive synth --width`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub image_size: Option<usize>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub patch_size: Option<usize>,
 }
 
 pub(crate) fn cpu() -> String {
@@ -206,6 +215,8 @@ impl TrainConfig {
             closing_speed_label: false,
             lead_oversample: 1,
             keyframe_weight: 0.0,
+            image_size: None,
+            patch_size: None,
         };
         Ok(match name {
             "debug" => Self {
@@ -273,6 +284,12 @@ impl TrainConfig {
         if self.data_parallel == 0 || self.data_parallel > self.batch_size {
             return bad("data_parallel must be between 1 and batch_size");
         }
+        if self.image_size.is_some_and(|v| !(8..=1024).contains(&v))
+            || self.patch_size.is_some_and(|v| !(1..=64).contains(&v))
+        {
+            return bad("image_size must be in 8..=1024 and patch_size in 1..=64");
+        }
+        self.model_config().validate().map_err(|e| e.to_string())?;
         if !(0.0..=100.0).contains(&self.keyframe_weight) {
             return bad("keyframe_weight must be in [0, 100] (0 weighs every sample 1)");
         }
@@ -341,7 +358,13 @@ impl TrainConfig {
     }
 
     pub fn model_config(&self) -> Pi05Config {
-        Pi05Config { num_images: self.num_images, ..Pi05Config::preset(&self.preset).expect("validated") }
+        let preset = Pi05Config::preset(&self.preset).expect("validated");
+        let vision = pidrive_model::config::VisionConfig {
+            image_size: self.image_size.unwrap_or(preset.vision.image_size),
+            patch_size: self.patch_size.unwrap_or(preset.vision.patch_size),
+            ..preset.vision.clone()
+        };
+        Pi05Config { num_images: self.num_images, vision, ..preset }
     }
 
     pub fn to_toml(&self) -> String {
@@ -467,8 +490,18 @@ mod tests {
         let closing = TrainConfig::resolve("tiny", None, &["closing_speed_label=true".into()]).unwrap_err();
         assert!(closing.contains("scene_loss_weight"), "{closing}");
         assert!(TrainConfig::resolve("tiny", None, &["lead_oversample=0".into()]).unwrap_err().contains("at least 1"));
+        let hi = TrainConfig::resolve("tiny", None, &["image_size=128".into(), "patch_size=16".into()]).unwrap();
+        let v = hi.model_config().vision;
+        assert_eq!((v.image_size, v.patch_size, v.num_patches()), (128, 16, 64));
+        assert_eq!(TrainConfig::resolve("tiny", None, &[]).unwrap().model_config(), Pi05Config::tiny());
+        for bad in ["image_size=100", "patch_size=0", "image_size=4"] {
+            assert!(TrainConfig::resolve("tiny", None, &[bad.into()]).is_err(), "{bad}");
+        }
         for bad in ["keyframe_weight=-1", "keyframe_weight=nan", "keyframe_weight=1e9"] {
-            assert!(TrainConfig::resolve("tiny", None, &[bad.into()]).unwrap_err().contains("keyframe_weight"), "{bad}");
+            assert!(
+                TrainConfig::resolve("tiny", None, &[bad.into()]).unwrap_err().contains("keyframe_weight"),
+                "{bad}"
+            );
         }
         // Round trip through the saved form.
         let back: TrainConfig = toml::from_str(&c.to_toml()).unwrap();

@@ -68,6 +68,12 @@ pub struct VisionPretrainConfig {
     /// with `--features cuda`).
     #[serde(default = "crate::config::cpu")]
     pub device: String,
+    /// BC's keys of the same names: the camera resolution and patch size over the preset's. BC
+    /// from this tower must set the same.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub image_size: Option<usize>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub patch_size: Option<usize>,
 }
 
 impl VisionPretrainConfig {
@@ -92,6 +98,8 @@ impl VisionPretrainConfig {
             center_weight: 0.0,
             state_token_init: bc.state_token_init,
             device: crate::config::cpu(),
+            image_size: None,
+            patch_size: None,
         };
         Ok(match name {
             "debug" => {
@@ -134,6 +142,8 @@ impl VisionPretrainConfig {
             seed: self.seed,
             state_token_init: self.state_token_init.clone(),
             data: self.data.clone(),
+            image_size: self.image_size,
+            patch_size: self.patch_size,
             ..TrainConfig::preset(&self.preset).expect("validated preset")
         }
     }

@@ -318,8 +318,9 @@ fn keyframe_weights_favour_labels_that_depart_from_the_state_and_average_one() {
     let per = model.compute_loss(&on.observation(&device), on.actions(&device), on.noise(&device), &on.time);
     let values = per.clone().into_data().try_to_vec::<f32>().unwrap();
     let row = values.len() / 4;
-    let by_hand = values.chunks(row).zip(&on.sample_weights).map(|(r, &w)| w as f64 * r.iter().sum::<f32>() as f64).sum::<f64>()
-        / values.len() as f64;
+    let by_hand =
+        values.chunks(row).zip(&on.sample_weights).map(|(r, &w)| w as f64 * r.iter().sum::<f32>() as f64).sum::<f64>()
+            / values.len() as f64;
     let got = weighted_flow_mean(per.clone(), None, &on.sample_weights).into_scalar::<f32>() as f64;
     assert!((got - by_hand).abs() < 1e-5 * by_hand.abs().max(1.0), "{got} vs {by_hand}");
     let ones = weighted_flow_mean(per.clone(), None, &[1.0; 4]).into_scalar::<f32>();
