@@ -124,6 +124,21 @@ fn two_frames_on_data_of_one_frame_is_an_error_that_says_how_to_make_them() {
     assert_eq!(policy.model.cfg.num_images, 2);
 }
 
+/// A camera resolution and patch size over the preset's are the saved model's, so every
+/// consumer renders and resizes to them; the run resumes exactly with keyframe weights on.
+#[test]
+fn image_size_and_patch_size_are_the_saved_models_and_resume_with_keyframe_weights() {
+    resume_is_exact(&["image_size=48", "patch_size=16", "keyframe_weight=1.5"]);
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    dataset(&data);
+    let run = tmp.path().join("run");
+    train(&config_with(&data, &["image_size=48", "patch_size=16", "steps=2"]), &run, false, None, false).unwrap();
+    let policy = load_policy(&latest(&run).unwrap().unwrap(), &burn::prelude::Device::flex()).unwrap();
+    let v = &policy.model.cfg.vision;
+    assert_eq!((v.image_size, v.patch_size, v.num_patches()), (48, 16, 9));
+}
+
 #[test]
 fn resume_is_exact_with_the_weight_average() {
     resume_is_exact(&["ema_decay=0.9"]);
