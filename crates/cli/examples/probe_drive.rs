@@ -11,6 +11,10 @@
 //!     cargo run --release -p pidrive --example probe_drive -- CHECKPOINT commands DATA [SPLIT]
 //!     cargo run --release -p pidrive --example probe_drive -- CHECKPOINT accel DATA [SPLIT]
 //!
+//! Every form samples deterministically, as the benchmark drives; `PROBE_NOISE_SCALE=1` samples
+//! at that noise scale instead (one fixed noise stream), which shows whether the policy's
+//! distribution holds a mode its deterministic sample hides.
+//!
 //! The fourth form asks whether the policy brakes from the camera or from its own measured
 //! deceleration (the copycat shortcut, DESIGN.md §4): on the clips whose ego is already braking
 //! harder than 1 m/s² at t0, it prints the label's mean acceleration over 2 s beside the
