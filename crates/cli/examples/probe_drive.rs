@@ -76,7 +76,7 @@ fn frame(s: &pidrive_core::sample::Sample, size: usize) -> anyhow::Result<Vec<u8
     Ok(pidrive_model::policy::sample_frames(s, size)?.0)
 }
 
-/// The policy's deterministic chunk for each input, in physical units.
+/// The policy's chunk for each input at its noise scale (deterministic at 0), in physical units.
 fn plan(
     policy: &Policy,
     inputs: &[pidrive_model::policy::PolicyInput],
@@ -84,24 +84,16 @@ fn plan(
 ) -> anyhow::Result<Vec<Vec<[f64; 2]>>> {
     let obs = pidrive_model::policy::observation(inputs, &policy.model, &policy.norm, device)?;
     let cfg = &policy.model.cfg;
-    let n = inputs.len() * cfg.action_horizon * cfg.action_dim;
-    // ε ~ N(0, I) by Box–Muller on a SplitMix64 stream (the policy scales it by its noise
-    // scale, so at 0 the draw is irrelevant); one fixed stream, so every run probes alike.
-    let mut state = 0x5EED_u64;
-    let mut uniform = || {
-        state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = state;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
-    };
-    let noise: Vec<f32> = (0..n)
-        .map(|_| {
-            let (u1, u2) = (uniform().max(1e-12), uniform());
-            ((-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()) as f32
-        })
-        .collect();
-    policy.sample(&obs, noise, device)
+    // ε ~ N(0, I) as training draws it (the policy scales it by its noise scale, so at 0 the
+    // draw is irrelevant); one fixed stream, so every run probes alike.
+    let draws = pidrive_train::rollout::FlowDraws::sample(
+        inputs.len(),
+        1,
+        cfg.action_horizon * cfg.action_dim,
+        (1.0, 1.0),
+        &mut pidrive_train::data::step_rng(0x5EED, 0, 0),
+    )?;
+    policy.sample(&obs, draws.noise, device)
 }
 
 /// The kinds a name stands for.
