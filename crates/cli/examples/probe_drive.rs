@@ -134,18 +134,24 @@ fn drive(checkpoint: &str, routes_n: usize, split: RouteSplit, kinds: &[Scenario
     let cfg = DriveConfig { routes: routes_n, split, duration_s: 10.0, ..Default::default() };
     let routes: Vec<_> = benchmark_routes(&cfg).into_iter().filter(|r| kinds.contains(&r.kind)).collect();
     let synth = pidrive_train::dagger::label_config(&policy.model.cfg);
+    // PROBE_LABEL_COLLISIONS=1: the expert's labels run through collisions (DAgger's `label_collisions`).
+    let on_collision = if std::env::var("PROBE_LABEL_COLLISIONS").is_ok_and(|v| v == "1") {
+        pidrive_sim::episode::OnCollision::BrakeThrough
+    } else {
+        pidrive_sim::episode::OnCollision::Drop
+    };
     let mut seen: BTreeMap<(usize, usize), Seen> = BTreeMap::new();
     let mut observe = |v: pidrive_eval::closed_loop::Visit| -> anyhow::Result<()> {
         if !v.tick.is_multiple_of(5) || v.poses.len() < 16 {
             return Ok(());
         }
-        let label = pidrive_train::dagger::label_visit(&v, "probe", &synth)?;
+        let label = pidrive_train::dagger::label_visit(&v, "probe", &synth, on_collision)?;
         let pos = routes.iter().position(|r| r.index == v.route.index).unwrap();
         let row = Seen {
             gap_m: v.world.ego_leader(1.7).map_or(f64::INFINITY, |(g, _)| g),
             speed_mps: v.world.ego.speed_mps,
             route_offset_m: v.world.ego_on_route().d_m,
-            expert: label.map_or([f64::NAN; 2], |s| first_second(&s.actions)),
+            expert: label.map_or([f64::NAN; 2], |l| first_second(&l.sample.actions)),
         };
         seen.insert((pos, v.tick), row);
         Ok(())

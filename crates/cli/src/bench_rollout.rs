@@ -97,7 +97,8 @@ fn dagger_collection(
         visited += 1;
         let t = Instant::now();
         let id = format!("bench-route{:03}-t{:03}", v.route.index, v.tick);
-        let label = pidrive_train::dagger::label_visit(&v, &id, &synth)?;
+        let on_collision = pidrive_sim::episode::OnCollision::Drop;
+        let label = pidrive_train::dagger::label_visit(&v, &id, &synth, on_collision)?;
         label_s += t.elapsed().as_secs_f64();
         labelled += label.is_some() as usize;
         Ok(())

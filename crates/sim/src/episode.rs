@@ -170,6 +170,24 @@ fn expert_step(world: &mut World, expert: &mut Expert) -> Result<crate::world::S
     Ok(report)
 }
 
+/// `expert_step` going on through collisions: from the first, the expert brakes as hard as it
+/// can (`Intent::emergency_stop`). Whether the step collided; leaving the road still ends it.
+fn expert_step_braking_through(world: &mut World, expert: &mut Expert) -> Result<bool, Rejected> {
+    let mut collided = false;
+    for _ in 0..2 {
+        let motion = expert.control(world, DT_S / 2.0);
+        let report = world.step(motion, DT_S / 2.0);
+        if report.collision.is_some() {
+            collided = true;
+            expert.intent.emergency_stop = true;
+        }
+        if report.off_road {
+            return Err(Rejected::OffRoad);
+        }
+    }
+    Ok(collided)
+}
+
 /// How many 10 Hz records of the nominal episode are usable: up to the last t0 the range allows
 /// plus the horizon, ended early by the expert's first collision or leaving the road (the
 /// records before it stay usable) or by nearing the end of the mapped route. A failure before
@@ -234,7 +252,7 @@ fn draw_perturbation(rng: &mut ChaCha8Rng, r: &RecoveryConfig, lateral: bool, la
     let speed = 1.0 + rng.random_range(-r.max_speed_error..=r.max_speed_error);
     Perturbation {
         lead_steps: (lead_s / DT_S).round().max(1.0) as usize,
-        intent: Intent { offset_m: offset, curvature_bias_per_m: bias, speed_scale: speed, ignore_leader: false },
+        intent: Intent { offset_m: offset, curvature_bias_per_m: bias, speed_scale: speed, ..Intent::default() },
         lateral,
         late_brake,
         blind_steps: 0,
@@ -378,8 +396,11 @@ fn try_branch(
 /// 6.4 s drive from that exact state, simulated on a copy of the world (its actuators taking
 /// over from the ego's current acceleration and curvature); `seed` (the route's) names the clip
 /// in an error; `prev`, the frame the driver saw `PREV_FRAME_STEPS` before (at `cfg.camera`),
-/// is stored where `cfg.prev_frame` asks for it. `None` when the expert cannot drive on cleanly
-/// from there (a collision or leaving the road within the horizon: no label to learn from).
+/// is stored where `cfg.prev_frame` asks for it. `None` when the state is already in a collision
+/// or off the road, when the expert leaves the road within the horizon, and when it collides
+/// there and `on_collision` is `OnCollision::Drop`; with `OnCollision::BrakeThrough` the label
+/// goes on past the collision with the expert braking as hard as it can to a stand
+/// (`Intent::emergency_stop`), the label of a state in which it is too late to stop cleanly.
 #[allow(clippy::too_many_arguments)]
 pub fn label_state(
     seed: u64,
@@ -391,7 +412,8 @@ pub fn label_state(
     clip_id: &str,
     split: &str,
     cfg: &SynthConfig,
-) -> Result<Option<Sample>, SynthError> {
+    on_collision: OnCollision,
+) -> Result<Option<Label>, SynthError> {
     assert!(poses.len() >= HISTORY, "a state needs {HISTORY} executed poses");
     let (mut world, mut expert) = (world.clone(), expert.clone());
     expert.intent = Intent::default();
@@ -408,14 +430,106 @@ pub fn label_state(
         // The history's agents are not stored: their poses before t0 are padding.
         vehicles: world.vehicles.iter().map(|v| (v.id, v.length_m, v.width_m, vec![v.pose(); HISTORY])).collect(),
     };
+    let mut collided = false;
     for _ in 0..HORIZON {
-        if expert_step(&mut world, &mut expert).is_err() {
-            return Ok(None);
+        let step = match on_collision {
+            OnCollision::Drop => expert_step(&mut world, &mut expert).map(|_| false),
+            OnCollision::BrakeThrough => expert_step_braking_through(&mut world, &mut expert),
+        };
+        match step {
+            Ok(c) => collided |= c,
+            Err(_) => return Ok(None),
         }
         rec.push(&world);
     }
     // `build_sample`'s seed only names the clip in an error: a labelled state's is its route's.
     let frames = Frames { now: image, prev: prev.filter(|_| cfg.prev_frame).cloned() };
     let (sample, _) = build_sample(seed, clip_id, split, cfg, sc, &rec, t0_index, frames, command)?;
-    Ok(Some(sample))
+    Ok(Some(Label { sample, collided }))
+}
+
+/// What `label_state` does with a state from which the expert collides within the horizon.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum OnCollision {
+    /// No label (the clean expert's data only).
+    #[default]
+    Drop,
+    /// The expert's drive to the collision, then its hardest braking to a stand.
+    BrakeThrough,
+}
+
+/// An expert's label of a visited state; `collided`: the label ran through a collision
+/// (`OnCollision::BrakeThrough`).
+#[derive(Clone, Debug)]
+pub struct Label {
+    pub sample: Sample,
+    pub collided: bool,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::scenario::ScenarioKind;
+
+    /// A state of a stopped-vehicle episode driven by an expert that does not see its leader:
+    /// the first with the standing leader within `gap_m` and the ego faster than `min_speed`.
+    fn blind_approach(
+        seed: u64,
+        gap_m: f64,
+        min_speed: f64,
+        cfg: &SynthConfig,
+    ) -> Option<(Scenario, World, Expert, Vec<Pose2>)> {
+        let sc = generate(seed, Some(ScenarioKind::StoppedVehicle), &cfg.scenario);
+        let (mut world, mut expert) = start(&sc, seed);
+        expert.intent = Intent { ignore_leader: true, ..Intent::default() };
+        let mut poses = vec![world.ego.pose; HISTORY];
+        while world.time_s < 20.0 {
+            expert_step(&mut world, &mut expert).ok()?;
+            poses.push(world.ego.pose);
+            let standing_ahead = world.ego_leader(1.7).filter(|&(gap, v)| gap < gap_m && v.abs() < 0.1);
+            if standing_ahead.is_some() && world.ego.speed_mps > min_speed {
+                return Some((sc, world, expert, poses));
+            }
+        }
+        None
+    }
+
+    #[test]
+    fn a_state_too_late_to_stop_from_is_labelled_braking_through_the_collision() {
+        let cfg = SynthConfig { camera: crate::Camera::new(32, 32, 70.0), ..Default::default() };
+        let label = |(sc, world, expert, poses): &(Scenario, World, Expert, Vec<Pose2>), on: OnCollision| {
+            label_state(1, sc, world, expert, poses, None, "probe", "train", &cfg, on).unwrap()
+        };
+        let (mut checked, mut clean) = (0, 0);
+        for seed in 0..30u64 {
+            let (Some(far), Some(near)) = (blind_approach(seed, 45.0, 5.0, &cfg), blind_approach(seed, 8.0, 6.0, &cfg))
+            else {
+                continue;
+            };
+            // Where the expert stops cleanly both modes give the same label.
+            if let Some(drop) = label(&far, OnCollision::Drop) {
+                let through = label(&far, OnCollision::BrakeThrough).unwrap();
+                assert!(!drop.collided && !through.collided);
+                assert_eq!(drop.sample.actions, through.sample.actions);
+                clean += 1;
+            }
+            // 8 m behind it at over 6 m/s it cannot: no label, or its hardest braking to a stand.
+            assert!(label(&near, OnCollision::Drop).is_none(), "seed {seed}: a clean label from 8 m");
+            let l = label(&near, OnCollision::BrakeThrough).expect("labelled through the collision");
+            assert!(l.collided);
+            // Harder than any style's comfortable braking (1.8–3.2 m/s²) to a stand it keeps to the
+            // horizon; the actuators' lag and jerk limit ramp it in.
+            let f = &l.sample.future;
+            let moved = |k: usize| (f[k].position() - f[k - 1].position()).norm();
+            let stop = (1..f.len()).find(|&k| moved(k) < 1e-6).expect("stands within the horizon");
+            let mean_decel = l.sample.v0_mps / (stop as f64 * DT_S);
+            assert!(mean_decel > 4.0, "seed {seed}: {mean_decel:.2} m/s² on average to the stand");
+            assert!((stop..f.len()).all(|k| moved(k) < 1e-6), "seed {seed}: moves again after stopping");
+            checked += 1;
+        }
+        assert!(
+            checked >= 5 && clean >= 3,
+            "{checked} stopped-vehicle episodes approached blind, {clean} clean from 45 m"
+        );
+    }
 }

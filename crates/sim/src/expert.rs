@@ -65,6 +65,9 @@ pub struct Expert {
     pub intent: Intent,
 }
 
+/// The hardest the expert brakes (m/s²).
+pub const MAX_BRAKE_MPS2: f64 = 7.0;
+
 /// What the expert is asked to do besides driving well: hold an extra lateral offset from the
 /// route, steer with a curvature bias, drive at a scaled desired speed, not see its leader (a
 /// distracted driver, who brakes late). Used to drive the ego into a perturbed state before t0,
@@ -76,11 +79,15 @@ pub struct Intent {
     pub speed_scale: f64,
     #[serde(default)]
     pub ignore_leader: bool,
+    /// Brake as hard as the ego can (`MAX_BRAKE_MPS2`) whatever is ahead: the expert's
+    /// continuation of a label past a collision it could not avoid (DAgger, DESIGN.md §5.4).
+    #[serde(default)]
+    pub emergency_stop: bool,
 }
 
 impl Default for Intent {
     fn default() -> Self {
-        Self { offset_m: 0.0, curvature_bias_per_m: 0.0, speed_scale: 1.0, ignore_leader: false }
+        Self { offset_m: 0.0, curvature_bias_per_m: 0.0, speed_scale: 1.0, ignore_leader: false, emergency_stop: false }
     }
 }
 
@@ -161,7 +168,10 @@ impl Expert {
         let leader = if self.intent.ignore_leader { None } else { world.ego_leader(1.7) };
         let mut a_cmd = idm.accel(v, leader).min(self.curve_limited_accel(world, proj.s_m, v));
         a_cmd += st.accel_noise_mps2 * Normal::new(0.0, 1.0).unwrap().sample(&mut self.rng);
-        a_cmd = a_cmd.clamp(-7.0, st.max_accel_mps2);
+        a_cmd = a_cmd.clamp(-MAX_BRAKE_MPS2, st.max_accel_mps2);
+        if self.intent.emergency_stop {
+            a_cmd = -MAX_BRAKE_MPS2;
+        }
         if v < 0.05 && a_cmd < 0.0 {
             a_cmd = 0.0;
         }

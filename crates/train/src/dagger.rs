@@ -10,7 +10,8 @@
 //!    6.4 s drive from that exact world state, simulated on a copy of the world
 //!    (`pidrive_sim::episode::label_state`), with the policy's executed poses as the history and
 //!    the camera frame the policy saw. States the expert cannot drive on cleanly from are
-//!    dropped and counted.
+//!    dropped and counted; with `label_collisions`, those from which it collides are labelled
+//!    with its drive to the collision and its hardest braking on to a stand.
 //! 3. The round's states are written as a data set (`ROUND_DIR/round-KK`, the shard format) and
 //!    aggregated with the earlier rounds' and the BC train split.
 //! 4. `steps_per_round` flow-matching steps on the aggregate: each batch row from the DAgger
@@ -40,6 +41,7 @@ use pidrive_eval::closed_loop::{ClosedLoopSummary, DriveConfig, Driver, RouteSpl
 use pidrive_model::Pi05;
 use pidrive_model::policy::{ModelNorm, Policy, load_policy};
 use pidrive_model::prompt::BuiltinVocab;
+use pidrive_sim::episode::{Label, OnCollision};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -54,11 +56,28 @@ pub fn label_config(cfg: &pidrive_model::Pi05Config) -> pidrive_sim::SynthConfig
 }
 
 /// The expert's label of a visited state (`pidrive_sim::episode::label_state` on a copy of its
-/// world), a sample `id` of the train split; `None` where the expert cannot drive on cleanly.
-pub fn label_visit(v: &Visit, id: &str, synth: &pidrive_sim::SynthConfig) -> Result<Option<Sample>> {
+/// world), a sample `id` of the train split; `None` where the expert cannot drive on
+/// (`on_collision` says whether a collision within the horizon is such a state).
+pub fn label_visit(
+    v: &Visit,
+    id: &str,
+    synth: &pidrive_sim::SynthConfig,
+    on_collision: OnCollision,
+) -> Result<Option<Label>> {
     let (r, prev) = (v.route, v.prev_view);
-    pidrive_sim::episode::label_state(r.seed, &r.scenario, v.world, v.expert, v.poses, prev, id, "train", synth)
-        .with_context(|| format!("labelling {id}"))
+    pidrive_sim::episode::label_state(
+        r.seed,
+        &r.scenario,
+        v.world,
+        v.expert,
+        v.poses,
+        prev,
+        id,
+        "train",
+        synth,
+        on_collision,
+    )
+    .with_context(|| format!("labelling {id}"))
 }
 
 /// Streams of `data::step_rng`.
@@ -109,6 +128,11 @@ pub struct DaggerConfig {
     /// label departs from continuing the state's motion; 0 weighs every sample 1.
     #[serde(default)]
     pub keyframe_weight: f64,
+    /// Label the states from which the expert collides within the horizon too: its label runs
+    /// to the collision and on with its hardest braking to a stand (`OnCollision::BrakeThrough`;
+    /// DESIGN.md §5.4). False drops them, as the clean expert's data has none.
+    #[serde(default)]
+    pub label_collisions: bool,
     /// Keep the SigLIP tower as the init has it (BC's demo recipe freezes it).
     pub freeze_vision: bool,
     /// The weight average that drives, is validated and exported (`ema::Ema`; 0: the trained
@@ -158,6 +182,7 @@ impl Default for DaggerConfig {
             time_beta_alpha: 1.5,
             time_beta_beta: 1.0,
             keyframe_weight: 0.0,
+            label_collisions: false,
             freeze_vision: true,
             ema_decay: 0.99,
             drive_duration_s: 10.0,
@@ -299,6 +324,8 @@ struct Collected {
     samples: Vec<Sample>,
     visited: usize,
     unlabelled: usize,
+    /// Of `samples`, the labels that ran through a collision (`label_collisions`).
+    through_collision: usize,
 }
 
 /// The run's models and data.
@@ -369,14 +396,18 @@ impl Dagger {
         let policy = self.policy();
         let synth = label_config(&policy.model.cfg);
         let mut got = Collected::default();
+        let on_collision = if cfg.label_collisions { OnCollision::BrakeThrough } else { OnCollision::Drop };
         let mut observe = |v: Visit| -> Result<()> {
             if !v.tick.is_multiple_of(cfg.label_every) {
                 return Ok(());
             }
             got.visited += 1;
             let id = format!("dagger-r{round:02}-route{:03}-t{:03}", v.route.index, v.tick);
-            match label_visit(&v, &id, &synth)? {
-                Some(s) => got.samples.push(s),
+            match label_visit(&v, &id, &synth, on_collision)? {
+                Some(l) => {
+                    got.through_collision += l.collided as usize;
+                    got.samples.push(l.sample);
+                }
                 None => got.unlabelled += 1,
             }
             Ok(())
@@ -663,6 +694,7 @@ fn run_round(
             "dagger/visited": got.visited,
             "dagger/labelled": got.samples.len(),
             "dagger/unlabelled": got.unlabelled,
+            "dagger/labelled_through_collision": got.through_collision,
             "dagger/aggregate": d.dagger_data.len(),
             "dagger/train_driving_score": train_summary.driving_score,
             "dagger/collect_s": t.elapsed().as_secs_f64(),

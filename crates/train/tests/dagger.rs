@@ -91,7 +91,21 @@ fn round_labels_visited_states(num_images: usize) {
         collect["dagger/labelled"].as_u64().unwrap() + collect["dagger/unlabelled"].as_u64().unwrap(),
         visited.len() as u64
     );
+    // Without `label_collisions` no label runs through a collision.
+    assert_eq!(collect["dagger/labelled_through_collision"].as_u64(), Some(0));
     assert!(run.join("best/model.safetensors").exists());
+}
+
+#[test]
+fn a_config_written_before_label_collisions_reads_as_dropping_them() {
+    let cfg = DaggerConfig::resolve(None, &["label_collisions=true".into()]).unwrap();
+    assert!(cfg.label_collisions);
+    let old: String =
+        cfg.to_toml().lines().filter(|l| !l.starts_with("label_collisions")).map(|l| l.to_owned() + "\n").collect();
+    assert_ne!(old, cfg.to_toml());
+    let read: DaggerConfig = toml::from_str(&old).unwrap();
+    assert!(!read.label_collisions);
+    assert_eq!(DaggerConfig { label_collisions: true, ..read }, cfg);
 }
 
 /// The keys that do not measure wall time.
