@@ -156,28 +156,25 @@ fn start(sc: &Scenario, sub_seed: u64) -> (World, Expert) {
 
 /// One 10 Hz step of the expert (two 20 Hz decisions); whether it stayed clean, or why not.
 fn expert_step(world: &mut World, expert: &mut Expert) -> Result<crate::world::StepReport, Rejected> {
-    let mut report = Default::default();
+    expert_step_on(world, expert, OnCollision::Drop).map(|(report, _)| report)
+}
+
+/// `expert_step`, where `OnCollision::BrakeThrough` goes on through collisions: from the
+/// first, the expert brakes as hard as it can (`Intent::emergency_stop`). The step's report
+/// and whether it collided; leaving the road always ends it.
+fn expert_step_on(
+    world: &mut World,
+    expert: &mut Expert,
+    on_collision: OnCollision,
+) -> Result<(crate::world::StepReport, bool), Rejected> {
+    let (mut report, mut collided) = (Default::default(), false);
     for _ in 0..2 {
         let motion = expert.control(world, DT_S / 2.0);
         report = world.step(motion, DT_S / 2.0);
         if report.collision.is_some() {
-            return Err(Rejected::Collision);
-        }
-        if report.off_road {
-            return Err(Rejected::OffRoad);
-        }
-    }
-    Ok(report)
-}
-
-/// `expert_step` going on through collisions: from the first, the expert brakes as hard as it
-/// can (`Intent::emergency_stop`). Whether the step collided; leaving the road still ends it.
-fn expert_step_braking_through(world: &mut World, expert: &mut Expert) -> Result<bool, Rejected> {
-    let mut collided = false;
-    for _ in 0..2 {
-        let motion = expert.control(world, DT_S / 2.0);
-        let report = world.step(motion, DT_S / 2.0);
-        if report.collision.is_some() {
+            if on_collision == OnCollision::Drop {
+                return Err(Rejected::Collision);
+            }
             collided = true;
             expert.intent.emergency_stop = true;
         }
@@ -185,7 +182,7 @@ fn expert_step_braking_through(world: &mut World, expert: &mut Expert) -> Result
             return Err(Rejected::OffRoad);
         }
     }
-    Ok(collided)
+    Ok((report, collided))
 }
 
 /// How many 10 Hz records of the nominal episode are usable: up to the last t0 the range allows
@@ -432,12 +429,8 @@ pub fn label_state(
     };
     let mut collided = false;
     for _ in 0..HORIZON {
-        let step = match on_collision {
-            OnCollision::Drop => expert_step(&mut world, &mut expert).map(|_| false),
-            OnCollision::BrakeThrough => expert_step_braking_through(&mut world, &mut expert),
-        };
-        match step {
-            Ok(c) => collided |= c,
+        match expert_step_on(&mut world, &mut expert, on_collision) {
+            Ok((_, c)) => collided |= c,
             Err(_) => return Ok(None),
         }
         rec.push(&world);
