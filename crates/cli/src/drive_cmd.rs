@@ -87,6 +87,7 @@ pub fn run(args: &DriveArgs) -> Result<DriveReport> {
         duration_s: args.duration,
         time_factor: 1.5,
         record_routes: args.animate,
+        ..DriveConfig::default()
     };
     let device = args.device.device().map_err(anyhow::Error::msg)?;
     let routes = benchmark_routes(&cfg);

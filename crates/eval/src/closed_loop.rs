@@ -137,7 +137,41 @@ pub struct DriveConfig {
     pub time_factor: f64,
     /// Routes whose every frame is kept (for the animations).
     pub record_routes: usize,
+    /// A branched drive (`Branch`): one per driven route, or empty (every route its own).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub branches: Vec<Branch>,
 }
+
+/// One copy of a route in a branched drive (closed-loop GRPO's per-decision advantages,
+/// DESIGN.md §5.5). The copies of a `group` share every decision's noise, drawn as a plain drive
+/// draws route `group`'s, at `base_scale`; at `tick` each copy draws its own at `explore_scale`
+/// and executes the chunk it sampled for `hold_ticks` steps without replanning. A copy ends at
+/// `end_tick` (as a budget run out) or earlier, as any route. The policy's `noise_scale`
+/// multiplies both scales.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct Branch {
+    pub group: usize,
+    pub tick: usize,
+    pub base_scale: f32,
+    pub explore_scale: f32,
+    pub hold_ticks: usize,
+    pub end_tick: usize,
+}
+
+impl Branch {
+    /// The noise of this copy's decision at `tick`: the group's, or at the branch its own.
+    fn noise(&self, seed: u64, pos: usize, tick: usize, len: usize) -> Vec<f32> {
+        let (key, scale) = if tick == self.tick {
+            (BRANCH_NOISE_KEY + pos, self.explore_scale)
+        } else {
+            (self.group, self.base_scale)
+        };
+        clip_noise(seed, key, tick, len).into_iter().map(|x| x * scale).collect()
+    }
+}
+
+/// Offsets a branch copy's own noise from every group's (a route's position in a drive).
+const BRANCH_NOISE_KEY: usize = 1 << 32;
 
 impl Default for DriveConfig {
     fn default() -> Self {
@@ -149,6 +183,7 @@ impl Default for DriveConfig {
             duration_s: 12.0,
             time_factor: 1.5,
             record_routes: 0,
+            branches: Vec::new(),
         }
     }
 }
@@ -428,6 +463,10 @@ struct Episode {
     /// A two-frame policy's camera at the last `PREV_FRAME_STEPS + 1` steps, oldest first (the
     /// last is now): its second image is the first. Empty for any other driver.
     views: VecDeque<RgbImage>,
+    /// The route's time budget (steps): the drive's, or a branch copy's end.
+    budget: usize,
+    /// No replanning before this tick (a branch copy executing its exploring chunk).
+    hold_until: usize,
 }
 
 impl Episode {
@@ -510,8 +549,17 @@ pub fn drive_recorded(
     let exec = ((1.0 / cfg.rate_hz) / DT_S).round().max(1.0) as usize;
     let budget = (cfg.time_factor * cfg.duration_s / DT_S).round() as usize;
     let wall = Instant::now();
+    anyhow::ensure!(
+        cfg.branches.is_empty() || cfg.branches.len() == routes.len(),
+        "a branched drive needs one branch per route ({} for {} routes)",
+        cfg.branches.len(),
+        routes.len()
+    );
     let history = ViewHistory::for_driver(driver);
     let mut eps: Vec<Episode> = routes.iter().map(|r| start_episode(r, history.as_ref())).collect();
+    for (i, e) in eps.iter_mut().enumerate() {
+        e.budget = cfg.branches.get(i).map_or(budget, |b| b.end_tick.min(budget));
+    }
     let mut clock = ModelClock::default();
     for tick in 0..budget {
         let active: Vec<usize> = (0..eps.len()).filter(|&i| eps[i].done.is_none()).collect();
@@ -519,16 +567,24 @@ pub fn drive_recorded(
             break;
         }
         if tick % exec == 0 {
-            for &i in &active {
+            let planning: Vec<usize> = active.iter().copied().filter(|&i| eps[i].hold_until <= tick).collect();
+            for &i in &planning {
                 let (e, route) = (&eps[i], &routes[i]);
                 let prev_view = e.prev_view();
                 observe(Visit { route, world: &e.world, expert: &e.expert, poses: &e.poses, tick, prev_view })?;
             }
-            replan(driver, &mut eps, routes, &active, tick, exec, cfg, device, &mut clock, decide)?;
+            if !planning.is_empty() {
+                replan(driver, &mut eps, routes, &planning, tick, exec, cfg, device, &mut clock, decide)?;
+            }
+            for (&i, b) in planning.iter().filter_map(|i| cfg.branches.get(*i).map(|b| (i, b))) {
+                if b.tick == tick {
+                    eps[i].hold_until = tick + b.hold_ticks;
+                }
+            }
         }
         let t = Instant::now();
         for &i in &active {
-            execute_step(driver, &mut eps[i], &routes[i], cfg, budget, &mut clock);
+            execute_step(driver, &mut eps[i], &routes[i], cfg, &mut clock);
         }
         clock.world_s += t.elapsed().as_secs_f64();
         if let Some(h) = &history {
@@ -607,6 +663,8 @@ fn start_episode(r: &Route, history: Option<&ViewHistory>) -> Episode {
         frames: Vec::new(),
         expert_drives: false,
         views,
+        budget: usize::MAX,
+        hold_until: 0,
     }
 }
 
@@ -636,7 +694,7 @@ fn replan(
             let inputs = policy_inputs(policy, blind, eps, routes, active)?;
             clock.render_s += t_render.elapsed().as_secs_f64();
             let t_model = Instant::now();
-            let chunks = plan_batch(policy, &inputs, cfg.seed, active, tick, device)?;
+            let chunks = plan_batch(policy, &inputs, cfg, active, tick, device)?;
             clock.model_s += t_model.elapsed().as_secs_f64();
             for (j, (&i, chunk)) in active.iter().zip(&chunks).enumerate() {
                 let input = inputs.get(j);
@@ -731,14 +789,7 @@ fn render_world(camera: &Camera, world: &World, route: &Route) -> RgbImage {
 /// substeps (the 10 Hz pose stream stays uniform for the comfort metrics; a collision or leaving
 /// the road in either counts, `over_both_substeps`); then the frame (recorded routes) and the
 /// route's end, if this is it.
-fn execute_step(
-    driver: &Driver,
-    e: &mut Episode,
-    route: &Route,
-    cfg: &DriveConfig,
-    budget: usize,
-    clock: &mut ModelClock,
-) {
+fn execute_step(driver: &Driver, e: &mut Episode, route: &Route, cfg: &DriveConfig, clock: &mut ModelClock) {
     let report = match driver {
         Driver::Expert => {
             let t = Instant::now();
@@ -775,7 +826,7 @@ fn execute_step(
             command: route.scenario.command_at(report.route_progress_m),
         });
     }
-    end_if_over(e, route, &report, budget);
+    end_if_over(e, route, &report);
 }
 
 /// What ended a route (nothing: the budget ran out, or the world's end of the mapped route).
@@ -790,10 +841,10 @@ struct Ending {
 }
 
 /// Books the step's route following and lane keeping, and ends the route on a collision,
-/// leaving the road, a route deviation, the end of the mapped route or the time budget.
+/// leaving the road, a route deviation, the end of the mapped route or the route's time budget.
 /// Reaching the goal does not end it: the world goes on (a car parked just past the expert's
 /// stopping point is still there).
-fn end_if_over(e: &mut Episode, route: &Route, report: &StepReport, budget: usize) {
+fn end_if_over(e: &mut Episode, route: &Route, report: &StepReport) {
     let gained = report.route_progress_m - e.start_m;
     let goal = (route.goal_for_completion_m() - route.start_m).max(1.0);
     let rc = (gained / goal).clamp(0.0, 1.0);
@@ -814,7 +865,7 @@ fn end_if_over(e: &mut Episode, route: &Route, report: &StepReport, budget: usiz
         None => (false, false),
     };
     let deviation = e.deviation_steps >= DEVIATION_STEPS;
-    let out_of_time = e.ticks >= budget;
+    let out_of_time = e.ticks >= e.budget;
     if vehicle || stat || report.off_road || deviation || report.route_completed || out_of_time {
         let rc = if report.route_completed && !deviation { 1.0 } else { e.best_rc };
         let at_fault = stat || (vehicle && at_fault(&e.world, report.collision.map(|c| c.0)));
@@ -900,17 +951,24 @@ fn finish(e: &mut Episode, rc: f64, end: Ending, route: &Route) -> RouteResult {
 fn plan_batch(
     policy: &Policy,
     inputs: &PolicyInputs,
-    seed: u64,
+    drive: &DriveConfig,
     routes: &[usize],
     tick: usize,
     device: &Device,
 ) -> Result<Vec<Vec<[f64; 2]>>> {
     let cfg = &policy.model.cfg;
-    let (h, d) = (cfg.action_horizon, cfg.action_dim);
+    let len = cfg.action_horizon * cfg.action_dim;
     let inputs: Vec<PolicyInput> = (0..inputs.rgb.len()).map(|j| inputs.get(j)).collect();
     let obs = pidrive_model::policy::observation(&inputs, &policy.model, &policy.norm, device)?;
     // Noise per (route, tick): every model sees the same draws.
-    let noise: Vec<f32> = routes.iter().flat_map(|&r| clip_noise(seed ^ 0xC105_ED10, r, tick, h * d)).collect();
+    let seed = drive.seed ^ 0xC105_ED10;
+    let noise: Vec<f32> = routes
+        .iter()
+        .flat_map(|&r| match drive.branches.get(r) {
+            Some(b) => b.noise(seed, r, tick, len),
+            None => clip_noise(seed, r, tick, len),
+        })
+        .collect();
     policy.sample(&obs, noise, device)
 }
 

@@ -226,3 +226,58 @@ fn a_two_frame_policy_sees_the_camera_a_second_before() {
     pidrive_eval::closed_loop::drive_observed(&Driver::Policy(&policy), &routes, &cfg, &device, &mut observe).unwrap();
     assert!(none);
 }
+
+/// A branched drive (closed-loop GRPO's per-decision advantages): every copy repeats the plain
+/// drive of its group's route (the same noise) up to the branch, each draws its own chunk
+/// there, executes it for the hold without replanning, and ends at its end tick.
+#[test]
+fn a_branched_drive_repeats_its_trunk_up_to_the_branch_and_explores_there() {
+    use pidrive_eval::closed_loop::{Branch, Decision, drive_recorded};
+    let device = Device::flex();
+    let mut policy = policy_with(Weights::random_all(3, &device));
+    policy.noise_scale = 0.3;
+    let cfg = DriveConfig { routes: 1, duration_s: 3.0, rate_hz: 10.0, ..Default::default() };
+    let route = benchmark_routes(&cfg).remove(0);
+    type Chunks = std::collections::BTreeMap<(usize, usize), Vec<[f64; 2]>>;
+    let run = |routes: &[Route], cfg: &DriveConfig| -> (Vec<RouteResult>, Chunks) {
+        let mut chunks = Chunks::new();
+        let mut decide = |d: Decision| {
+            chunks.insert((d.route_pos, d.tick), d.chunk.to_vec());
+            Ok(())
+        };
+        let (results, _) =
+            drive_recorded(&Driver::Policy(&policy), routes, cfg, &device, &mut |_| Ok(()), &mut decide).unwrap();
+        (results, chunks)
+    };
+    let (trunk, trunk_chunks) = run(std::slice::from_ref(&route), &cfg);
+    let (tick, hold, end) = (8, 5, 20);
+    assert!(trunk[0].driven_s > 2.0, "the trunk ended at {} s, before the branch", trunk[0].driven_s);
+    let b = Branch { group: 0, tick, base_scale: 1.0, explore_scale: 3.0, hold_ticks: hold, end_tick: end };
+    let copies = vec![route.clone(); 3];
+    let branched = DriveConfig { routes: 3, branches: vec![b; 3], ..cfg.clone() };
+    let (results, chunks) = run(&copies, &branched);
+    for pos in 0..3 {
+        for t in 0..tick {
+            // The copies are one batch, alike to the bit; the trunk was a batch of one, whose
+            // products may round differently in the last bits.
+            assert_eq!(chunks[&(pos, t)], chunks[&(0, t)], "copy {pos} left its group at tick {t}");
+            let gap = chunks[&(pos, t)]
+                .iter()
+                .zip(&trunk_chunks[&(0, t)])
+                .map(|(a, b)| (a[0] - b[0]).abs().max((a[1] - b[1]).abs()));
+            let gap = gap.fold(0.0, f64::max);
+            assert!(gap < 1e-4, "copy {pos} left its trunk at tick {t} by {gap}");
+        }
+        for t in tick + 1..tick + hold {
+            assert!(!chunks.contains_key(&(pos, t)), "copy {pos} replanned at tick {t}, inside its hold");
+        }
+        assert!(chunks.contains_key(&(pos, tick + hold)) || results[pos].driven_s < (tick + hold) as f64 * 0.1);
+        assert!(results[pos].driven_s <= end as f64 * 0.1 + 1e-9, "copy {pos} drove {} s", results[pos].driven_s);
+    }
+    assert_ne!(chunks[&(0, tick)], chunks[&(1, tick)], "the copies explored alike");
+    assert_ne!(chunks[&(1, tick)], chunks[&(2, tick)]);
+    // One branch per driven route, or the drive is refused.
+    let wrong = DriveConfig { routes: 3, branches: vec![b; 2], ..cfg };
+    let err = drive(&Driver::Policy(&policy), &copies, &wrong, &device).map(drop).unwrap_err();
+    assert!(err.to_string().contains("one branch per route"), "{err}");
+}

@@ -146,6 +146,15 @@ pub struct GrpoConfig {
     /// the seed of their route seeds.
     pub cl_val_routes: usize,
     pub cl_val_route_seed: u64,
+    /// How a decision gets its advantage: `trajectory` (every decision of a rollout shares the
+    /// rollout's) or `branch` (branched rollouts: `group_size` copies of the deployed policy's
+    /// drive part at one decision, explore there, and its advantage is theirs; `grpo_closed`).
+    pub cl_advantage: String,
+    /// `branch`: decisions branched per route, each copy's exploring chunk executed for
+    /// `cl_branch_hold_s` without replanning, and the copies' drive after the branch (s).
+    pub cl_branches_per_route: usize,
+    pub cl_branch_hold_s: f64,
+    pub cl_branch_horizon_s: f64,
 }
 
 impl Default for GrpoConfig {
@@ -204,6 +213,10 @@ impl Default for GrpoConfig {
             cl_penalty_deviation: 0.5,
             cl_val_routes: 18,
             cl_val_route_seed: 0,
+            cl_advantage: "trajectory".into(),
+            cl_branches_per_route: 4,
+            cl_branch_hold_s: 1.0,
+            cl_branch_horizon_s: 4.0,
         }
     }
 }
@@ -277,7 +290,20 @@ impl GrpoConfig {
         check_count("routes_per_step", self.routes_per_step, 1, self.cl_route_pool)?;
         check_count("decisions_per_update", self.decisions_per_update, 1, 100_000)?;
         check_count("cl_val_routes", self.cl_val_routes, 1, 100_000)?;
+        if !matches!(self.cl_advantage.as_str(), "trajectory" | "branch") {
+            return Err(format!("cl_advantage {:?}: expected trajectory or branch", self.cl_advantage));
+        }
+        check_count("cl_branches_per_route", self.cl_branches_per_route, 1, 1_000)?;
+        if self.cl_branch_hold_s > self.cl_branch_horizon_s {
+            return Err("cl_branch_hold_s must not exceed cl_branch_horizon_s".into());
+        }
         check_all(&[
+            ("cl_branch_hold_s", self.cl_branch_hold_s, Range { lo: 0.0, lo_open: true, hi: 60.0, hi_open: false }),
+            (
+                "cl_branch_horizon_s",
+                self.cl_branch_horizon_s,
+                Range { lo: 0.0, lo_open: true, hi: 600.0, hi_open: false },
+            ),
             ("cl_drive_noise_scale", self.cl_drive_noise_scale, Range::closed(0.0, 10.0)),
             ("cl_exploration_sigma", self.cl_exploration_sigma, Range::closed(0.0, 10.0)),
             ("cl_rate_hz", self.cl_rate_hz, Range { lo: 0.0, lo_open: true, hi: 10.0, hi_open: false }),

@@ -16,6 +16,15 @@
 //!    completion and the infractions are known at the end — so returns-to-go would need a
 //!    per-step reward the benchmark does not define, and would credit the last decisions
 //!    before a crash with all of it).
+//!
+//!    Or, `cl_advantage = "branch"`, per-decision advantages from branched rollouts: the
+//!    deployed policy drives each route once (the trunk), `cl_branches_per_route` of its
+//!    decisions are drawn, and at each `group_size` copies repeat the trunk (same noise) up to
+//!    it, each then samples its own chunk at the exploration temperature and executes it for
+//!    `cl_branch_hold_s` (a coherent manoeuvre: at 10 Hz one replanning executes only 0.1 s of
+//!    its chunk), and drives on at the deployed temperature for `cl_branch_horizon_s` in all.
+//!    The copies differ only from that decision, so the group's return differences are that
+//!    decision's doing; it alone takes the advantage (DESIGN.md §5.5).
 //! 4. `decisions_per_update` decisions with a non-zero advantage are drawn; the update is the
 //!    open-loop trainer's: the flow-loss surrogate on each decision's chunk with K shared (t, ε)
 //!    draws, θ_old's and the reference's surrogates once, then `epochs` of the PPO-clipped
@@ -29,9 +38,10 @@ use crate::grpo::{GrpoConfig, GrpoTrainer, StepMetrics};
 use crate::rollout::group_advantages;
 use anyhow::{Result, bail};
 use burn::module::Module;
+use pidrive_core::kinematics::DT_S;
 use pidrive_core::scene::{Command, EgoState};
 use pidrive_eval::closed_loop::{
-    ClosedLoopSummary, Decision, DriveConfig, Driver, Route, RouteResult, RouteSplit, benchmark_routes, drive,
+    Branch, ClosedLoopSummary, Decision, DriveConfig, Driver, Route, RouteResult, RouteSplit, benchmark_routes, drive,
     drive_recorded,
 };
 use pidrive_model::policy::{Policy, PolicyInput, observation};
@@ -42,6 +52,25 @@ use std::time::Instant;
 /// Streams of `data::step_rng`.
 const ROUTE_STREAM: u64 = 13;
 const DECISION_STREAM: u64 = 14;
+const BRANCH_STREAM: u64 = 15;
+
+/// The seed of step `step`'s rollouts' noise.
+fn rollout_seed(cfg: &GrpoConfig, step: usize) -> u64 {
+    cfg.seed ^ (step as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15)
+}
+
+/// `n` decision ticks (multiples of `exec`) of a drive of `len` ticks, one drawn in each of `n`
+/// equal shares of its decisions (fewer where it made fewer than `n`), in order.
+pub fn branch_ticks(len: usize, exec: usize, n: usize, rng: &mut impl rand::Rng) -> Vec<usize> {
+    let decisions = len.div_ceil(exec);
+    let n = n.min(decisions);
+    (0..n)
+        .map(|k| {
+            let (lo, hi) = (k * decisions / n, (k + 1) * decisions / n);
+            rng.random_range(lo..hi) * exec
+        })
+        .collect()
+}
 
 /// The return's weights (`GrpoConfig`'s `cl_*` keys).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -135,9 +164,13 @@ impl GrpoTrainer {
         let t0 = Instant::now();
         let mut pool: Vec<usize> = (0..self.routes.len()).collect();
         pool.shuffle(&mut step_rng(cfg.seed, ROUTE_STREAM, step as u64));
-        let routes: Vec<Route> =
-            pool[..cfg.routes_per_step].iter().flat_map(|&i| std::iter::repeat_n(self.routes[i].clone(), g)).collect();
-        let (results, decisions) = self.drive_rollouts(step, &routes)?;
+        let routes: Vec<Route> = pool[..cfg.routes_per_step].iter().map(|&i| self.routes[i].clone()).collect();
+        let (results, decisions) = if cfg.cl_advantage == "branch" {
+            self.branched_rollouts(step, &routes, &mut m)?
+        } else {
+            let copies: Vec<Route> = routes.iter().flat_map(|r| std::iter::repeat_n(r.clone(), g)).collect();
+            self.drive_rollouts(step, &copies, &[])?
+        };
         let rollout_s = t0.elapsed().as_secs_f64();
         let returns: Vec<f64> = results.iter().map(|r| rollout_return(r, &cfg.return_weights())).collect();
         if let Some(bad) = returns.iter().find(|r| !r.is_finite()) {
@@ -168,19 +201,32 @@ impl GrpoTrainer {
             self.update_on(step, &obs, &scene_of, &actions, &dec_adv, optim)?
         };
         u.log(&mut m, cfg.epochs);
-        m.push("train/rollout_routes_per_s", routes.len() as f64 / rollout_s);
+        m.push("train/rollout_routes_per_s", results.len() as f64 / rollout_s);
         m.push("train/update_decisions_per_s", useful.len() as f64 / t1.elapsed().as_secs_f64().max(1e-9));
         Ok(m)
     }
 
-    /// The step's lockstep drive: every route copy's result and every policy decision.
-    fn drive_rollouts(&self, step: usize, routes: &[Route]) -> Result<(Vec<RouteResult>, Vec<Recorded>)> {
+    /// The step's lockstep drive of `routes` (a branched one where `branches` is not empty):
+    /// every route copy's result and the decisions that get an advantage — every policy
+    /// decision, or a branch copy's exploring one.
+    fn drive_rollouts(
+        &self,
+        step: usize,
+        routes: &[Route],
+        branches: &[Branch],
+    ) -> Result<(Vec<RouteResult>, Vec<Recorded>)> {
         let cfg = &self.cfg;
-        let policy = self.driving_policy(cfg.cl_drive_noise_scale + cfg.cl_exploration_sigma);
-        let seed = cfg.seed ^ (step as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15);
-        let drive_cfg = drive_config(cfg, routes.len(), RouteSplit::Train, seed);
+        let noise_scale = if branches.is_empty() { cfg.cl_drive_noise_scale + cfg.cl_exploration_sigma } else { 1.0 };
+        let policy = self.driving_policy(noise_scale);
+        let drive_cfg = DriveConfig {
+            branches: branches.to_vec(),
+            ..drive_config(cfg, routes.len(), RouteSplit::Train, rollout_seed(cfg, step))
+        };
         let mut decisions = Vec::new();
         let mut record = |d: Decision| -> Result<()> {
+            if branches.get(d.route_pos).is_some_and(|b| b.tick != d.tick) {
+                return Ok(());
+            }
             let actions = self.norm.normalise_actions(d.chunk);
             decisions.push(Recorded {
                 rollout: d.route_pos,
@@ -195,6 +241,44 @@ impl GrpoTrainer {
         let (results, _) =
             drive_recorded(&Driver::Policy(&policy), routes, &drive_cfg, &self.inner, &mut |_| Ok(()), &mut record)?;
         Ok((results, decisions))
+    }
+
+    /// `cl_advantage = "branch"`: the deployed policy drives each route once (the trunk);
+    /// `cl_branches_per_route` of its decisions are drawn, one in each equal share of the
+    /// trunk's drive; at each, `group_size` copies of the route repeat the trunk up to that
+    /// decision, explore there, and drive `cl_branch_horizon_s` from it. Every copy of one
+    /// branch is a group, and its exploring decision the one that gets the advantage.
+    fn branched_rollouts(
+        &self,
+        step: usize,
+        routes: &[Route],
+        m: &mut StepMetrics,
+    ) -> Result<(Vec<RouteResult>, Vec<Recorded>)> {
+        let cfg = &self.cfg;
+        let trunk_cfg = drive_config(cfg, routes.len(), RouteSplit::Train, rollout_seed(cfg, step));
+        let (trunk, _) =
+            drive(&Driver::Policy(&self.driving_policy(cfg.cl_drive_noise_scale)), routes, &trunk_cfg, &self.inner)?;
+        m.push("cl/trunk_driving_score", trunk.iter().map(|r| r.driving_score).sum::<f64>() / trunk.len() as f64);
+        let ticks = |s: f64| (s / DT_S).round() as usize;
+        let exec = ticks(1.0 / cfg.cl_rate_hz).max(1);
+        let mut rng = step_rng(cfg.seed, BRANCH_STREAM, step as u64);
+        let (mut copies, mut branches) = (Vec::new(), Vec::new());
+        for (j, (route, r)) in routes.iter().zip(&trunk).enumerate() {
+            for tick in branch_ticks(ticks(r.driven_s), exec, cfg.cl_branches_per_route, &mut rng) {
+                let b = Branch {
+                    group: j,
+                    tick,
+                    base_scale: cfg.cl_drive_noise_scale as f32,
+                    explore_scale: (cfg.cl_drive_noise_scale + cfg.cl_exploration_sigma) as f32,
+                    hold_ticks: ticks(cfg.cl_branch_hold_s).max(1),
+                    end_tick: tick + ticks(cfg.cl_branch_horizon_s).max(1),
+                };
+                copies.extend(std::iter::repeat_n(route.clone(), cfg.group_size));
+                branches.extend(std::iter::repeat_n(b, cfg.group_size));
+            }
+        }
+        m.push("cl/branches", (copies.len() / cfg.group_size) as f64);
+        self.drive_rollouts(step, &copies, &branches)
     }
 
     /// The `eval/*` line of step `step` and its selection score (−strict driving score).

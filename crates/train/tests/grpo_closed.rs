@@ -53,6 +53,46 @@ fn at_the_old_policy_the_ratio_is_one_and_advantages_are_centred_per_route() {
     assert!(rows[0]["eval/driving_score"].as_f64().is_some(), "{}", rows[0]);
 }
 
+/// Branched rollouts: one advantage per exploring decision, centred within each branch's
+/// copies, and only those decisions recorded.
+#[test]
+fn branched_rollouts_give_each_exploring_decision_its_group_advantage() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (_, bc) = fixture(tmp.path());
+    let sets = ["epochs=1", "steps=1", "cl_advantage=\"branch\"", "cl_branches_per_route=2", "cl_branch_horizon_s=2.0"];
+    let cfg = config(&bc, &sets);
+    let run = tmp.path().join("grpo");
+    train(&cfg, &run, false, None, false).unwrap();
+    let rows = metric_rows(&run);
+    let step = rows.iter().find(|r| r.get("reward/total").is_some()).expect("a step line");
+    let branches = step["cl/branches"].as_f64().unwrap();
+    assert!(branches >= 2.0, "{step}");
+    assert_eq!(step["cl/decisions"].as_f64(), Some(branches * 3.0), "one decision per copy: {step}");
+    assert!(step["cl/decisions_trained"].as_f64().unwrap() > 0.0, "no decision had an advantage: {step}");
+    assert_eq!(step["grpo/max_abs_log_ratio"].as_f64(), Some(0.0), "{step}");
+    assert!(step["cl/adv_group_mean_max"].as_f64().unwrap() < 1e-9, "{step}");
+    assert!(step["cl/trunk_driving_score"].as_f64().is_some_and(f64::is_finite), "{step}");
+}
+
+#[test]
+fn branch_ticks_fall_one_in_each_share_of_the_drive_on_decision_ticks() {
+    use pidrive_train::grpo_closed::branch_ticks;
+    let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
+    for (len, exec, n) in [(100, 1, 4), (37, 5, 3), (3, 1, 8), (12, 5, 4)] {
+        for _ in 0..50 {
+            let ticks = branch_ticks(len, exec, n, &mut rng);
+            let decisions = len.div_ceil(exec);
+            assert_eq!(ticks.len(), n.min(decisions));
+            for (k, t) in ticks.iter().enumerate() {
+                assert_eq!(t % exec, 0, "{t} is not a decision tick");
+                assert!(*t < len);
+                let share = (k * decisions / ticks.len() * exec, (k + 1) * decisions / ticks.len() * exec);
+                assert!((share.0..share.1).contains(t), "{t} outside share {share:?}");
+            }
+        }
+    }
+}
+
 #[test]
 fn two_closed_loop_steps_then_resume_to_four_equals_four_straight() {
     let tmp = tempfile::tempdir().unwrap();
