@@ -555,6 +555,14 @@ pub fn drive_recorded(
         cfg.branches.len(),
         routes.len()
     );
+    let horizon = driver.policy().map_or(usize::MAX, |(p, _)| p.model.cfg.action_horizon);
+    for b in &cfg.branches {
+        anyhow::ensure!(
+            b.tick % exec == 0 && b.end_tick > b.tick && (1..=horizon).contains(&b.hold_ticks),
+            "branch {b:?}: its tick must be a decision tick (a multiple of {exec}), its end after it, and its \
+             hold 1 to {horizon} steps (the chunk)"
+        );
+    }
     let history = ViewHistory::for_driver(driver);
     let mut eps: Vec<Episode> = routes.iter().map(|r| start_episode(r, history.as_ref())).collect();
     for (i, e) in eps.iter_mut().enumerate() {

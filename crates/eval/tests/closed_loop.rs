@@ -280,4 +280,10 @@ fn a_branched_drive_repeats_its_trunk_up_to_the_branch_and_explores_there() {
     let wrong = DriveConfig { routes: 3, branches: vec![b; 2], ..cfg };
     let err = drive(&Driver::Policy(&policy), &copies, &wrong, &device).map(drop).unwrap_err();
     assert!(err.to_string().contains("one branch per route"), "{err}");
+    // A branch off the decision ticks, ending before it starts, or holding past the chunk.
+    for bad in [Branch { tick: 7, ..b }, Branch { end_tick: tick, ..b }, Branch { hold_ticks: 65, ..b }] {
+        let cfg = DriveConfig { routes: 1, rate_hz: 5.0, branches: vec![bad], ..wrong.clone() };
+        let err = drive(&Driver::Policy(&policy), &copies[..1], &cfg, &device).map(drop).unwrap_err();
+        assert!(err.to_string().contains("must be a decision tick"), "{err}");
+    }
 }
