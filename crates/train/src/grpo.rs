@@ -151,10 +151,15 @@ pub struct GrpoConfig {
     /// drive part at one decision, explore there, and its advantage is theirs; `grpo_closed`).
     pub cl_advantage: String,
     /// `branch`: decisions branched per route, each copy's exploring chunk executed for
-    /// `cl_branch_hold_s` without replanning, and the copies' drive after the branch (s).
+    /// `cl_branch_hold_s` without replanning, and the copies' drive after the branch (s; 0:
+    /// to the route's end). A horizon short of the end is biased: a manoeuvre that costs
+    /// progress now and pays later (a lane change, a turn) looks worse than putting it off.
     pub cl_branches_per_route: usize,
     pub cl_branch_hold_s: f64,
     pub cl_branch_horizon_s: f64,
+    /// Train only the decisions that did better than their group (A > 0): the update pulls
+    /// the policy towards its better explorations and never pushes away from the worse ones.
+    pub cl_positive_advantages_only: bool,
 }
 
 impl Default for GrpoConfig {
@@ -216,7 +221,8 @@ impl Default for GrpoConfig {
             cl_advantage: "trajectory".into(),
             cl_branches_per_route: 4,
             cl_branch_hold_s: 1.0,
-            cl_branch_horizon_s: 4.0,
+            cl_branch_horizon_s: 0.0,
+            cl_positive_advantages_only: false,
         }
     }
 }
@@ -294,16 +300,12 @@ impl GrpoConfig {
             return Err(format!("cl_advantage {:?}: expected trajectory or branch", self.cl_advantage));
         }
         check_count("cl_branches_per_route", self.cl_branches_per_route, 1, 1_000)?;
-        if self.cl_branch_hold_s > self.cl_branch_horizon_s {
+        if self.cl_branch_horizon_s > 0.0 && self.cl_branch_hold_s > self.cl_branch_horizon_s {
             return Err("cl_branch_hold_s must not exceed cl_branch_horizon_s".into());
         }
         check_all(&[
             ("cl_branch_hold_s", self.cl_branch_hold_s, Range { lo: 0.0, lo_open: true, hi: 60.0, hi_open: false }),
-            (
-                "cl_branch_horizon_s",
-                self.cl_branch_horizon_s,
-                Range { lo: 0.0, lo_open: true, hi: 600.0, hi_open: false },
-            ),
+            ("cl_branch_horizon_s", self.cl_branch_horizon_s, Range::closed(0.0, 600.0)),
             ("cl_drive_noise_scale", self.cl_drive_noise_scale, Range::closed(0.0, 10.0)),
             ("cl_exploration_sigma", self.cl_exploration_sigma, Range::closed(0.0, 10.0)),
             ("cl_rate_hz", self.cl_rate_hz, Range { lo: 0.0, lo_open: true, hi: 10.0, hi_open: false }),

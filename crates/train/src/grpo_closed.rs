@@ -22,7 +22,8 @@
 //!    decisions are drawn, and at each `group_size` copies repeat the trunk (same noise) up to
 //!    it, each then samples its own chunk at the exploration temperature and executes it for
 //!    `cl_branch_hold_s` (a coherent manoeuvre: at 10 Hz one replanning executes only 0.1 s of
-//!    its chunk), and drives on at the deployed temperature for `cl_branch_horizon_s` in all.
+//!    its chunk), and drives on at the deployed temperature to the route's end (or for
+//!    `cl_branch_horizon_s`).
 //!    The copies differ only from that decision, so the group's return differences are that
 //!    decision's doing; it alone takes the advantage (DESIGN.md §5.5).
 //! 4. `decisions_per_update` decisions with a non-zero advantage are drawn; the update is the
@@ -178,11 +179,17 @@ impl GrpoTrainer {
         }
         let adv = group_advantages(&returns, g, cfg.adv_eps);
         log_rollouts(&mut m, &results, &returns, &adv, g, decisions.len());
-        let mut useful: Vec<usize> = (0..decisions.len()).filter(|&i| adv[decisions[i].rollout].abs() > 1e-9).collect();
+        let floor = if cfg.cl_positive_advantages_only { 0.0 } else { f64::NEG_INFINITY };
+        let kept = |a: f64| a.abs() > 1e-9 && a > floor;
+        let mut useful: Vec<usize> = (0..decisions.len()).filter(|&i| kept(adv[decisions[i].rollout])).collect();
         useful.shuffle(&mut step_rng(cfg.seed, DECISION_STREAM, step as u64));
         useful.truncate(cfg.decisions_per_update);
         useful.sort_unstable();
         m.push("cl/decisions_trained", useful.len() as f64);
+        let adv_min = useful.iter().map(|&i| adv[decisions[i].rollout]).fold(f64::INFINITY, f64::min);
+        if adv_min.is_finite() {
+            m.push("cl/adv_trained_min", adv_min);
+        }
         let t1 = Instant::now();
         let u = if useful.is_empty() {
             crate::grpo::UpdateStats { lr: cfg.lr_at(step), ..Default::default() }
@@ -246,7 +253,7 @@ impl GrpoTrainer {
     /// `cl_advantage = "branch"`: the deployed policy drives each route once (the trunk);
     /// `cl_branches_per_route` of its decisions are drawn, one in each equal share of the
     /// trunk's drive; at each, `group_size` copies of the route repeat the trunk up to that
-    /// decision, explore there, and drive `cl_branch_horizon_s` from it. Every copy of one
+    /// decision, explore there, and drive on to the route's end (or `cl_branch_horizon_s`). Every copy of one
     /// branch is a group, and its exploring decision the one that gets the advantage.
     fn branched_rollouts(
         &self,
@@ -271,7 +278,10 @@ impl GrpoTrainer {
                     base_scale: cfg.cl_drive_noise_scale as f32,
                     explore_scale: (cfg.cl_drive_noise_scale + cfg.cl_exploration_sigma) as f32,
                     hold_ticks: ticks(cfg.cl_branch_hold_s).max(1),
-                    end_tick: tick + ticks(cfg.cl_branch_horizon_s).max(1),
+                    end_tick: match ticks(cfg.cl_branch_horizon_s) {
+                        0 => usize::MAX,
+                        h => tick + h,
+                    },
                 };
                 copies.extend(std::iter::repeat_n(route.clone(), cfg.group_size));
                 branches.extend(std::iter::repeat_n(b, cfg.group_size));

@@ -72,6 +72,14 @@ fn branched_rollouts_give_each_exploring_decision_its_group_advantage() {
     assert_eq!(step["grpo/max_abs_log_ratio"].as_f64(), Some(0.0), "{step}");
     assert!(step["cl/adv_group_mean_max"].as_f64().unwrap() < 1e-9, "{step}");
     assert!(step["cl/trunk_driving_score"].as_f64().is_some_and(f64::is_finite), "{step}");
+    assert!(step["cl/adv_trained_min"].as_f64().unwrap() < 0.0, "both signs are trained by default: {step}");
+    // Only the better-than-the-group decisions, with the key on.
+    let cfg = config(&bc, &[&sets[..], &["cl_positive_advantages_only=true"]].concat());
+    let run = tmp.path().join("grpo-positive");
+    train(&cfg, &run, false, None, false).unwrap();
+    let rows = metric_rows(&run);
+    let step = rows.iter().find(|r| r.get("reward/total").is_some()).expect("a step line");
+    assert!(step["cl/adv_trained_min"].as_f64().unwrap() > 0.0, "{step}");
 }
 
 #[test]
