@@ -50,6 +50,7 @@ use std::time::Instant;
 const SCENE_STREAM: u64 = 10;
 const ROLLOUT_STREAM: u64 = 11;
 const DRAW_STREAM: u64 = 12;
+const ANCHOR_STREAM: u64 = 16;
 
 /// Every hyper-parameter of a GRPO run (`config.toml`). Defaults are the paper's where it states
 /// them (G = 8, weights 0.5/0.3/0.2, R_ref clip −3) and our tuning for the `tiny` preset
@@ -160,6 +161,11 @@ pub struct GrpoConfig {
     /// Train only the decisions that did better than their group (A > 0): the update pulls
     /// the policy towards its better explorations and never pushes away from the worse ones.
     pub cl_positive_advantages_only: bool,
+    /// λ of an imitation anchor: every update epoch adds λ·L_FM on `cl_bc_batch` clips of
+    /// `data`'s training split (the channel weights as the surrogate's), so the kinds of route a
+    /// step does not drive are held where the init had them. 0: no anchor, and `data` unread.
+    pub cl_bc_weight: f64,
+    pub cl_bc_batch: usize,
 }
 
 impl Default for GrpoConfig {
@@ -223,6 +229,8 @@ impl Default for GrpoConfig {
             cl_branch_hold_s: 1.0,
             cl_branch_horizon_s: 0.0,
             cl_positive_advantages_only: false,
+            cl_bc_weight: 0.0,
+            cl_bc_batch: 8,
         }
     }
 }
@@ -300,12 +308,14 @@ impl GrpoConfig {
             return Err(format!("cl_advantage {:?}: expected trajectory or branch", self.cl_advantage));
         }
         check_count("cl_branches_per_route", self.cl_branches_per_route, 1, 1_000)?;
+        check_count("cl_bc_batch", self.cl_bc_batch, 1, 10_000)?;
         if self.cl_branch_horizon_s > 0.0 && self.cl_branch_hold_s > self.cl_branch_horizon_s {
             return Err("cl_branch_hold_s must not exceed cl_branch_horizon_s".into());
         }
         check_all(&[
             ("cl_branch_hold_s", self.cl_branch_hold_s, Range { lo: 0.0, lo_open: true, hi: 60.0, hi_open: false }),
             ("cl_branch_horizon_s", self.cl_branch_horizon_s, Range::closed(0.0, 600.0)),
+            ("cl_bc_weight", self.cl_bc_weight, Range::closed(0.0, 1e3)),
             ("cl_drive_noise_scale", self.cl_drive_noise_scale, Range::closed(0.0, 10.0)),
             ("cl_exploration_sigma", self.cl_exploration_sigma, Range::closed(0.0, 10.0)),
             ("cl_rate_hz", self.cl_rate_hz, Range { lo: 0.0, lo_open: true, hi: 10.0, hi_open: false }),
@@ -435,6 +445,9 @@ impl GrpoTrainer {
         if cfg.closed_loop() {
             routes = cfg.training_routes();
             val_routes = cfg.validation_routes();
+            if cfg.cl_bc_weight > 0.0 {
+                train = load_split(&cfg.data, "train", size, None).context("the imitation anchor's data")?;
+            }
         } else {
             train = load_split(&cfg.data, "train", size, None)?;
             val = load_split(&cfg.data, "val", size, Some(cfg.eval_scenes))?
@@ -470,6 +483,19 @@ impl GrpoTrainer {
         let mut rng = step_rng(cfg.seed, SCENE_STREAM, step as u64);
         let host = assemble(&self.train, &idx, &self.model.cfg, &self.norm, &BuiltinVocab::new(), &opts, &mut rng)?;
         Ok((idx, host))
+    }
+
+    /// Closed loop with `cl_bc_weight > 0`: step `step`'s imitation-anchor batch.
+    fn anchor_batch(&self, step: usize) -> Result<Option<HostBatch>> {
+        let cfg = &self.cfg;
+        if !cfg.closed_loop() || cfg.cl_bc_weight == 0.0 {
+            return Ok(None);
+        }
+        let idx = batch_indices(self.train.len(), cfg.cl_bc_batch, cfg.seed ^ 0x616e_6368, step);
+        let opts = BatchOptions::plain((cfg.time_beta_alpha, cfg.time_beta_beta));
+        let mut rng = step_rng(cfg.seed, ANCHOR_STREAM, step as u64);
+        let host = assemble(&self.train, &idx, &self.model.cfg, &self.norm, &BuiltinVocab::new(), &opts, &mut rng)?;
+        Ok(Some(host))
     }
 
     /// One GRPO step on the current model; returns the updated model's metrics. `optim` is the
@@ -569,6 +595,16 @@ impl GrpoTrainer {
     /// The update on given candidates: `actions` (`C·H·D`, normalised) against observation rows
     /// `scene_of`, with advantages `adv`; shared (t, ε) draws, θ_old's and the reference's
     /// surrogates on them, then `epochs` of the clipped objective + β·KL.
+    /// The imitation anchor's loss: the flow loss of the anchor batch's recorded chunks on the
+    /// batch's own (t, ε) draws, the channels weighted as the surrogate's.
+    fn anchor_loss(&self, host: &HostBatch, step: usize, epoch: usize, w: Option<&[f32]>) -> Result<Tensor<1>> {
+        let cfg = &self.cfg;
+        let mut rng = step_rng(cfg.seed ^ epoch as u64, ANCHOR_STREAM, step as u64);
+        let parts = crate::bc::LossParts { meta: false, prefix: false };
+        let time_beta = (cfg.time_beta_alpha, cfg.time_beta_beta);
+        Ok(crate::bc::batch_loss_parts(&self.model, host, 1, parts, time_beta, w, &mut rng, &self.device)?.flow)
+    }
+
     pub(crate) fn update_on(
         &mut self,
         step: usize,
@@ -600,6 +636,7 @@ impl GrpoTrainer {
         );
         let lr = cfg.lr_at(step);
         let mut u = UpdateStats { lr, ..Default::default() };
+        let anchor = self.anchor_batch(step)?;
         for epoch in 0..cfg.epochs {
             let sur = surrogate(&self.model, obs, &scene_of, &actions, &draws, w);
             let log_ratio = l_old.clone() - sur.loss.clone();
@@ -617,7 +654,12 @@ impl GrpoTrainer {
                 }
             };
             let kl_value = kl.clone().into_scalar::<f32>() as f64;
-            let loss = pg + kl.mul_scalar(cfg.kl_beta);
+            let mut loss = pg + kl.mul_scalar(cfg.kl_beta);
+            if let Some(host) = &anchor {
+                let bc = self.anchor_loss(host, step, epoch, w)?;
+                u.anchor_last = bc.clone().into_scalar::<f32>() as f64;
+                loss = loss + bc.mul_scalar(cfg.cl_bc_weight);
+            }
             let loss_value = loss.clone().into_scalar::<f32>() as f64;
             if !loss_value.is_finite() || !kl_value.is_finite() {
                 bail!("step {step} epoch {epoch}: the GRPO loss is {loss_value} (KL {kl_value})");
@@ -654,6 +696,8 @@ pub(crate) struct UpdateStats {
     pub(crate) loss_last: f64,
     pub(crate) grad_norm_sum: f64,
     pub(crate) lr: f64,
+    /// The imitation anchor's flow loss in the last epoch (0: no anchor).
+    pub(crate) anchor_last: f64,
 }
 
 impl UpdateStats {
@@ -665,6 +709,9 @@ impl UpdateStats {
         m.push("train/loss", self.loss_last);
         m.push("train/grad_norm", self.grad_norm_sum / epochs as f64);
         m.push("train/lr", self.lr);
+        if self.anchor_last.is_finite() && self.anchor_last != 0.0 {
+            m.push("grpo/anchor_loss", self.anchor_last);
+        }
     }
 }
 

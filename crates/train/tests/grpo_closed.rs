@@ -82,6 +82,35 @@ fn branched_rollouts_give_each_exploring_decision_its_group_advantage() {
     assert!(step["cl/adv_trained_min"].as_f64().unwrap() > 0.0, "{step}");
 }
 
+/// The imitation anchor: with λ > 0 every update adds the flow loss on the data set's clips
+/// (logged), and a different λ trains different weights; with λ = 0 the data set is not read.
+#[test]
+fn the_imitation_anchor_adds_the_flow_loss_on_the_data_sets_clips() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (data, bc) = fixture(tmp.path());
+    let data_set = format!("data=\"{}\"", data.display());
+    let weights = |run: &Path| std::fs::read(latest(run).unwrap().unwrap().join("model.safetensors")).unwrap();
+    let mut trained = Vec::new();
+    for (name, lambda) in [("plain", "0.0"), ("anchored", "1.0")] {
+        let bc_weight = format!("cl_bc_weight={lambda}");
+        let missing = "data=\"/nonexistent\"".to_string();
+        let data_key = if lambda == "0.0" { &missing } else { &data_set };
+        let cfg = config(&bc, &["steps=1", &bc_weight, data_key]);
+        let run = tmp.path().join(name);
+        train(&cfg, &run, false, None, false).unwrap();
+        let rows = metric_rows(&run);
+        let step = rows.iter().find(|r| r.get("reward/total").is_some()).expect("a step line");
+        let anchor = step.get("grpo/anchor_loss").and_then(|v| v.as_f64());
+        if lambda == "0.0" {
+            assert!(anchor.is_none(), "{step}");
+        } else {
+            assert!(anchor.is_some_and(|a| a.is_finite() && a > 0.0), "{step}");
+        }
+        trained.push(weights(&run));
+    }
+    assert!(trained[0] != trained[1], "the anchor changed nothing");
+}
+
 #[test]
 fn branch_ticks_fall_one_in_each_share_of_the_drive_on_decision_ticks() {
     use pidrive_train::grpo_closed::branch_ticks;
