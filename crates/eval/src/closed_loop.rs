@@ -173,6 +173,13 @@ impl Branch {
 /// Offsets a branch copy's own noise from every group's (a route's position in a drive).
 const BRANCH_NOISE_KEY: usize = 1 << 32;
 
+impl DriveConfig {
+    /// World steps (10 Hz) between replannings: the ego executes this many steps of each chunk.
+    pub fn steps_per_replan(&self) -> usize {
+        ((1.0 / self.rate_hz) / DT_S).round().max(1.0) as usize
+    }
+}
+
 impl Default for DriveConfig {
     fn default() -> Self {
         Self {
@@ -546,7 +553,7 @@ pub fn drive_recorded(
     decide: &mut dyn FnMut(Decision) -> Result<()>,
 ) -> Result<(Vec<RouteResult>, ClosedLoopSummary)> {
     anyhow::ensure!(cfg.rate_hz > 0.0 && cfg.rate_hz <= 10.0, "rate_hz must be in (0, 10]");
-    let exec = ((1.0 / cfg.rate_hz) / DT_S).round().max(1.0) as usize;
+    let exec = cfg.steps_per_replan();
     let budget = (cfg.time_factor * cfg.duration_s / DT_S).round() as usize;
     let wall = Instant::now();
     anyhow::ensure!(
@@ -564,10 +571,12 @@ pub fn drive_recorded(
         );
     }
     let history = ViewHistory::for_driver(driver);
-    let mut eps: Vec<Episode> = routes.iter().map(|r| start_episode(r, history.as_ref())).collect();
-    for (i, e) in eps.iter_mut().enumerate() {
-        e.budget = cfg.branches.get(i).map_or(budget, |b| b.end_tick.min(budget));
-    }
+    let mut eps: Vec<Episode> = (0..routes.len())
+        .map(|i| {
+            let budget = cfg.branches.get(i).map_or(budget, |b| b.end_tick.min(budget));
+            start_episode(&routes[i], history.as_ref(), budget)
+        })
+        .collect();
     let mut clock = ModelClock::default();
     for tick in 0..budget {
         let active: Vec<usize> = (0..eps.len()).filter(|&i| eps[i].done.is_none()).collect();
@@ -584,8 +593,8 @@ pub fn drive_recorded(
             if !planning.is_empty() {
                 replan(driver, &mut eps, routes, &planning, tick, exec, cfg, device, &mut clock, decide)?;
             }
-            for (&i, b) in planning.iter().filter_map(|i| cfg.branches.get(*i).map(|b| (i, b))) {
-                if b.tick == tick {
+            for &i in &planning {
+                if let Some(b) = cfg.branches.get(i).filter(|b| b.tick == tick) {
                     eps[i].hold_until = tick + b.hold_ticks;
                 }
             }
@@ -640,8 +649,8 @@ struct ModelClock {
 }
 
 /// A route's world after the expert's warm-up (the 16-pose history the policy needs, and the
-/// earlier frames a two-frame policy reads).
-fn start_episode(r: &Route, history: Option<&ViewHistory>) -> Episode {
+/// earlier frames a two-frame policy reads), with `budget` steps to drive.
+fn start_episode(r: &Route, history: Option<&ViewHistory>, budget: usize) -> Episode {
     let (mut world, mut expert) = start(&r.scenario, r.seed);
     let mut poses = vec![world.ego.pose];
     let mut views = VecDeque::new();
@@ -671,7 +680,7 @@ fn start_episode(r: &Route, history: Option<&ViewHistory>) -> Episode {
         frames: Vec::new(),
         expert_drives: false,
         views,
-        budget: usize::MAX,
+        budget,
         hold_until: 0,
     }
 }

@@ -592,19 +592,21 @@ impl GrpoTrainer {
         self.update_on(step, &host.observation(&self.device), &scene_of, &actions, adv, optim)
     }
 
-    /// The update on given candidates: `actions` (`C·H·D`, normalised) against observation rows
-    /// `scene_of`, with advantages `adv`; shared (t, ε) draws, θ_old's and the reference's
-    /// surrogates on them, then `epochs` of the clipped objective + β·KL.
     /// The imitation anchor's loss: the flow loss of the anchor batch's recorded chunks on the
-    /// batch's own (t, ε) draws, the channels weighted as the surrogate's.
-    fn anchor_loss(&self, host: &HostBatch, step: usize, epoch: usize, w: Option<&[f32]>) -> Result<Tensor<1>> {
+    /// batch's own (t, ε) draw (one draw: `batch_loss_parts` takes nothing from its generator),
+    /// the channels weighted as the surrogate's.
+    fn anchor_loss(&self, host: &HostBatch, step: usize, w: Option<&[f32]>) -> Result<Tensor<1>> {
         let cfg = &self.cfg;
-        let mut rng = step_rng(cfg.seed ^ epoch as u64, ANCHOR_STREAM, step as u64);
+        let mut rng = step_rng(cfg.seed, ANCHOR_STREAM, step as u64);
         let parts = crate::bc::LossParts { meta: false, prefix: false };
         let time_beta = (cfg.time_beta_alpha, cfg.time_beta_beta);
         Ok(crate::bc::batch_loss_parts(&self.model, host, 1, parts, time_beta, w, &mut rng, &self.device)?.flow)
     }
 
+    /// The update on given candidates: `actions` (`C·H·D`, normalised) against observation rows
+    /// `scene_of`, with advantages `adv`; shared (t, ε) draws, θ_old's and the reference's
+    /// surrogates on them, then `epochs` of the clipped objective + β·KL (+ λ·the imitation
+    /// anchor, `cl_bc_weight`).
     pub(crate) fn update_on(
         &mut self,
         step: usize,
@@ -656,8 +658,8 @@ impl GrpoTrainer {
             let kl_value = kl.clone().into_scalar::<f32>() as f64;
             let mut loss = pg + kl.mul_scalar(cfg.kl_beta);
             if let Some(host) = &anchor {
-                let bc = self.anchor_loss(host, step, epoch, w)?;
-                u.anchor_last = bc.clone().into_scalar::<f32>() as f64;
+                let bc = self.anchor_loss(host, step, w)?;
+                u.anchor_last = Some(bc.clone().into_scalar::<f32>() as f64);
                 loss = loss + bc.mul_scalar(cfg.cl_bc_weight);
             }
             let loss_value = loss.clone().into_scalar::<f32>() as f64;
@@ -696,8 +698,8 @@ pub(crate) struct UpdateStats {
     pub(crate) loss_last: f64,
     pub(crate) grad_norm_sum: f64,
     pub(crate) lr: f64,
-    /// The imitation anchor's flow loss in the last epoch (0: no anchor).
-    pub(crate) anchor_last: f64,
+    /// The imitation anchor's flow loss in the last epoch (`None`: no anchor).
+    pub(crate) anchor_last: Option<f64>,
 }
 
 impl UpdateStats {
@@ -709,8 +711,8 @@ impl UpdateStats {
         m.push("train/loss", self.loss_last);
         m.push("train/grad_norm", self.grad_norm_sum / epochs as f64);
         m.push("train/lr", self.lr);
-        if self.anchor_last.is_finite() && self.anchor_last != 0.0 {
-            m.push("grpo/anchor_loss", self.anchor_last);
+        if let Some(anchor) = self.anchor_last {
+            m.push("grpo/anchor_loss", anchor);
         }
     }
 }

@@ -268,7 +268,7 @@ impl GrpoTrainer {
             drive(&Driver::Policy(&self.driving_policy(cfg.cl_drive_noise_scale)), routes, &trunk_cfg, &self.inner)?;
         m.push("cl/trunk_driving_score", trunk.iter().map(|r| r.driving_score).sum::<f64>() / trunk.len() as f64);
         let ticks = |s: f64| (s / DT_S).round() as usize;
-        let exec = ticks(1.0 / cfg.cl_rate_hz).max(1);
+        let exec = trunk_cfg.steps_per_replan();
         let mut rng = step_rng(cfg.seed, BRANCH_STREAM, step as u64);
         let (mut copies, mut branches) = (Vec::new(), Vec::new());
         for (j, (route, r)) in routes.iter().zip(&trunk).enumerate() {
