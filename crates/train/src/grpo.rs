@@ -158,6 +158,10 @@ pub struct GrpoConfig {
     pub cl_branches_per_route: usize,
     pub cl_branch_hold_s: f64,
     pub cl_branch_horizon_s: f64,
+    /// `branch`: where a trunk ended in an infraction (a collision, leaving the road or the
+    /// route), its branches fall in its last this many seconds, the decisions that led there,
+    /// instead of across the whole drive (0: off, every trunk branches across its drive).
+    pub cl_branch_before_failure_s: f64,
     /// Train only the decisions that did better than their group (A > 0): the update pulls
     /// the policy towards its better explorations and never pushes away from the worse ones.
     pub cl_positive_advantages_only: bool,
@@ -228,6 +232,7 @@ impl Default for GrpoConfig {
             cl_branches_per_route: 4,
             cl_branch_hold_s: 1.0,
             cl_branch_horizon_s: 0.0,
+            cl_branch_before_failure_s: 0.0,
             cl_positive_advantages_only: false,
             cl_bc_weight: 0.0,
             cl_bc_batch: 8,
@@ -315,6 +320,7 @@ impl GrpoConfig {
         check_all(&[
             ("cl_branch_hold_s", self.cl_branch_hold_s, Range { lo: 0.0, lo_open: true, hi: 60.0, hi_open: false }),
             ("cl_branch_horizon_s", self.cl_branch_horizon_s, Range::closed(0.0, 600.0)),
+            ("cl_branch_before_failure_s", self.cl_branch_before_failure_s, Range::closed(0.0, 600.0)),
             ("cl_bc_weight", self.cl_bc_weight, Range::closed(0.0, 1e3)),
             ("cl_drive_noise_scale", self.cl_drive_noise_scale, Range::closed(0.0, 10.0)),
             ("cl_exploration_sigma", self.cl_exploration_sigma, Range::closed(0.0, 10.0)),

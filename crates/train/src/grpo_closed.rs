@@ -60,17 +60,27 @@ fn rollout_seed(cfg: &GrpoConfig, step: usize) -> u64 {
     cfg.seed ^ (step as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15)
 }
 
-/// `n` decision ticks (multiples of `exec`) of a drive of `len` ticks, one drawn in each of `n`
-/// equal shares of its decisions (fewer where it made fewer than `n`), in order.
-pub fn branch_ticks(len: usize, exec: usize, n: usize, rng: &mut impl rand::Rng) -> Vec<usize> {
-    let decisions = len.div_ceil(exec);
+/// `n` decision ticks (multiples of `exec`) in ticks `[from, len)` of a drive of `len` ticks,
+/// one drawn in each of `n` equal shares of its decisions there (fewer where it made fewer
+/// than `n`), in order. `from = 0`: the whole drive.
+pub fn branch_ticks(from: usize, len: usize, exec: usize, n: usize, rng: &mut impl rand::Rng) -> Vec<usize> {
+    let (first, end) = (from.div_ceil(exec), len.div_ceil(exec));
+    let decisions = end.saturating_sub(first);
     let n = n.min(decisions);
     (0..n)
         .map(|k| {
             let (lo, hi) = (k * decisions / n, (k + 1) * decisions / n);
-            rng.random_range(lo..hi) * exec
+            (first + rng.random_range(lo..hi)) * exec
         })
         .collect()
+}
+
+/// The first tick a trunk of `len` ticks branches from: `len − window` where the trunk ended
+/// in an infraction (a collision, leaving the road or the route) and `window > 0` (ticks), so
+/// that every branch explores the decisions that led to it; else 0, the whole drive.
+pub fn branch_from(r: &RouteResult, len: usize, window: usize) -> usize {
+    let failed = r.collision_vehicle || r.collision_static || r.off_road || r.route_deviation;
+    if failed && window > 0 { len.saturating_sub(window) } else { 0 }
 }
 
 /// The return's weights (`GrpoConfig`'s `cl_*` keys).
@@ -252,7 +262,8 @@ impl GrpoTrainer {
 
     /// `cl_advantage = "branch"`: the deployed policy drives each route once (the trunk);
     /// `cl_branches_per_route` of its decisions are drawn, one in each equal share of the
-    /// trunk's drive; at each, `group_size` copies of the route repeat the trunk up to that
+    /// trunk's drive (of its last `cl_branch_before_failure_s` where that is set and the trunk
+    /// ended in an infraction); at each, `group_size` copies of the route repeat the trunk up to that
     /// decision, explore there, and drive on to the route's end (or `cl_branch_horizon_s`).
     /// Every copy of one branch is a group, and its exploring decision the one that gets the
     /// advantage.
@@ -271,8 +282,13 @@ impl GrpoTrainer {
         let exec = trunk_cfg.steps_per_replan();
         let mut rng = step_rng(cfg.seed, BRANCH_STREAM, step as u64);
         let (mut copies, mut branches) = (Vec::new(), Vec::new());
+        let window = ticks(cfg.cl_branch_before_failure_s);
+        let mut before_failure = 0;
         for (j, (route, r)) in routes.iter().zip(&trunk).enumerate() {
-            for tick in branch_ticks(ticks(r.driven_s), exec, cfg.cl_branches_per_route, &mut rng) {
+            let len = ticks(r.driven_s);
+            let from = branch_from(r, len, window);
+            before_failure += (from > 0) as usize;
+            for tick in branch_ticks(from, len, exec, cfg.cl_branches_per_route, &mut rng) {
                 let b = Branch {
                     group: j,
                     tick,
@@ -289,6 +305,7 @@ impl GrpoTrainer {
             }
         }
         m.push("cl/branches", (copies.len() / cfg.group_size) as f64);
+        m.push("cl/trunks_branched_before_failure", before_failure as f64);
         self.drive_rollouts(step, &copies, &branches)
     }
 
@@ -375,6 +392,19 @@ mod tests {
             mean_speed_mps: 5.0,
             frames: Vec::new(),
         }
+    }
+
+    /// Only a trunk that ended in an infraction branches in its last `window` ticks.
+    #[test]
+    fn a_failed_trunk_branches_from_its_last_seconds_and_a_clean_one_from_its_start() {
+        let clean = result(1.0, 0.0, 1.0, false, false, false);
+        let crashed = result(0.6, 0.0, 1.0, true, false, false);
+        assert_eq!(branch_from(&clean, 100, 30), 0);
+        assert_eq!(branch_from(&crashed, 100, 0), 0, "a zero window is off");
+        assert_eq!(branch_from(&crashed, 100, 30), 70);
+        assert_eq!(branch_from(&result(0.6, 0.0, 1.0, false, true, false), 100, 30), 70);
+        assert_eq!(branch_from(&result(0.6, 0.0, 1.0, false, false, true), 100, 30), 70);
+        assert_eq!(branch_from(&crashed, 20, 30), 0, "a window longer than the drive is the drive");
     }
 
     /// A hand-built rollout's return is the formula with the config's weights.

@@ -73,13 +73,17 @@ fn branched_rollouts_give_each_exploring_decision_its_group_advantage() {
     assert!(step["cl/adv_group_mean_max"].as_f64().unwrap() < 1e-9, "{step}");
     assert!(step["cl/trunk_driving_score"].as_f64().is_some_and(f64::is_finite), "{step}");
     assert!(step["cl/adv_trained_min"].as_f64().unwrap() < 0.0, "both signs are trained by default: {step}");
-    // Only the better-than-the-group decisions, with the key on.
-    let cfg = config(&bc, &[&sets[..], &["cl_positive_advantages_only=true"]].concat());
+    assert_eq!(step["cl/trunks_branched_before_failure"].as_f64(), Some(0.0), "the window is off by default: {step}");
+    // Only the better-than-the-group decisions, with the key on (and the failure window, which
+    // counts the trunks it moved: at most one per route).
+    let on = ["cl_positive_advantages_only=true", "cl_branch_before_failure_s=1.0"];
+    let cfg = config(&bc, &[&sets[..], &on].concat());
     let run = tmp.path().join("grpo-positive");
     train(&cfg, &run, false, None, false).unwrap();
     let rows = metric_rows(&run);
     let step = rows.iter().find(|r| r.get("reward/total").is_some()).expect("a step line");
     assert!(step["cl/adv_trained_min"].as_f64().unwrap() > 0.0, "{step}");
+    assert!(step["cl/trunks_branched_before_failure"].as_f64().is_some_and(|n| (0.0..=2.0).contains(&n)), "{step}");
 }
 
 /// The imitation anchor: with λ > 0 every update adds the flow loss on the data set's clips
@@ -117,7 +121,7 @@ fn branch_ticks_fall_one_in_each_share_of_the_drive_on_decision_ticks() {
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
     for (len, exec, n) in [(100, 1, 4), (37, 5, 3), (3, 1, 8), (12, 5, 4)] {
         for _ in 0..50 {
-            let ticks = branch_ticks(len, exec, n, &mut rng);
+            let ticks = branch_ticks(0, len, exec, n, &mut rng);
             let decisions = len.div_ceil(exec);
             assert_eq!(ticks.len(), n.min(decisions));
             for (k, t) in ticks.iter().enumerate() {
@@ -125,6 +129,24 @@ fn branch_ticks_fall_one_in_each_share_of_the_drive_on_decision_ticks() {
                 assert!(*t < len);
                 let share = (k * decisions / ticks.len() * exec, (k + 1) * decisions / ticks.len() * exec);
                 assert!((share.0..share.1).contains(t), "{t} outside share {share:?}");
+            }
+        }
+    }
+}
+
+#[test]
+fn branch_ticks_from_a_tick_fall_after_it_one_in_each_share() {
+    use pidrive_train::grpo_closed::branch_ticks;
+    let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(1);
+    for (from, len, exec, n) in [(70, 100, 1, 4), (70, 100, 5, 4), (71, 100, 5, 3), (98, 100, 1, 4)] {
+        for _ in 0..50 {
+            let ticks = branch_ticks(from, len, exec, n, &mut rng);
+            let decisions = len.div_ceil(exec) - from.div_ceil(exec);
+            assert_eq!(ticks.len(), n.min(decisions));
+            assert!(ticks.windows(2).all(|w| w[0] < w[1]), "{ticks:?} not one per share");
+            for t in &ticks {
+                assert_eq!(t % exec, 0, "{t} is not a decision tick");
+                assert!((from..len).contains(t), "{t} outside [{from}, {len})");
             }
         }
     }
