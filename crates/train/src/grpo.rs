@@ -74,6 +74,11 @@ pub struct GrpoConfig {
     pub epochs: usize,
     /// PPO clip range ε.
     pub clip_eps: f64,
+    /// s in log r = s·(L_FM^old − L_FM^θ). The flow loss is a mean over the chunk's H·D
+    /// elements, so at s = 1 (the default) a chunk's log-ratio is a per-element mean and the
+    /// clip seldom binds; s = H·D makes it the sum over the chunk, as a Gaussian log-likelihood
+    /// of the whole chunk would be (DESIGN.md §5.2).
+    pub log_ratio_scale: f64,
     /// β of the KL penalty.
     pub kl_beta: f64,
     /// The surrogate's flow-loss weight on the curvature channel, as BC's key of the same name;
@@ -185,6 +190,7 @@ impl Default for GrpoConfig {
             flow_draws: 2,
             epochs: 2,
             clip_eps: 0.2,
+            log_ratio_scale: 1.0,
             kl_beta: 0.05,
             curvature_loss_weight: 0.0,
             kl_estimator: "velocity".into(),
@@ -267,6 +273,7 @@ impl GrpoConfig {
         )?;
         pidrive_core::range::check_all(&[
             ("clip_eps", self.clip_eps, pidrive_core::range::Range::open(0.0, 1.0)),
+            ("log_ratio_scale", self.log_ratio_scale, pidrive_core::range::Range::POSITIVE),
             ("sde_noise_level", self.sde_noise_level, pidrive_core::range::Range::NON_NEGATIVE),
             ("curvature_loss_weight", self.curvature_loss_weight, pidrive_core::range::Range::closed(0.0, 1e3)),
             ("time_beta_alpha", self.time_beta_alpha, pidrive_core::range::Range::POSITIVE),
@@ -647,7 +654,7 @@ impl GrpoTrainer {
         let anchor = self.anchor_batch(step)?;
         for epoch in 0..cfg.epochs {
             let sur = surrogate(&self.model, obs, &scene_of, &actions, &draws, w);
-            let log_ratio = l_old.clone() - sur.loss.clone();
+            let log_ratio = (l_old.clone() - sur.loss.clone()).mul_scalar(cfg.log_ratio_scale);
             let lr_values: Vec<f32> = log_ratio.clone().try_into_vec_as()?;
             if let Some(bad) = lr_values.iter().find(|v| !v.is_finite()) {
                 bail!("step {step} epoch {epoch}: a log-ratio is {bad}");

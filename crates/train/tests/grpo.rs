@@ -91,6 +91,27 @@ fn the_surrogates_curvature_weight_is_the_inits_unless_set() {
     assert_eq!(resolve_curvature_weight(0.0, &bc).unwrap(), 1.0);
 }
 
+/// `log_ratio_scale`: the first epoch's ratio is 1 whatever the scale; the second epoch's
+/// log-ratios grow with it (Adam's first step is nearly invariant to the gradient's scale, so
+/// by about the scale itself), and the clip binds.
+#[test]
+fn the_log_ratio_scale_multiplies_the_log_ratio_and_makes_the_clip_bind() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (data, bc) = fixture(tmp.path());
+    let step = |name: &str, extra: &[&str]| {
+        let run = tmp.path().join(name);
+        let sets = [&["steps=1", "eval_every=100"][..], extra].concat();
+        train(&config(&data, &bc, &sets), &run, false, None, false).unwrap();
+        metric_rows(&run).into_iter().find(|r| r.get("reward/total").is_some()).expect("a step line")
+    };
+    let first = step("one-epoch", &["epochs=1", "log_ratio_scale=1000"]);
+    assert_eq!(first["grpo/max_abs_log_ratio"].as_f64(), Some(0.0), "{first}");
+    let (plain, scaled) = (step("plain", &["epochs=2"]), step("scaled", &["epochs=2", "log_ratio_scale=1000"]));
+    let dev = |r: &serde_json::Value| r["grpo/max_abs_log_ratio"].as_f64().unwrap();
+    assert!(dev(&plain) > 0.0 && dev(&scaled) > 100.0 * dev(&plain), "{plain} {scaled}");
+    assert!(scaled["grpo/clip_frac"].as_f64().unwrap() > plain["grpo/clip_frac"].as_f64().unwrap(), "{plain} {scaled}");
+}
+
 #[test]
 fn two_steps_then_resume_to_four_equals_four_straight_and_every_term_is_logged() {
     let tmp = tempfile::tempdir().unwrap();
