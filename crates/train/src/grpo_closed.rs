@@ -263,8 +263,9 @@ impl GrpoTrainer {
     /// `cl_advantage = "branch"`: the deployed policy drives each route once (the trunk);
     /// `cl_branches_per_route` of its decisions are drawn, one in each equal share of the
     /// trunk's drive (of its last `cl_branch_before_failure_s` where that is set and the trunk
-    /// ended in an infraction); at each, `group_size` copies of the route repeat the trunk up to that
-    /// decision, explore there, and drive on to the route's end (or `cl_branch_horizon_s`).
+    /// ended in an infraction); at each, `group_size` copies of the route repeat the trunk up
+    /// to that decision, explore there, and drive on to the route's end (or
+    /// `cl_branch_horizon_s`).
     /// Every copy of one branch is a group, and its exploring decision the one that gets the
     /// advantage.
     fn branched_rollouts(
