@@ -122,9 +122,11 @@ impl DemoPlan {
                 image: 64,
                 vision_steps: 1000,
                 vision_batch: 32,
-                // About 10 minutes on two replicas (8.1 steps/s measured), leaving DAgger and the
-                // closed loop their share of the 45 minutes.
-                bc_steps: 5000,
+                // Three times the earlier 5,000: over three seeds on the 108 validation routes it
+                // drives +0.187 [+0.127, +0.255] better
+                // (docs/results/bc-steps-and-temperature-val-2026-12-25.md); about 12.5 minutes on
+                // two replicas here (20 steps/s measured on the AMD EPYC with AVX-512).
+                bc_steps: 15000,
                 bc_batch: 8,
                 bc_warmup: 200,
                 bc_eval_every: 250,

@@ -2,7 +2,8 @@
 `pidrive eval`'s per_clip.csv files.
 
 Each argument is FILE:PREFIX[:LABEL]; the first is the baseline. An arm's drivers (models) are
-PREFIX_s0, PREFIX_s1, PREFIX_s2 in FILE; seed i of an arm is paired with seed i of the baseline
+PREFIX_s0, PREFIX_s1, PREFIX_s2 in FILE (or, for PREFIX ending in '!', the one driver PREFIX
+for all three); seed i of an arm is paired with seed i of the baseline
 on the same route (clip). Prints every driver's mean, and each arm's mean paired difference from
 the baseline with a 95% bootstrap interval resampling seeds and routes (clips) together (4,000
 resamples, seed 0); for drives also the mean score per kind and the infraction rates.
@@ -19,7 +20,9 @@ def load(spec):
     rows = list(csv.DictReader(open(path)))
     drive = 'route' in rows[0]
     key, unit, value = ('driver', 'route', 'driving_score') if drive else ('model', 'clip_id', 'ade')
-    seeds = [f'{prefix}_s{i}' for i in range(3)]
+    # PREFIX! names one driver that stands for all three seeds (a single initialisation
+    # against the three seeds fine-tuned from it).
+    seeds = [prefix[:-1]] * 3 if prefix.endswith('!') else [f'{prefix}_s{i}' for i in range(3)]
     table = {(r[key], r[unit]): float(r[value]) for r in rows if r[key] in seeds}
     units = sorted({u for _, u in table})
     assert all((s, u) in table for s in seeds for u in units), f'{spec}: missing rows'
