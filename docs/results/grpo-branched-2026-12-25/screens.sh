@@ -43,3 +43,8 @@ $B drive --split val --routes 108 --noise-scale 0 --animate 0 --out grpo/drive-a
   --model fh_eps01_bc1_lr1e_4_s0=grpo/fh-eps01-bc1-lr1e-4/checkpoints/step-000020 \
   --model fh_bc1_lr1e_4_s0=grpo/fh-bc1-lr1e-4/checkpoints/step-000020
 python3 grpo_stats.py grpo/drive-anchor fh_eps01_lr1e_4 fh_eps01_bc1_lr1e_4 fh_bc1_lr1e_4
+# A later arm: the anchored run with branches only in the 4 s before a failed trunk's end.
+run grpo/win4-bc1-lr1e-4-s0 --set cl_branch_horizon_s=0.0 --set lr=1e-4 --set cl_bc_weight=1.0 --set data=\"D\" \
+  --set cl_branch_before_failure_s=4.0
+$B drive --split val --routes 108 --noise-scale 0 --animate 0 --out grpo/drive-window \
+  --model win4_bc1_lr1e_4_s0=grpo/win4-bc1-lr1e-4-s0/checkpoints/step-000020
