@@ -124,8 +124,8 @@ impl DemoPlan {
                 vision_batch: 32,
                 // Three times the earlier 5,000: over three seeds on the 108 validation routes it
                 // drives +0.187 [+0.127, +0.255] better
-                // (docs/results/bc-steps-and-temperature-val-2026-12-25.md); about 12.5 minutes on
-                // two replicas here (20 steps/s measured on the AMD EPYC with AVX-512).
+                // (docs/results/bc-steps-and-temperature-val-2026-12-25.md); the stage took 13.8
+                // minutes of the demo's 31.0 on the AMD EPYC with AVX-512.
                 bc_steps: 15000,
                 bc_batch: 8,
                 bc_warmup: 200,
