@@ -115,38 +115,25 @@ fn the_imitation_anchor_adds_the_flow_loss_on_the_data_sets_clips() {
     assert!(trained[0] != trained[1], "the anchor changed nothing");
 }
 
+/// From tick 0 (the whole drive) or from a later tick (a failed trunk's last seconds).
 #[test]
 fn branch_ticks_fall_one_in_each_share_of_the_drive_on_decision_ticks() {
     use pidrive_train::grpo_closed::branch_ticks;
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
-    for (len, exec, n) in [(100, 1, 4), (37, 5, 3), (3, 1, 8), (12, 5, 4)] {
+    let cases = [(0, 100, 1, 4), (0, 37, 5, 3), (0, 3, 1, 8), (0, 12, 5, 4)];
+    let later = [(70, 100, 1, 4), (70, 100, 5, 4), (71, 100, 5, 3), (98, 100, 1, 4)];
+    for (from, len, exec, n) in cases.into_iter().chain(later) {
         for _ in 0..50 {
-            let ticks = branch_ticks(0, len, exec, n, &mut rng);
-            let decisions = len.div_ceil(exec);
+            let ticks = branch_ticks(from, len, exec, n, &mut rng);
+            let first = from.div_ceil(exec);
+            let decisions = len.div_ceil(exec) - first;
             assert_eq!(ticks.len(), n.min(decisions));
             for (k, t) in ticks.iter().enumerate() {
                 assert_eq!(t % exec, 0, "{t} is not a decision tick");
-                assert!(*t < len);
-                let share = (k * decisions / ticks.len() * exec, (k + 1) * decisions / ticks.len() * exec);
-                assert!((share.0..share.1).contains(t), "{t} outside share {share:?}");
-            }
-        }
-    }
-}
-
-#[test]
-fn branch_ticks_from_a_tick_fall_after_it_one_in_each_share() {
-    use pidrive_train::grpo_closed::branch_ticks;
-    let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(1);
-    for (from, len, exec, n) in [(70, 100, 1, 4), (70, 100, 5, 4), (71, 100, 5, 3), (98, 100, 1, 4)] {
-        for _ in 0..50 {
-            let ticks = branch_ticks(from, len, exec, n, &mut rng);
-            let decisions = len.div_ceil(exec) - from.div_ceil(exec);
-            assert_eq!(ticks.len(), n.min(decisions));
-            assert!(ticks.windows(2).all(|w| w[0] < w[1]), "{ticks:?} not one per share");
-            for t in &ticks {
-                assert_eq!(t % exec, 0, "{t} is not a decision tick");
                 assert!((from..len).contains(t), "{t} outside [{from}, {len})");
+                let share =
+                    ((first + k * decisions / ticks.len()) * exec, (first + (k + 1) * decisions / ticks.len()) * exec);
+                assert!((share.0..share.1).contains(t), "{t} outside share {share:?}");
             }
         }
     }
